@@ -146,6 +146,10 @@ def test_golden_tree():
     with open(GOLDEN) as f:
         want = json.load(f)
     got = json.loads(json.dumps(golden_tree()))
+    # the config grew fields for the sophisticated search since the golden file was written; the paper
+    # search's own settings and its tree must match exactly
+    assert got["config"]["search"] == "paper"
+    got["config"] = {k: got["config"][k] for k in want["config"]}
     assert got == want
 
 

@@ -7,6 +7,7 @@ Sign convention: ``G`` is a free energy and is **minimised**; planners score chi
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
@@ -14,7 +15,8 @@ import torch
 
 from .model import Belief, GenerativeModel, ModelError, _Cond
 
-__all__ = ["efe", "efe_terms", "propagate", "perceive", "is_terminal", "joint"]
+__all__ = ["efe", "efe_terms", "propagate", "perceive", "is_terminal", "joint", "observed_modalities",
+           "outcome_branches", "OutcomeBranches"]
 
 #: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3).
 EPS = 1e-16
@@ -308,3 +310,145 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
             raise ModelError(f"observation {obs[m]} of modality {model.modalities[m].name!r} has probability 0 "
                              f"under the model's prediction")
     return model.belief_from_dense([x.unsqueeze(0) for x in q])
+
+
+# --------------------------------------------------------------------------------------------------
+# Outcome branching (the sophisticated search's AND nodes, DESIGN §5c)
+# --------------------------------------------------------------------------------------------------
+#: The largest joint outcome space whose codes are enumerated exactly (the product of the observed
+#: modalities' sizes must fit in an int64 code with room for the row index).
+MAX_OUTCOME_CODES = 2 ** 40
+
+
+@dataclass
+class OutcomeBranches:
+    """The outcome children of a batch of ``M`` edges ``(b, u)``, flattened to ``R`` rows (grouped by edge,
+    in increasing joint-outcome order).
+
+    row: ``[R]`` int64, the edge (input row) each child belongs to; prob: ``[R]`` ``P(o | b, u)`` after
+    dropping outcomes below the threshold and renormalising; outcome: ``[R, n_obs]`` int64, the outcome of
+    each observed modality (:func:`observed_modalities` order); posterior: the beliefs ``[R]`` after seeing
+    ``o`` (eq. 5, first line); count: ``[M]`` children per edge; dropped: ``[M]`` the probability mass
+    dropped by the threshold.
+    """
+
+    row: torch.Tensor
+    prob: torch.Tensor
+    outcome: torch.Tensor
+    posterior: Belief
+    count: torch.Tensor
+    dropped: torch.Tensor
+
+
+def observed_modalities(model: GenerativeModel) -> list[int]:
+    """The modalities the agent observes after acting (every one but the pre-action, reward-like ones)."""
+    return [m for m, mod in enumerate(model.modalities) if not mod.pre_action]
+
+
+def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor, threshold: float
+                     ) -> OutcomeBranches:
+    """Every joint outcome ``o`` of the observed modalities after ``u``, with ``P(o | b, u)`` and the posterior.
+
+    ``predicted`` is ``x' = B(u) b`` (batch ``[M]``). ``P(o | b, u) = sum_s' prod_m A_m(o_m | s', u) x'(s')``
+    over the mean-field joint of the factors the observed modalities read (eq. 9's ``o = A x``, jointly over
+    modalities). Outcomes with ``P < threshold`` are dropped and the rest renormalised (the most probable
+    outcome of an edge is always kept). The posterior is exact Bayes on that joint, ``P(s' | o) ∝
+    prod_m A_m(o_m | s') x'(s')`` (eq. 5, first line), returned as its factor marginals: for one factor this
+    is eq. (5) exactly; with several factors it is the moment-matched mean-field posterior, which equals
+    :func:`perceive`'s fixed point whenever the posterior factorises (RockSample, where the position is
+    known). No Python loop over rows or outcomes.
+    """
+    M = predicted.batch
+    obs = observed_modalities(model)
+    F = len(model.sizes)
+    if not obs:  # nothing is observed: one child per edge, the prediction itself
+        ar = torch.arange(M)
+        return OutcomeBranches(ar, torch.ones(M, dtype=torch.float64), torch.zeros(M, 0, dtype=torch.long),
+                               predicted, torch.ones(M, dtype=torch.long), torch.zeros(M, dtype=torch.float64))
+    fo = sorted({p for m in obs for p in model.A[m].parents})            # factors the observations read
+    n_codes = 1
+    for m in obs:
+        n_codes *= model.modalities[m].size
+    if n_codes * max(M, 1) > MAX_OUTCOME_CODES:
+        raise ModelError(f"the joint outcome space of the observed modalities "
+                         f"{[model.modalities[m].name for m in obs]} has {n_codes} outcomes: too large to "
+                         f"enumerate (limit {MAX_OUTCOME_CODES // max(M, 1)} for a batch of {M})")
+    # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry)
+    sizes = tuple(model.sizes[f] for f in fo)
+    vals, locs, widths = [], [], []
+    for f in fo:
+        v, i = predicted.val[f], predicted.idx[f]
+        vals.append(v)
+        locs.append(_arange(model.sizes[f]).expand(M, -1) if i is None else i)
+        widths.append(v.shape[1])
+    cols, _ = _combinations(tuple(widths), sizes)                        # [n, J] into the concatenation
+    offs = torch.cumsum(torch.tensor((0,) + tuple(widths[:-1])), 0)
+    n, J = cols.shape
+    c = cols.view(1, -1).expand(M, -1)
+    jv = torch.gather(torch.cat(vals, 1), 1, c).view(M, n, J).prod(1)    # [M, J]
+    js = torch.gather(torch.cat(locs, 1), 1, c).view(M, n, J)            # [M, n, J] state of each factor
+    rr, jj = (jv > 0).nonzero(as_tuple=True)                             # only the support: [E]
+    w = jv[rr, jj]                                                       # [E]
+    st = js[rr, :, jj]                                                   # [E, n]
+    slot = (cols - offs.view(-1, 1))[:, jj].T                            # [E, n] local slot per factor
+    # joint outcome code and weight of every (support state, outcome combination): [E, C]
+    code = torch.zeros(w.shape[0], 1, dtype=torch.long)
+    wt = w.unsqueeze(1)
+    for m in obs:
+        cond = model.A[m]
+        pos = [fo.index(p) for p in cond.parents]
+        p = torch.zeros(w.shape[0], dtype=torch.long)
+        for k, s in zip(pos, cond.sizes):
+            p = p * s + st[:, k]
+        tab = cond.table
+        Up, P, R = tab.index.shape
+        flat = p if Up == 1 else u[rr] * P + p
+        oi = tab.index.view(-1, R).index_select(0, flat)                 # [E, R]
+        op = tab.prob.view(-1, R).index_select(0, flat)
+        code = (code.unsqueeze(2) * model.modalities[m].size + oi.unsqueeze(1)).flatten(1)
+        wt = (wt.unsqueeze(2) * op.unsqueeze(1)).flatten(1)
+    C = code.shape[1]
+    keep = wt > 0
+    e_idx = torch.arange(w.shape[0]).unsqueeze(1).expand(-1, C)[keep]   # [E2] support entry
+    key = rr[e_idx] * n_codes + code[keep]
+    wk = wt[keep]
+    uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
+    P_o = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, wk.to(torch.float64))
+    orow = uniq // n_codes
+    # threshold: drop outcomes below it (never an edge's most probable one), renormalise the rest
+    best = torch.full((M,), -1.0, dtype=torch.float64).scatter_reduce_(0, orow, P_o, "amax")
+    kept = (P_o >= threshold) | (P_o >= best[orow])
+    total = torch.zeros(M, dtype=torch.float64).index_add_(0, orow, P_o)
+    kept_mass = torch.zeros(M, dtype=torch.float64).index_add_(0, orow[kept], P_o[kept])
+    dropped = (total - kept_mass).clamp_min(0) / total
+    child_of = torch.full((uniq.numel(),), -1, dtype=torch.long)
+    n_kept = int(kept.sum())
+    child_of[kept] = torch.arange(n_kept)
+    row = orow[kept]
+    prob = P_o[kept] / kept_mass[row]
+    ocode = uniq[kept] % n_codes
+    outcome = torch.empty(n_kept, len(obs), dtype=torch.long)
+    rest = ocode.clone()
+    for j in range(len(obs) - 1, -1, -1):                                # decode C-order codes
+        s = model.modalities[obs[j]].size
+        outcome[:, j] = rest % s
+        rest = rest // s
+    # posterior marginals: scatter each entry's weight / P(o) into its child's slot, factor by factor
+    ch = child_of[inv]                                                   # [E2]
+    ok = ch >= 0
+    ch, e_ok = ch[ok], e_idx[ok]
+    wn = wk[ok].to(torch.float64) / P_o[kept][ch]
+    out_val: list = [None] * F
+    out_idx: list = [None] * F
+    for f in range(F):
+        if f in fo:
+            k = fo.index(f)
+            width = predicted.val[f].shape[1]
+            q = torch.zeros(n_kept, width, dtype=torch.float64)
+            q.index_put_((ch, slot[e_ok, k]), wn, accumulate=True)
+            out_val[f] = q.to(predicted.val[f].dtype)
+        else:
+            out_val[f] = predicted.val[f][row]
+        out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row]
+    count = torch.bincount(row, minlength=M)
+    return OutcomeBranches(row, prob, outcome, Belief(out_val, out_idx), count, dropped)

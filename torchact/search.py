@@ -20,17 +20,23 @@ diagnostics. Each iteration runs ``K = config.batch`` simulations at once:
 With ``K = 1`` and ``expand="one"`` this is exactly Algorithm 1 (one simulation = one new node or one
 visit of a terminal node). Nodes at depth ``d_max = ceil(ln eps / ln delta)`` are terminal (``delta^d <
 eps``), and so is a node whose belief lies entirely on absorbing states (``absorbing="terminal"``).
+
+``SearchConfig(search="sophisticated")`` dispatches to :mod:`torchact.sophisticated` instead: an AND-OR
+tree that branches on outcomes and backs up expected free energy exactly (DESIGN §5c). Both searches are
+built from the same stages (selection logits and the root policy in :mod:`torchact.action_selection`,
+``propagate`` and the evaluator for expansion and evaluation) and return the same :class:`SearchResult`.
 """
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Literal, Optional
+from typing import Any, Callable, Literal, Optional
 
 import numpy as np
 import torch
 
+from .action_selection import choose, exploration_log_prior, ln_action_prior, root_policy, selection_logits
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
@@ -38,7 +44,10 @@ from .tree import ROOT, UNVISITED, Tree
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["SearchConfig", "SearchResult", "search", "ActPlanner", "max_depth", "exploration_log_prior",
-           "root_policy"]
+           "root_policy", "SEARCHES"]
+
+#: the searches :func:`search` dispatches to (``SearchConfig.search``)
+SEARCHES = ("paper", "sophisticated")
 
 
 def max_depth(delta: float, epsilon: float) -> int:
@@ -54,22 +63,37 @@ def max_depth(delta: float, epsilon: float) -> int:
 class SearchConfig:
     """Hyperparameters of one AcT decision (kept apart from the planner's runtime state).
 
-    simulations: simulations per decision (one = one evaluated new node or one terminal visit);
-        ``None`` for a time budget only.
+    search: ``"paper"`` (Algorithm 1, the reproduction) or ``"sophisticated"`` (the AND-OR tree over
+        beliefs of :mod:`torchact.sophisticated`, DESIGN §5c).
+    simulations: simulations per decision (one = one evaluated new node or one terminal visit; in the
+        sophisticated search one expanded edge); ``None`` for a time budget only.
     seconds: optional wall-clock budget per decision (checked between iterations).
     batch: ``K``, walkers per iteration; all their new nodes are evaluated in one call.
     expand: ``"one"`` (a random unused action per walker, Algorithm 1) or ``"all"`` (every unused action).
     kappa: ``kappa_p``, weight of the exploration prior ``ln E``; 0 gives the paper's "FE" variant.
-    gamma: precision ``gamma`` on ``-G`` in selection and in the ``"efe"`` root rule.
-    delta: discount ``delta`` (``G_Delta = delta^tau G``).
+    gamma: precision ``gamma`` on ``-G`` (``-Q``) in selection and in the ``"efe"`` root rule.
+    delta: discount ``delta`` (``G_Delta = delta^tau G``; ``Q = G1 + delta * E[V]``).
     epsilon: discount horizon ``eps``: nodes at depth ``d_max = ceil(ln eps / ln delta)`` are terminal.
     root_action: ``"efe"``: ``softmax(-gamma G)`` over the root's children (literal reading of "the
-        distribution of control states inferred at the root"); ``"visits"``: ``N(child) / N(root)``.
+        distribution of control states inferred at the root"; ``softmax(-gamma Q)`` in the sophisticated
+        search); ``"visits"``: ``N(child) / N(root)``.
     greedy: take the most probable root action instead of sampling it.
-    backup: ``"mean"``: path integration of Algorithm 1 (running mean of ``G_Delta``); ``"sum"``: each
-        node backs up the sum of the ``G_Delta`` from itself down to the leaf (a path integral of G).
-    absorbing: ``"terminal"``: a node whose belief is entirely on absorbing states is not expanded;
-        ``"continue"``: it is expanded like any other node (absorbing states keep producing outcomes).
+    backup: paper search only. ``"mean"``: path integration of Algorithm 1 (running mean of ``G_Delta``);
+        ``"sum"``: each node backs up the sum of the ``G_Delta`` from itself down to the leaf.
+    absorbing: ``"terminal"``: a node whose belief is entirely on absorbing states is not expanded (in the
+        sophisticated search its value is 0); ``"continue"``: the paper search expands it like any other
+        node, the sophisticated search values it ``min_a G1(b, a) * sum_{j < d_max - d} delta^j`` (it goes
+        on producing the same outcomes to the horizon). ``None`` (the default) means ``"terminal"`` for
+        the paper search and ``"continue"`` for the sophisticated one.
+    outcome_threshold: sophisticated only: joint outcomes with ``P(o | b, a)`` below it are dropped and
+        the rest renormalised (the dropped mass is reported).
+    value: sophisticated only: ``V(b)`` from the ``Q`` of b's expanded actions, ``"min"`` (the best plan)
+        or ``"expected"`` (``sum_a softmax(-gamma Q)_a Q_a``, the expected form of Friston et al. 2021).
+    leaf: sophisticated only: the value of a leaf that is not yet expanded: ``"zero"`` (admissible, as every
+        ``G1 >= 0``) or ``"horizon"`` (the root's cheapest one-step ``G1`` for each remaining step,
+        ``min_a G1(b0, a) * sum_{j < d_max - d} delta^j``: not admissible, but it shifts with ``G``, so a
+        constant added to every ``G1`` changes no decision). An evaluator with a ``leaf_value`` method
+        overrides both.
     """
 
     simulations: Optional[int] = 200
@@ -83,9 +107,17 @@ class SearchConfig:
     root_action: Literal["efe", "visits"] = "efe"
     greedy: bool = False
     backup: Literal["mean", "sum"] = "mean"
-    absorbing: Literal["terminal", "continue"] = "terminal"
+    absorbing: Optional[Literal["terminal", "continue"]] = None
+    search: Literal["paper", "sophisticated"] = "paper"
+    outcome_threshold: float = 1e-3
+    value: Literal["min", "expected"] = "min"
+    leaf: Literal["zero", "horizon"] = "horizon"
 
     def __post_init__(self):
+        if self.search not in SEARCHES:
+            raise ValueError(f"search must be one of {SEARCHES}, got {self.search!r}")
+        if self.absorbing is None:  # each search's own default (see the class docstring)
+            object.__setattr__(self, "absorbing", "terminal" if self.search == "paper" else "continue")
         if self.simulations is None and self.seconds is None:
             raise ValueError("SearchConfig: give a simulation budget, a time budget, or both")
         if self.simulations is not None and (not isinstance(self.simulations, int) or self.simulations < 1):
@@ -95,13 +127,16 @@ class SearchConfig:
         if not isinstance(self.batch, int) or self.batch < 1:
             raise ValueError(f"batch must be a positive integer, got {self.batch!r}")
         for name, allowed in (("expand", ("one", "all")), ("root_action", ("efe", "visits")),
-                              ("backup", ("mean", "sum")), ("absorbing", ("terminal", "continue"))):
+                              ("backup", ("mean", "sum")), ("absorbing", ("terminal", "continue")),
+                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not math.isfinite(self.kappa) or self.kappa < 0:
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if not math.isfinite(self.gamma) or self.gamma < 0:
             raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
+        if not (isinstance(self.outcome_threshold, (int, float)) and 0 < self.outcome_threshold < 1):
+            raise ValueError(f"outcome_threshold must be in (0, 1), got {self.outcome_threshold!r}")
         max_depth(self.delta, self.epsilon)  # validates delta and epsilon
 
     @property
@@ -114,31 +149,18 @@ class SearchConfig:
 
 @dataclass
 class SearchResult:
-    """What one decision returns: the action, the root's distribution over actions, the tree and stats."""
+    """What one decision returns: the action, the root's distribution over actions, the tree and stats.
+
+    q: ``[U]`` the root's value per action, lower is better (NaN for unexpanded actions): ``Q(b0, a)`` in
+    the sophisticated search, the children's path-integrated ``G`` (Algorithm 1's running mean) in the
+    paper's. tree: a :class:`~torchact.tree.Tree` (paper) or :class:`~torchact.tree.AndOrTree`.
+    """
 
     action: int
     policy: torch.Tensor  # [U]
-    tree: Tree
+    tree: Any
     stats: dict = field(default_factory=dict)
-
-
-def exploration_log_prior(child_visits, mask=None):
-    """``ln E(v')`` with ``E(v') = sqrt(2 ln N(v) / N(v'))`` normalised over the children: ``[n, U]``.
-
-    Normalising over the children cancels the parent's ``2 ln N(v)``, so
-    ``ln E(v') = -1/2 ln N(v') - logsumexp_children(-1/2 ln N(v'))``. This closed form equals the literal
-    one wherever that is defined (N(v) > 1) and stays finite where it is not. ``mask`` ``[n, U]`` marks
-    the children that exist (others are left out of the normalisation). Works on the numpy views the
-    selection loop uses; a torch tensor in gives a torch tensor out.
-    """
-    if isinstance(child_visits, torch.Tensor):
-        m = None if mask is None else mask.numpy()
-        return torch.from_numpy(exploration_log_prior(child_visits.numpy(), m))
-    a = -0.5 * np.log(child_visits)
-    if mask is not None:
-        a = np.where(mask, a, -np.inf)
-    amax = a.max(-1, keepdims=True)
-    return a - amax - np.log(np.exp(a - amax).sum(-1, keepdims=True))
+    q: Optional[torch.Tensor] = None  # [U]
 
 
 def _checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief) -> torch.Tensor:
@@ -154,56 +176,169 @@ def _checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief
     return lp
 
 
+def _checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tensor:
+    g = g.to(torch.float64)
+    if g.shape != (M,):
+        raise ValueError(f"evaluator {evaluator!r} returned shape {tuple(g.shape)}, expected ({M},)")
+    if not torch.isfinite(g).all():
+        raise ValueError(f"evaluator {evaluator!r} returned a non-finite G")
+    return g
+
+
 def _gumbel(shape, generator: torch.Generator) -> torch.Tensor:
     u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(1e-300, 1 - 1e-16)
     return -torch.log(-torch.log(u))
 
 
-def root_policy(tree: Tree, config: SearchConfig) -> torch.Tensor:
-    """The distribution over root actions ``[U]`` (0 for unexpanded actions), per ``config.root_action``."""
-    ch = tree.children[ROOT]
-    ok = ch != UNVISITED
-    p = torch.zeros(ch.shape[0], dtype=torch.float64)
-    if not ok.any():
-        return p
-    c = ch[ok]
-    if config.root_action == "visits":
-        n = tree.visits[c]
-        p[ok] = n / n.sum()
+def _walker_ranks(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For walkers grouped by ``groups`` (e.g. the node each one reached): the unique groups, each walker's
+    group, and each walker's rank within its group (0, 1, ...), so that walkers meeting at one place take
+    distinct choices."""
+    uniq, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
+    srt = np.argsort(inv, kind="stable")
+    starts = np.cumsum(counts) - counts
+    rank = np.empty_like(inv)
+    rank[srt] = np.arange(inv.size) - starts[inv[srt]]
+    return uniq, inv, rank
+
+
+def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_prior: np.ndarray, noise: np.ndarray,
+                      expand: str) -> tuple[np.ndarray, np.ndarray]:
+    """EXPANSION's "draw randomly an unused action" for walkers at ``nodes`` (one per walker): ``(parents,
+    actions)`` of the new edges.
+
+    Unused actions are ranked by ``ln E_h + Gumbel noise`` (random, prior-weighted); with ``expand="one"``
+    walker j at a node takes that node's rank-th unused action (a walker left without one is dropped), with
+    ``"all"`` every unused action of every reached node is taken. ``children`` ``[N, U]`` (``UNVISITED``
+    where unused), ``ln_prior`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
+    """
+    U = children.shape[1]
+    uniq, inv, rank = _walker_ranks(nodes)
+    unused = (children[uniq] == UNVISITED) & (ln_prior[uniq] > -np.inf)   # [n_u, U]
+    score = np.where(unused, ln_prior[uniq] + noise[:uniq.size], -np.inf)
+    order = np.argsort(-score, axis=1, kind="stable")
+    n_unused = unused.sum(1)
+    if expand == "one":
+        ok = rank < n_unused[inv]
+        par_u, rnk = inv[ok], rank[ok]
     else:
-        p[ok] = torch.softmax(-config.gamma * tree.G_sum[c] / tree.visits[c], 0)
-    return p
+        rnk_all = np.broadcast_to(np.arange(U), (uniq.size, U))
+        ok = rnk_all < n_unused[:, None]
+        par_u = np.broadcast_to(np.arange(uniq.size)[:, None], (uniq.size, U))[ok]
+        rnk = rnk_all[ok]
+    return uniq[par_u], order[par_u, rnk]
 
 
-def _choose(policy: torch.Tensor, tree: Tree, greedy: bool, generator: torch.Generator) -> int:
-    if not greedy:
-        return int(torch.multinomial(policy, 1, generator=generator))
-    best = policy.max()
-    cand = (policy >= best - 1e-12).nonzero().flatten()
-    if cand.numel() > 1:  # ties (common for visit counts): lower G wins, then the lower index
-        ch = tree.children[ROOT, cand]
-        g = tree.G_sum[ch] / tree.visits[ch]
-        cand = cand[g == g.min()]
-    return int(cand[0])
+def _select(tree: Tree, k: int, noise: np.ndarray, kappa: float, gamma: float, ln_E: Optional[np.ndarray]
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1, variational inference: descend ``k`` walkers from the root together. Returns the nodes
+    where walkers stopped at a terminal node and those where they will expand (one entry per walker)."""
+    terminal, n_children, n_allowed = tree.terminal.numpy(), tree.n_children.numpy(), tree.n_allowed.numpy()
+    children, visits, G_sum, lnEh = tree.children.numpy(), tree.visits.numpy(), tree.G_sum.numpy(), \
+        tree.prior.numpy()
+    cur = np.zeros(k, dtype=np.int64)
+    live = np.arange(k)
+    at_terminal, at_expand = [], []
+    level = 0
+    while live.size:
+        nodes = cur[live]
+        term = terminal[nodes]
+        expandable = ~term & (n_children[nodes] < n_allowed[nodes])
+        at_terminal.append(nodes[term])
+        at_expand.append(nodes[expandable])
+        go = ~(term | expandable)
+        live, nodes = live[go], nodes[go]
+        if not live.size:
+            break
+        ch = children[nodes]                                             # [n, U]
+        has = ch != UNVISITED                                            # False only where forbidden
+        chs = np.maximum(ch, 0)
+        nv = np.where(has, visits[chs], 1.0)
+        logits = selection_logits(G_sum[chs] / nv, nv, has, lnEh[nodes], kappa=kappa, gamma=gamma, ln_E=ln_E)
+        pick = np.argmax(logits + noise[level, live], axis=1)            # u' ~ softmax(...) (Gumbel-max)
+        cur[live] = ch[np.arange(live.size), pick]
+        level += 1
+    return np.concatenate(at_terminal), np.concatenate(at_expand)
+
+
+def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndarray, acts_np: np.ndarray, *,
+                         config: SearchConfig, evaluator: Evaluator, prior: Optional[HeuristicPrior]) -> np.ndarray:
+    """Stages 2 and 3: create the children ``x' = B(u') x`` of ``(parents, actions)`` and score them all in
+    one evaluator call, ``G_Delta = delta^tau G(v_tau)``. Returns the new node ids."""
+    M = parents_np.size
+    n0 = tree.num_nodes
+    tree.ensure_capacity(n0 + M)
+    tree.num_nodes = n0 + M
+    new_ids = np.arange(n0, n0 + M)
+    parents, acts, ids = torch.from_numpy(parents_np), torch.from_numpy(acts_np), torch.from_numpy(new_ids)
+    depth = tree.depth[parents] + 1
+    tree.parent[ids] = parents
+    tree.action[ids] = acts
+    tree.depth[ids] = depth
+    tree.children[parents, acts] = ids
+    tree.n_children.index_add_(0, parents, torch.ones_like(parents))
+    pb = tree.read_beliefs(parents)
+    cb = propagate(model, pb, acts)                                      # x' = B(u') x
+    tree.write_beliefs(ids, cb)
+    term = depth >= config.max_depth
+    if config.absorbing == "terminal":
+        term |= is_terminal(model, cb)
+    tree.terminal[ids] = term
+    if prior is not None:
+        lp = _checked_prior(prior, model, cb)
+        tree.prior[ids] = lp
+        tree.n_allowed[ids] = (lp > -math.inf).sum(1)
+    g = _checked_values(evaluator, evaluator(model, pb, acts, cb, depth), M)   # one call for every new node
+    tree.G_node[ids] = g
+    tree.G_delta[ids] = torch.exp(depth.to(torch.float64) * math.log(config.delta)) * g  # G_Delta = delta^tau G
+    return new_ids
+
+
+def _backup(tree: Tree, leaves: np.ndarray, rule: str) -> None:
+    """Stage 4, path integration (root included): ``N += 1; G += (G_Delta - G) / N`` for every node on the
+    path of each leaf (kept as ``G_sum / N``), or with ``rule="sum"`` the sum of ``G_Delta`` below."""
+    visits, G_sum = tree.visits.numpy(), tree.G_sum.numpy()
+    parent, G_delta = tree.parent.numpy(), tree.G_delta.numpy()
+    cur_n = leaves
+    val = G_delta[leaves]
+    cum = np.zeros_like(val)
+    while cur_n.size:
+        if rule == "sum":
+            cum = cum + G_delta[cur_n]
+            add = cum
+        else:
+            add = val
+        np.add.at(visits, cur_n, 1.0)                                    # N += 1
+        np.add.at(G_sum, cur_n, add)                                     # G = G_sum / N: the running mean
+        par = parent[cur_n]
+        keep = par >= 0
+        cur_n, val, cum = par[keep], val[keep], cum[keep]
 
 
 def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, generator: torch.Generator,
            evaluator: Optional[Evaluator] = None, prior: Optional[HeuristicPrior] = None,
-           progress: Optional[Callable[[int], None]] = None) -> SearchResult:
+           progress: Optional[Callable[[int], None]] = None,
+           on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
     """Run AcT from ``root`` (a batch of one belief) and choose an action.
 
     Args:
         model: the agent's generative model.
         root: the current belief ``x_t`` (batch 1).
-        config: hyperparameters.
+        config: hyperparameters (``config.search`` picks the paper's search or the sophisticated one).
         generator: the source of every random draw (the same seed gives the same tree, bit for bit).
         evaluator: leaf evaluator (default :class:`ExactEFE`).
         prior: optional heuristic log-prior over actions (DESIGN §4).
         progress: optional callback receiving the number of new simulations after each iteration.
+        on_iteration: optional callback receiving the tree after each iteration (with ``K = 1`` and
+            ``expand="one"``: after each simulation), e.g. to record Fig. 9's raster in linear time.
     Returns:
-        :class:`SearchResult` with the action, the root policy ``[U]``, the tree and ``stats`` (simulations,
-        evaluations, iterations, seconds, max_depth, tree_nodes).
+        :class:`SearchResult` with the action, the root policy ``[U]``, the root values ``q`` ``[U]``, the
+        tree and ``stats`` (simulations, evaluations, iterations, seconds, max_depth, tree_nodes, ...).
     """
+    if config.search == "sophisticated":
+        from .sophisticated import search_sophisticated
+        return search_sophisticated(model, root, config=config, generator=generator, evaluator=evaluator,
+                                    prior=prior, progress=progress, on_iteration=on_iteration)
     if root.batch != 1:
         raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
     evaluator = evaluator if evaluator is not None else ExactEFE()
@@ -218,8 +353,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     if prior is not None:
         tree.prior[ROOT] = _checked_prior(prior, model, root)[0]
         tree.n_allowed[ROOT] = int((tree.prior[ROOT] > -math.inf).sum())
-    kappa, gamma = config.kappa, config.gamma
-    log_delta = math.log(config.delta)
+    ln_E = ln_action_prior(model)
     sims = evals = iters = 0
     gumbel_rows = dmax + 2  # selection levels (<= d_max + 1) and one row for expansion
 
@@ -234,127 +368,35 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
         # statistics are read through zero-copy numpy views, since per-op overhead of tiny torch ops
         # dominates selection (DESIGN §7: the hot loop holds no per-node Python objects either way).
         noise = _gumbel((gumbel_rows, k, U), generator).numpy()              # [levels + 1, k, U]
-        terminal, n_children, n_allowed = tree.terminal.numpy(), tree.n_children.numpy(), tree.n_allowed.numpy()
-        children, visits, G_sum, lnEh = tree.children.numpy(), tree.visits.numpy(), tree.G_sum.numpy(), \
-            tree.prior.numpy()
-
-        # 1. variational inference: descend all k walkers together -----------------------------------
-        cur = np.zeros(k, dtype=np.int64)
-        live = np.arange(k)
-        at_terminal, at_expand = [], []
-        level = 0
-        while live.size:
-            nodes = cur[live]
-            term = terminal[nodes]
-            expandable = ~term & (n_children[nodes] < n_allowed[nodes])
-            at_terminal.append(nodes[term])
-            at_expand.append(nodes[expandable])
-            go = ~(term | expandable)
-            live, nodes = live[go], nodes[go]
-            if not live.size:
-                break
-            ch = children[nodes]                                         # [n, U]
-            has = ch != UNVISITED                                        # False only where forbidden
-            chs = np.maximum(ch, 0)
-            nv = np.where(has, visits[chs], 1.0)
-            logits = -gamma * (G_sum[chs] / nv) + lnEh[nodes]            # -gamma G(v') [+ ln E_h]
-            if kappa:
-                logits = logits + kappa * exploration_log_prior(nv, has)  # + kappa ln E(v')
-            logits = np.where(has, logits, -np.inf)
-            pick = np.argmax(logits + noise[level, live], axis=1)        # u' ~ softmax(...) (Gumbel-max)
-            cur[live] = ch[np.arange(live.size), pick]
-            level += 1
-        term_leaves = np.concatenate(at_terminal)
-        exp_nodes = np.concatenate(at_expand)
-
-        # 2. expansion -------------------------------------------------------------------------------
+        term_leaves, exp_nodes = _select(tree, k, noise, config.kappa, config.gamma, ln_E)   # 1.
         room = None if budget is None else budget - sims - term_leaves.size
         new_ids = np.empty(0, dtype=np.int64)
         if exp_nodes.size and (room is None or room > 0):
-            uniq, inv, counts = np.unique(exp_nodes, return_inverse=True, return_counts=True)
-            unused = (children[uniq] == UNVISITED) & (lnEh[uniq] > -np.inf)  # [n_u, U]
-            score = np.where(unused, lnEh[uniq] + noise[-1, :uniq.size], -np.inf)  # random, prior-weighted
-            order = np.argsort(-score, axis=1, kind="stable")
-            n_unused = unused.sum(1)
-            if config.expand == "one":
-                # walker j at node uniq[inv[j]] takes that node's rank-th unused action
-                srt = np.argsort(inv, kind="stable")
-                starts = np.cumsum(counts) - counts
-                rank = np.empty_like(inv)
-                rank[srt] = np.arange(inv.size) - starts[inv[srt]]
-                ok = rank < n_unused[inv]
-                par_u, rnk = inv[ok], rank[ok]
-            else:
-                rnk_all = np.broadcast_to(np.arange(U), (uniq.size, U))
-                ok = rnk_all < n_unused[:, None]
-                par_u = np.broadcast_to(np.arange(uniq.size)[:, None], (uniq.size, U))[ok]
-                rnk = rnk_all[ok]
-            parents_np = uniq[par_u]
-            acts_np = order[par_u, rnk]
+            parents_np, acts_np = expansion_actions(exp_nodes, tree.children.numpy(), tree.prior.numpy(),
+                                                    noise[-1], config.expand)
             if room is not None and parents_np.size > room:
                 parents_np, acts_np = parents_np[:room], acts_np[:room]
-            M = parents_np.size
-            n0 = tree.num_nodes
-            tree.ensure_capacity(n0 + M)  # may reallocate: views are taken again below
-            tree.num_nodes = n0 + M
-            new_ids = np.arange(n0, n0 + M)
-            parents, acts, ids = torch.from_numpy(parents_np), torch.from_numpy(acts_np), torch.from_numpy(new_ids)
-            depth = tree.depth[parents] + 1
-            tree.parent[ids] = parents
-            tree.action[ids] = acts
-            tree.depth[ids] = depth
-            tree.children[parents, acts] = ids
-            tree.n_children.index_add_(0, parents, torch.ones_like(parents))
-            pb = tree.read_beliefs(parents)
-            cb = propagate(model, pb, acts)                              # x' = B(u') x
-            tree.write_beliefs(ids, cb)
-            term = depth >= dmax
-            if config.absorbing == "terminal":
-                term |= is_terminal(model, cb)
-            tree.terminal[ids] = term
-            if prior is not None:
-                lp = _checked_prior(prior, model, cb)
-                tree.prior[ids] = lp
-                tree.n_allowed[ids] = (lp > -math.inf).sum(1)
-
-            # 3. evaluation: one evaluator call for every new node -----------------------------------
-            g = evaluator(model, pb, acts, cb, depth).to(torch.float64)
-            if g.shape != (M,):
-                raise ValueError(f"evaluator {evaluator!r} returned shape {tuple(g.shape)}, expected ({M},)")
-            if not torch.isfinite(g).all():
-                raise ValueError(f"evaluator {evaluator!r} returned a non-finite G")
-            tree.G_node[ids] = g
-            tree.G_delta[ids] = torch.exp(depth.to(torch.float64) * log_delta) * g  # G_Delta = delta^tau G
-            evals += M
-
-        # 4. path integration (root included) ---------------------------------------------------------
+            new_ids = _expand_and_evaluate(model, tree, parents_np, acts_np, config=config,   # 2. and 3.
+                                           evaluator=evaluator, prior=prior)
+            evals += new_ids.size
         leaves = np.concatenate([term_leaves, new_ids])
         if room is not None and term_leaves.size > budget - sims:
             leaves = leaves[: budget - sims]
-        visits, G_sum = tree.visits.numpy(), tree.G_sum.numpy()
-        parent, G_delta = tree.parent.numpy(), tree.G_delta.numpy()
-        cur_n = leaves
-        val = G_delta[leaves]
-        cum = np.zeros_like(val)
-        while cur_n.size:
-            if config.backup == "sum":
-                cum = cum + G_delta[cur_n]
-                add = cum
-            else:
-                add = val
-            np.add.at(visits, cur_n, 1.0)                                # N += 1
-            np.add.at(G_sum, cur_n, add)                                 # G = G_sum / N: the running mean
-            par = parent[cur_n]
-            keep = par >= 0
-            cur_n, val, cum = par[keep], val[keep], cum[keep]
+        _backup(tree, leaves, config.backup)                                 # 4.
         sims += leaves.size
         if progress is not None:
             progress(int(leaves.size))
+        if on_iteration is not None:
+            on_iteration(tree)
 
-    policy = root_policy(tree, config)
+    q = tree.root_q()
+    ch = tree.children[ROOT]
+    g_sum = torch.where(ch != UNVISITED, tree.G_sum[ch.clamp_min(0)], torch.full_like(q, math.nan))
+    policy = root_policy(g_sum, tree.visits[ch.clamp_min(0)], rule=config.root_action, gamma=config.gamma,
+                         per_visit=config.root_action == "efe")
     if policy.sum() <= 0:
         raise RuntimeError("the search expanded no child of the root (budget too small?)")
-    action = _choose(policy, tree, config.greedy, generator)
+    action = choose(policy, q, config.greedy, generator)
     n = tree.num_nodes
     seconds = time.perf_counter() - t0
     stats = {
@@ -367,7 +409,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
         "root_G": float(tree.G[ROOT]),
         "threads": torch.get_num_threads(),
     }
-    return SearchResult(action=action, policy=policy, tree=tree, stats=stats)
+    return SearchResult(action=action, policy=policy, tree=tree, stats=stats, q=q)
 
 
 class ActPlanner:
@@ -381,9 +423,10 @@ class ActPlanner:
         self.prior = prior
 
     def plan(self, belief: Belief, *, generator: torch.Generator,
-             progress: Optional[Callable[[int], None]] = None) -> SearchResult:
+             progress: Optional[Callable[[int], None]] = None,
+             on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
         return search(self.model, belief, config=self.config, generator=generator, evaluator=self.evaluator,
-                      prior=self.prior, progress=progress)
+                      prior=self.prior, progress=progress, on_iteration=on_iteration)
 
     def __repr__(self) -> str:
         return f"ActPlanner({self.config}, evaluator={self.evaluator!r})"

@@ -6,6 +6,7 @@ padded ``(index, value)`` pairs ``[N, K_f]`` whose width grows with the largest 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -13,11 +14,54 @@ import torch
 
 from .model import Belief, GenerativeModel
 
-__all__ = ["Tree", "ROOT", "UNVISITED", "NO_PARENT"]
+__all__ = ["Tree", "AndOrTree", "ROOT", "UNVISITED", "NO_PARENT"]
 
 ROOT = 0
 UNVISITED = -1
 NO_PARENT = -1
+
+
+# ---------------------------------------------------------------------------------------------------
+# belief storage, shared by both trees: dense factors [N, S_f], sparse ones padded (index, value) [N, K_f]
+# ---------------------------------------------------------------------------------------------------
+def alloc_beliefs(model: GenerativeModel, capacity: int) -> tuple[list, list]:
+    bval, bidx = [], []
+    for f, S in enumerate(model.sizes):
+        if model.dense[f]:
+            bval.append(torch.zeros(capacity, S, dtype=model.dtype))
+            bidx.append(None)
+        else:
+            bval.append(torch.zeros(capacity, 1, dtype=model.dtype))
+            bidx.append(torch.zeros(capacity, 1, dtype=torch.long))
+    return bval, bidx
+
+
+def grow_beliefs(bval: list, bidx: list, new: int) -> None:
+    """Reallocate every factor's store to ``new`` rows (in place in the lists)."""
+    for f in range(len(bval)):
+        v = torch.zeros(new, *bval[f].shape[1:], dtype=bval[f].dtype)
+        v[: bval[f].shape[0]] = bval[f]
+        bval[f] = v
+        if bidx[f] is not None:
+            i = torch.zeros(new, bidx[f].shape[1], dtype=torch.long)
+            i[: bidx[f].shape[0]] = bidx[f]
+            bidx[f] = i
+
+
+def write_beliefs(bval: list, bidx: list, nodes: torch.Tensor, belief: Belief) -> None:
+    """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes``, widening a sparse store when needed."""
+    for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
+        if i is None:
+            bval[f][nodes] = v
+            continue
+        K = v.shape[1]
+        if K > bval[f].shape[1]:  # widen the padded store
+            pad = K - bval[f].shape[1]
+            bval[f] = torch.nn.functional.pad(bval[f], (0, pad))
+            bidx[f] = torch.nn.functional.pad(bidx[f], (0, pad))
+        bval[f][nodes] = 0
+        bval[f][nodes, :K] = v
+        bidx[f][nodes, :K] = i
 
 
 @dataclass
@@ -56,14 +100,7 @@ class Tree:
     def empty(cls, model: GenerativeModel, capacity: int) -> "Tree":
         U = model.num_actions
         z = lambda *s, dt=torch.float64: torch.zeros(*s, dtype=dt)  # noqa: E731
-        bval, bidx = [], []
-        for f, S in enumerate(model.sizes):
-            if model.dense[f]:
-                bval.append(z(capacity, S, dt=model.dtype))
-                bidx.append(None)
-            else:
-                bval.append(z(capacity, 1, dt=model.dtype))
-                bidx.append(z(capacity, 1, dt=torch.long))
+        bval, bidx = alloc_beliefs(model, capacity)
         return cls(parent=torch.full((capacity,), NO_PARENT, dtype=torch.long),
                    action=torch.full((capacity,), -1, dtype=torch.long), depth=z(capacity, dt=torch.long),
                    children=torch.full((capacity, U), UNVISITED, dtype=torch.long),
@@ -95,33 +132,32 @@ class Tree:
             t = torch.full((new, *old.shape[1:]), fill, dtype=old.dtype)
             t[: old.shape[0]] = old
             setattr(self, name, t)
-        for f in range(len(self.bval)):
-            v = torch.zeros(new, *self.bval[f].shape[1:], dtype=self.bval[f].dtype)
-            v[: self.bval[f].shape[0]] = self.bval[f]
-            self.bval[f] = v
-            if self.bidx[f] is not None:
-                i = torch.zeros(new, self.bidx[f].shape[1], dtype=torch.long)
-                i[: self.bidx[f].shape[0]] = self.bidx[f]
-                self.bidx[f] = i
+        grow_beliefs(self.bval, self.bidx, new)
 
     def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
         """Store ``belief`` (batch ``[len(nodes)]``) at ``nodes``."""
-        for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
-            if i is None:
-                self.bval[f][nodes] = v
-                continue
-            K = v.shape[1]
-            if K > self.bval[f].shape[1]:  # widen the padded store
-                pad = K - self.bval[f].shape[1]
-                self.bval[f] = torch.nn.functional.pad(self.bval[f], (0, pad))
-                self.bidx[f] = torch.nn.functional.pad(self.bidx[f], (0, pad))
-            self.bval[f][nodes] = 0
-            self.bval[f][nodes, :K] = v
-            self.bidx[f][nodes, :K] = i
+        write_beliefs(self.bval, self.bidx, nodes, belief)
 
     def read_beliefs(self, nodes: torch.Tensor) -> Belief:
         """The beliefs at ``nodes`` as a :class:`Belief` batch."""
         return Belief([v[nodes] for v in self.bval], [None if i is None else i[nodes] for i in self.bidx])
+
+    def root_visits(self) -> torch.Tensor:
+        """``[U]`` visits of the root's child per action (0 where not expanded)."""
+        ch = self.children[ROOT]
+        ok = ch >= 0
+        v = torch.zeros(ch.shape[0], dtype=torch.float64)
+        v[ok] = self.visits[ch[ok]].to(torch.float64)
+        return v
+
+    def root_q(self) -> torch.Tensor:
+        """``[U]`` the path-integrated ``G`` of the root's children (Algorithm 1's running mean; NaN where
+        not expanded): the paper search's counterpart of the sophisticated search's ``Q(b0, a)``."""
+        ch = self.children[ROOT]
+        ok = ch != UNVISITED
+        q = torch.full((ch.shape[0],), math.nan, dtype=torch.float64)
+        q[ok] = self.G_sum[ch[ok]] / self.visits[ch[ok]]
+        return q
 
     def path(self, node: int) -> list[int]:
         """Node ids from the root to ``node``."""
@@ -143,3 +179,127 @@ class Tree:
             "G_node": [round(g, 10) for g in self.G_node[:n].tolist()],
             "terminal": self.terminal[:n].tolist(),
         }
+
+
+def _grow_fields(obj, names: tuple, new: int, fills: dict) -> None:
+    """Reallocate the ``[N, ...]`` fields ``names`` of ``obj`` to ``new`` rows, padding with ``fills``."""
+    for name in names:
+        old = getattr(obj, name)
+        t = torch.full((new, *old.shape[1:]), fills.get(name, 0), dtype=old.dtype)
+        t[: old.shape[0]] = old
+        setattr(obj, name, t)
+
+
+@dataclass
+class AndOrTree:
+    """The sophisticated search's AND-OR tree (DESIGN §5c): OR nodes hold beliefs, AND nodes (edges) actions.
+
+    An edge ``(b, a)`` holds the one-step ``G1(b, a)`` (eq. 8-9) and one child per joint outcome ``o`` of the
+    observed modalities; its children are the contiguous node ids ``child_start .. child_start + n_child``.
+
+    Node fields (``N`` = node capacity, ``U`` = actions):
+        parent_edge [N] int64 (``NO_PARENT`` at the root), depth [N] int64, prob [N] float64 (``P(o | b, a)``
+        of the edge into the node, renormalised), outcome [N, n_obs] int64 (the outcome that led here),
+        visits [N] float64, V [N] float64 (the node's value), V0 [N] float64 (its value as a leaf: 0, the
+        absorbing continuation, or an evaluator's estimate), terminal [N] bool (never expanded: depth
+        ``d_max`` or absorbing), solved [N] bool (its value is exact: every path below ends at a terminal
+        node), edge [N, U] int64 (``UNVISITED`` where not expanded), n_edges [N], n_allowed [N] (actions
+        the heuristic prior allows), prior [N, U] float64 (``ln E_h``).
+    Edge fields (``E`` = edge capacity):
+        e_node [E], e_action [E], G1 [E], Q [E] (``G1 + delta * sum_o P(o) V(child)``), e_visits [E],
+        child_start [E], n_child [E], dropped [E] (outcome mass below the threshold), e_solved [E].
+    """
+
+    parent_edge: torch.Tensor
+    depth: torch.Tensor
+    prob: torch.Tensor
+    outcome: torch.Tensor
+    visits: torch.Tensor
+    V: torch.Tensor
+    V0: torch.Tensor
+    terminal: torch.Tensor
+    solved: torch.Tensor
+    edge: torch.Tensor
+    n_edges: torch.Tensor
+    n_allowed: torch.Tensor
+    prior: torch.Tensor
+    e_node: torch.Tensor
+    e_action: torch.Tensor
+    G1: torch.Tensor
+    Q: torch.Tensor
+    e_visits: torch.Tensor
+    child_start: torch.Tensor
+    n_child: torch.Tensor
+    dropped: torch.Tensor
+    e_solved: torch.Tensor
+    bval: list[torch.Tensor]
+    bidx: list[Optional[torch.Tensor]]
+    num_nodes: int = 0
+    num_edges: int = 0
+
+    _NODE_FIELDS = ("parent_edge", "depth", "prob", "outcome", "visits", "V", "V0", "terminal", "solved", "edge",
+                    "n_edges", "n_allowed", "prior")
+    _EDGE_FIELDS = ("e_node", "e_action", "G1", "Q", "e_visits", "child_start", "n_child", "dropped", "e_solved")
+
+    @classmethod
+    def empty(cls, model: GenerativeModel, nodes: int, edges: int, n_obs: int) -> "AndOrTree":
+        U = model.num_actions
+        z = lambda *s, dt=torch.float64: torch.zeros(*s, dtype=dt)  # noqa: E731
+        L, B = torch.long, torch.bool
+        bval, bidx = alloc_beliefs(model, nodes)
+        return cls(parent_edge=torch.full((nodes,), NO_PARENT, dtype=L), depth=z(nodes, dt=L), prob=z(nodes),
+                   outcome=z(nodes, n_obs, dt=L), visits=z(nodes), V=z(nodes), V0=z(nodes),
+                   terminal=z(nodes, dt=B), solved=z(nodes, dt=B), edge=torch.full((nodes, U), UNVISITED, dtype=L),
+                   n_edges=z(nodes, dt=L), n_allowed=torch.full((nodes,), U, dtype=L), prior=z(nodes, U),
+                   e_node=z(edges, dt=L), e_action=z(edges, dt=L), G1=z(edges), Q=z(edges), e_visits=z(edges),
+                   child_start=z(edges, dt=L), n_child=z(edges, dt=L), dropped=z(edges), e_solved=z(edges, dt=B),
+                   bval=bval, bidx=bidx)
+
+    @property
+    def node_capacity(self) -> int:
+        return self.depth.shape[0]
+
+    @property
+    def edge_capacity(self) -> int:
+        return self.G1.shape[0]
+
+    def ensure_capacity(self, nodes: int, edges: int) -> None:
+        """Grow the node and edge fields (doubling) so that ``nodes`` nodes and ``edges`` edges fit."""
+        if nodes > self.node_capacity:
+            new = max(nodes, 2 * self.node_capacity)
+            _grow_fields(self, self._NODE_FIELDS, new,
+                         {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1]})
+            grow_beliefs(self.bval, self.bidx, new)
+        if edges > self.edge_capacity:
+            _grow_fields(self, self._EDGE_FIELDS, max(edges, 2 * self.edge_capacity), {})
+
+    def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
+        write_beliefs(self.bval, self.bidx, nodes, belief)
+
+    def read_beliefs(self, nodes: torch.Tensor) -> Belief:
+        return Belief([v[nodes] for v in self.bval], [None if i is None else i[nodes] for i in self.bidx])
+
+    def root_visits(self) -> torch.Tensor:
+        """``[U]`` visits of the root's edge per action (0 where not expanded)."""
+        e = self.edge[ROOT]
+        ok = e >= 0
+        v = torch.zeros(e.shape[0], dtype=torch.float64)
+        v[ok] = self.e_visits[e[ok]]
+        return v
+
+    def root_q(self) -> torch.Tensor:
+        """``[U]`` ``Q(b0, a)`` of the root's edges (NaN where not expanded)."""
+        e = self.edge[ROOT]
+        ok = e >= 0
+        q = torch.full((e.shape[0],), math.nan, dtype=torch.float64)
+        q[ok] = self.Q[e[ok]]
+        return q
+
+    def to_dict(self) -> dict:
+        """A JSON-able snapshot of the structure and values (for tests and pictures)."""
+        n, m = self.num_nodes, self.num_edges
+        return {"num_nodes": n, "num_edges": m, "parent_edge": self.parent_edge[:n].tolist(),
+                "depth": self.depth[:n].tolist(), "prob": self.prob[:n].tolist(), "V": self.V[:n].tolist(),
+                "visits": self.visits[:n].tolist(), "terminal": self.terminal[:n].tolist(),
+                "e_node": self.e_node[:m].tolist(), "e_action": self.e_action[:m].tolist(),
+                "G1": self.G1[:m].tolist(), "Q": self.Q[:m].tolist(), "n_child": self.n_child[:m].tolist()}
