@@ -56,12 +56,14 @@ def decision_stats(res: Any, *, images: Optional[dict] = None) -> dict[str, Any]
         "seconds": float(st.get("seconds", 0.0)),
     }
     tree = getattr(res, "tree", None)
-    if tree is not None:
-        ch = tree.children[0]
-        ok = ch >= 0
-        v = torch.zeros(ch.shape[0], dtype=torch.float64)
-        v[ok] = tree.visits[ch[ok]].to(torch.float64)
-        d["visits"] = v.tolist()
+    if tree is not None and hasattr(tree, "root_visits"):
+        d["visits"] = tree.root_visits().tolist()
+    q = getattr(res, "q", None)
+    if q is not None:
+        d["q"] = [None if math.isnan(x) else x for x in q.tolist()]
+    for k in ("tree_edges", "outcomes_per_edge", "dropped_mass"):  # the sophisticated search's own
+        if k in st:
+            d[k] = float(st[k])
     if images:
         d["images"] = images
     return d
@@ -102,8 +104,13 @@ class RunLogger:
 
     def decision(self, step: int, d: dict[str, Any]) -> None:
         w = self.writer
-        for k in ("root_G", "tree_nodes", "max_depth", "policy_entropy", "simulations"):
-            w.add_scalar(f"search/{k}", d[k], step)
+        for k in ("root_G", "tree_nodes", "max_depth", "policy_entropy", "simulations", "tree_edges",
+                  "outcomes_per_edge", "dropped_mass"):
+            if k in d:
+                w.add_scalar(f"search/{k}", d[k], step)
+        for a, qa in enumerate(d.get("q") or []):
+            if qa is not None:
+                w.add_scalar(f"search/root_q/{a}", qa, step)
         sec = max(d["seconds"], 1e-9)
         w.add_scalar("perf/simulations_per_s", d["simulations"] / sec, step)
         w.add_scalar("perf/evaluations_per_s", d["evaluations"] / sec, step)

@@ -43,7 +43,7 @@ from .config import (ConfigError, config_defaults, environment_info, load_config
                      resume_mismatch, sidecar_path, write_sidecar)
 from .evaluators import make_evaluator
 from .planners import make_planner, planner_names
-from .search import SearchConfig
+from .search import SEARCHES, SearchConfig
 
 __all__ = ["main", "build_parser", "parse_args", "build", "Built", "run_one", "decision_hooks", "search_config",
            "summarise", "format_summary", "read_records", "resolved_config", "UsageError"]
@@ -127,6 +127,9 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
                    help="save a picture of the search tree after each decision (the last one stays; needs matplotlib)")
     s = p.add_argument_group("search (defaults: the problem's, else the library's)")
     s.add_argument("--planner", default="act", help=f"planner: {', '.join(planner_names())} (default act)")
+    s.add_argument("--search", choices=SEARCHES, default=None,
+                   help="AcT search: 'paper' (Algorithm 1, the reproduction) or 'sophisticated' (AND-OR tree that "
+                        "branches on outcomes and backs up EFE exactly; docs/sophisticated.md)")
     s.add_argument("--evaluator", default="exact", help="leaf evaluator: exact, or NAME:ARG (default exact)")
     s.add_argument("--sims", type=_positive_int("--sims"), default=None, help="simulations per decision")
     s.add_argument("--seconds", type=_float_in("--seconds", 0, math.inf), default=None,
@@ -146,7 +149,15 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
     s.add_argument("--greedy", action="store_true", default=None, help="take the most probable root action")
     s.add_argument("--backup", choices=("mean", "sum"), default=None, help="path integration rule")
     s.add_argument("--absorbing", choices=("terminal", "continue"), default=None,
-                   help="whether nodes on absorbing states are terminal")
+                   help="whether nodes on absorbing states are terminal (sophisticated: value 0) or go on "
+                        "(sophisticated: their cheapest G1 repeated to the horizon; its default)")
+    s.add_argument("--outcome-threshold", type=_float_in("--outcome-threshold", 0, 1), default=None,
+                   help="sophisticated: drop outcomes with P(o | b, a) below this and renormalise (default 1e-3)")
+    s.add_argument("--value", choices=("min", "expected"), default=None,
+                   help="sophisticated: V(b) = min_a Q (default) or sum_a softmax(-gamma Q) Q")
+    s.add_argument("--leaf", choices=("zero", "horizon"), default=None,
+                   help="sophisticated: value of an unexpanded leaf: 0, or the root's cheapest G1 per remaining "
+                        "step (default horizon)")
     s.add_argument("--threads", type=_positive_int("--threads"), default=1,
                    help="torch intra-op threads (default 1: the search's tensors are small, and on a loaded "
                         "2-core machine 2 threads made small ops ~300x slower; raise it for large models)")
@@ -186,7 +197,8 @@ def search_config(args: argparse.Namespace, defaults: dict) -> SearchConfig:
     flags = {"simulations": args.sims, "seconds": args.seconds, "batch": args.batch, "expand": args.expand,
              "kappa": args.kappa, "gamma": args.gamma, "delta": args.delta, "epsilon": args.epsilon,
              "root_action": args.root_action, "greedy": args.greedy, "backup": args.backup,
-             "absorbing": args.absorbing}
+             "absorbing": args.absorbing, "search": args.search, "outcome_threshold": args.outcome_threshold,
+             "value": args.value, "leaf": args.leaf}
     kw = {k: v for k, v in defaults.items() if k in SearchConfig.__dataclass_fields__}
     kw.update({k: v for k, v in flags.items() if v is not None})
     if args.seconds is not None and args.sims is None:
