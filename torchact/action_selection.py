@@ -39,7 +39,8 @@ def exploration_log_prior(child_visits, mask=None):
     if mask is not None:
         a = np.where(mask, a, -np.inf)
     amax = a.max(-1, keepdims=True)
-    return a - amax - np.log(np.exp(a - amax).sum(-1, keepdims=True))
+    with np.errstate(invalid="ignore"):  # a row without children is all -inf (NaN here, masked by callers)
+        return a - amax - np.log(np.exp(a - amax).sum(-1, keepdims=True))
 
 
 def selection_logits(value: np.ndarray, child_visits: np.ndarray, has: np.ndarray, ln_prior: np.ndarray, *,

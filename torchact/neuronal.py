@@ -19,20 +19,19 @@ its state, so every population's rates lie in [0, 1] and sum to 1:
 
 So the present and postdictive rows change from epoch to epoch, and the predictive rows change from
 simulation to simulation as the tree grows: one raster column per simulation (:func:`record_episode`).
-The search is re-run with ``K = 1`` and budgets ``1, 2, ..., n`` from the same generator state; with
-``K = 1`` the tree after ``n`` simulations is a prefix of the tree after ``n + 1`` (tested), so this gives
-the tree after each simulation of the one search that chose the action, without hooks into the search.
+The search runs once per epoch with ``K = 1``, and its per-iteration hook (``on_iteration``) records the
+rates after each simulation of the one search that chose the action, in time linear in the budget.
 """
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Literal, Optional, Sequence
 
 import torch
 
+from .action_selection import selection_logits
 from .efe import is_terminal, perceive, propagate
 from .model import Belief, GenerativeModel
 from .search import SearchConfig, SearchResult, search
@@ -70,14 +69,11 @@ def branch_probabilities(tree: Tree, rule: Rule = "efe", gamma: float = 1.0, kap
     G = tree.G_sum[chs] / nv
     if rule == "visits":
         logits = torch.log(tree.visits[chs].clamp_min(1e-300))
+    elif rule == "selection":  # the search's own selection logits (torchact.action_selection)
+        logits = torch.from_numpy(selection_logits(G.numpy(), nv.numpy(), has.numpy(), tree.prior[:n].numpy(),
+                                                   kappa=kappa, gamma=gamma))
     else:
         logits = -gamma * G
-        if rule == "selection":
-            logits = logits + tree.prior[:n]
-            if kappa:
-                a = -0.5 * torch.log(nv)                                  # ln E(v'), normalised (search.py)
-                a = torch.where(has, a, torch.full_like(a, -math.inf))
-                logits = logits + kappa * (a - torch.logsumexp(a, 1, keepdim=True).nan_to_num(neginf=0.0))
     logits = torch.where(has, logits, torch.full_like(logits, -math.inf))
     p = torch.softmax(logits, 1).nan_to_num(0.0)                         # rows without children -> 0
     out = torch.ones(n, dtype=torch.float64)
@@ -245,15 +241,12 @@ def record_episode(env, model: GenerativeModel, config: SearchConfig, *, seed: i
         m = model
         if bool(is_terminal(model, belief)[0]):
             m = final_model if final_model is not None else without_absorbing(model)
-        start = gen.get_state()
-        for k in range(1, n + 1):  # the tree after k simulations: a prefix of the full search (K = 1)
-            g = torch.Generator()
-            g.set_state(start)
-            tr = search(m, belief, config=dataclasses.replace(config, simulations=k), generator=g).tree
-            br = branch_probabilities(tr, rule, config.gamma, config.kappa) if t < epochs - 1 else None
-            cols.append(unit_rates(model, tr, t, filtered, actions, epochs, br))
+        def record(tree: Tree, t: int = t) -> None:  # after each simulation (K = 1: one per iteration)
+            br = branch_probabilities(tree, rule, config.gamma, config.kappa) if t < epochs - 1 else None
+            cols.append(unit_rates(model, tree, t, filtered, actions, epochs, br))
             col_epoch.append(t)
-        res = search(m, belief, config=config, generator=gen)
+
+        res = search(m, belief, config=config, generator=gen, on_iteration=record)
         results.append(res)
         actions.append(res.action)
         if t == epochs - 1:

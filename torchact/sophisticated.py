@@ -81,7 +81,7 @@ class _Search:
         self.dmax = config.max_depth
         self.h = horizon_weights(config.delta, self.dmax)
         self.n_obs = len(observed_modalities(model))
-        budget = config.simulations if config.simulations is not None else 1024
+        budget = min(config.simulations or 1024, 1 << 14)  # the tree grows by doubling past this
         self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
         self.ln_E = ln_action_prior(model)
         self.floor = 0.0  # the "horizon" leaf rule's per-step cost: min_a G1(b0, a), set at the first expansion
