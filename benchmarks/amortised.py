@@ -37,6 +37,7 @@ __all__ = ["main", "compare"]
 
 def _config(problem, args, **over) -> SearchConfig:
     kw = {k: v for k, v in problem.defaults.items() if k in SearchConfig.__dataclass_fields__}
+    kw["search"] = "paper"  # the evidence of docs/amortised.md was measured with the paper's search
     for k in ("batch", "root_action", "kappa", "epsilon"):
         v = getattr(args, k.replace("-", "_"), None)
         if v is not None:

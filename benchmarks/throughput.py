@@ -46,17 +46,20 @@ def one_decision(problem, config: SearchConfig, seed: int = 0) -> dict:
             "tree_nodes": r.stats["tree_nodes"], "max_depth": r.stats["max_depth"]}
 
 
-def bench(name: str, sims: int | None, repeat: int) -> dict:
+def bench(name: str, sims: int | None, repeat: int, search_kind: str = "paper") -> dict:
     pname, opts = PROBLEMS[name]
     t0 = time.perf_counter()
     p = problems.make(pname, **opts)
     build = time.perf_counter() - t0
     kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
     default = 200 if pname == "tmaze" else kw.get("simulations", 200)
-    base = SearchConfig(**{**kw, "simulations": sims or default})
+    if search_kind != "paper":
+        kw.pop("absorbing", None)  # each search's own default
+    base = SearchConfig(**{**kw, "simulations": sims or default, "search": search_kind})
     batched = base if base.batch > 1 else dataclasses.replace(base, batch=16)
     single = dataclasses.replace(base, batch=1, expand="one")
-    out = {"problem": name, "build_s": build, "simulations": base.simulations, "batch": batched.batch}
+    out = {"problem": name, "search": search_kind, "build_s": build, "simulations": base.simulations,
+           "batch": batched.batch}
     for label, cfg in (("k1", single), ("batched", batched)):
         runs = [one_decision(p, cfg) for _ in range(repeat)]
         best = max(runs, key=lambda r: r["sims_per_s"])
@@ -82,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--problems", default="tmaze,rs78u,rs78f,rs1111u,rs1111f")
     ap.add_argument("--sims", type=int, default=None, help="simulations per decision (default: the problem's)")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--searches", default="paper,sophisticated",
+                    help="comma-separated searches to time, in the same run (default both)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rss", action="store_true", help="also measure the peak RSS of one RS(11,11) decision")
     ap.add_argument("--out", default=None)
@@ -92,10 +97,10 @@ def main(argv=None) -> int:
         _rss_child()
         return 0
     results = []
-    for name in args.problems.split(","):
-        r = bench(name, args.sims, args.repeat)
+    for name, kind in [(n, k) for n in args.problems.split(",") for k in args.searches.split(",")]:
+        r = bench(name, args.sims, args.repeat, kind)
         results.append(r)
-        print(f"{name:8s} threads {r['threads']} sims {r['simulations']}: K=1 {r['k1']['sims_per_s']:8.1f} sims/s "
+        print(f"{name:8s} {kind:13s} threads {r['threads']} sims {r['simulations']}: K=1 {r['k1']['sims_per_s']:8.1f} sims/s "
               f"{r['k1']['evals_per_s']:8.1f} evals/s | K={r['batch']} {r['batched']['sims_per_s']:8.1f} sims/s "
               f"{r['batched']['evals_per_s']:8.1f} evals/s | ratio {r['ratio_sims_per_s']:.2f}x "
               f"(build {r['build_s']:.1f} s)", flush=True)

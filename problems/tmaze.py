@@ -132,4 +132,5 @@ def make_tmaze(reward_prob: float = 0.9, context: str = "random", utility: float
     if not 0.5 <= reward_prob <= 1:
         raise ValueError(f"reward_prob must be in [0.5, 1], got {reward_prob}")
     return Problem(name="tmaze", env=TMazeEnv(reward_prob, context), model=build_model(reward_prob, utility),
-                   defaults={"delta": 0.9, "simulations": 16, "root_action": "efe"}, max_steps=4)
+                   defaults={"delta": 0.9, "simulations": 16, "root_action": "efe", "search": "sophisticated"},
+                   max_steps=4)

@@ -36,8 +36,10 @@ def test_logdir_events_hold_every_tag_with_finite_values(tmp_path, capsys):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     out, logdir = tmp_path / "r.jsonl", tmp_path / "tb"
-    assert main([*FAST, "--episodes", "3", "--out", str(out), "--logdir", str(logdir), "--log-images", "2",
-                 "--quiet"]) == 0
+    # the paper search: its tree is the one the pictures draw (the sophisticated search's tags are in
+    # tests/test_sophisticated.py)
+    assert main([*FAST, "--search", "paper", "--episodes", "3", "--out", str(out), "--logdir", str(logdir),
+                 "--log-images", "2", "--quiet"]) == 0
     recs = _lines(out)
     decisions = sum(r["steps"] for r in recs)
     runs = os.listdir(logdir)

@@ -44,6 +44,7 @@ from .config import (ConfigError, config_defaults, environment_info, load_config
 from .evaluators import make_evaluator
 from .planners import make_planner, planner_names
 from .search import SEARCHES, SearchConfig
+from .tree import Tree
 
 __all__ = ["main", "build_parser", "parse_args", "build", "Built", "run_one", "decision_hooks", "search_config",
            "summarise", "format_summary", "read_records", "resolved_config", "UsageError"]
@@ -359,7 +360,9 @@ def run_one(args: argparse.Namespace, built: Built, episode: int, *,
         def log_decision(t, res, belief):
             pics = None
             if images:
-                pics = {"root_belief": belief_image(built.problem.model, belief), "tree": tree_image(res.tree)}
+                pics = {"root_belief": belief_image(built.problem.model, belief)}
+                if isinstance(res.tree, Tree):  # pictures draw the paper search's tree
+                    pics["tree"] = tree_image(res.tree)
             stats(decision_stats(res, images=pics))
         calls.append(log_decision)
 

@@ -185,6 +185,7 @@ def search_config(problem, args) -> SearchConfig:
             kw[k] = v
     kw["seconds"] = None
     kw["backup"] = "mean"
+    kw["search"] = "paper"  # the targets are backups through the paper search's tree (train/data.py)
     kw.setdefault("simulations", 200)
     return SearchConfig(**kw)
 
