@@ -99,7 +99,14 @@ def test_last_tree_plot(small, tmp_path):
 def test_cli_plot_tree(tmp_path):
     from torchact.run import main
     out = tmp_path / "cli.png"
-    assert main(["tmaze", "--sims", "4", "--plot-tree", str(out), "--quiet"]) == 0
+    assert main(["tmaze", "--search", "paper", "--sims", "4", "--plot-tree", str(out), "--quiet"]) == 0
     assert out.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(SystemExit):
-        main(["tmaze", "--sims", "4", "--plot-tree", str(tmp_path / "cli.nope"), "--quiet"])
+        main(["tmaze", "--search", "paper", "--sims", "4", "--plot-tree", str(tmp_path / "cli.nope"), "--quiet"])
+
+
+def test_cli_plot_tree_refuses_the_sophisticated_tree(capsys):
+    from torchact.run import main
+    with pytest.raises(SystemExit):
+        main(["tmaze", "--search", "sophisticated", "--sims", "4", "--plot-tree", "x.png", "--quiet"])
+    assert "--search paper" in capsys.readouterr().err

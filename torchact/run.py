@@ -673,6 +673,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         built = build(args)
         if getattr(args, "plot_tree", None):  # matplotlib and the file type, checked before the run
+            if built.config.search != "paper":
+                raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
             from .viz import LastTreePlot
             LastTreePlot(args.plot_tree)
     except (ValueError, TypeError, ImportError) as e:
