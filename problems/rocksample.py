@@ -67,8 +67,8 @@ from torchact.types import StepResult
 from . import Option, Problem, register
 
 __all__ = ["Layout", "standard_layout", "random_layout", "RockSampleEnv", "build_unfactorised",
-           "build_factorised", "build_appendix_2_1", "RockSampleHeuristic", "action_names", "efficiency",
-           "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
+           "build_factorised", "build_appendix_2_1", "RockSampleHeuristic", "HEURISTIC_RULES", "action_names",
+           "efficiency", "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
 
 NORTH, SOUTH, EAST, WEST, SAMPLE = range(5)
 NONE, GOOD, BAD = range(3)        # sensor outcomes
@@ -416,30 +416,71 @@ def build_appendix_2_1(c: float = 1.0) -> GenerativeModel:
 # --------------------------------------------------------------------------------------------------
 # The heuristic policy of section 4.3, as a prior over actions at a node
 # --------------------------------------------------------------------------------------------------
+HEURISTIC_RULES = ("paper", "legacy")
+
+
 class RockSampleHeuristic:
     """``ln E_h(u | x)`` of section 4.3, computed from each node's belief: ``[B, U]``.
 
-    Preferred actions (log-prior 0; every other action ``-strength``, then normalised):
+    Preferred actions get log-prior 0, every other action ``-strength``, then the row is normalised. The
+    prior never forbids an action (``strength`` is finite), so the search stays complete. Two rules:
 
-    * on the cell of a rock believed good (``P(good) > 0.5``): ``sample`` only;
-    * otherwise: ``check-i`` for every rock whose quality is uncertain (``lo < P(good) < hi``), and the
-      moves that bring the rover closer to the nearest rock believed good (``P(good) > 0.5``; Manhattan
-      distance, ties keep every nearest rock), a target as in POMCP's RockSample;
-    * when no rock is believed good or uncertain with ``P(good) >= 0.5`` (nothing left worth sampling):
-      ``east``, towards the exit. ``east`` is also the fallback when nothing else is preferred.
+    ``rule="paper"`` (the default): section 4.3 as written, read on the belief. The paper states the
+    heuristic by observations ("approach the rocks with more *good* observations", "check rocks with
+    uncertain outcomes ensuing from inconsistent observations", "sample where the rock is evaluated as
+    good", "head for the exit" when nothing is left), as POMCP's preferred actions for RockSample count
+    good minus bad readings (Silver & Veness 2010). The node's belief holds those counts, weighted by each
+    reading's accuracy, so we state every clause on ``P_i = P(rock i good)`` and on the accuracy
+    ``a_i = (1 + eta_i) / 2`` of a reading of rock ``i`` *from the rover's cell* (``a_i = 1`` on the
+    rock's own cell, where ``eta = 1``):
 
-    The prior never forbids an action (``strength`` is finite), so the search stays complete.
+    * **Check while a reading could change the decision.** ``check-i`` is preferred iff
+      ``min(P_i, 1 - P_i) > 1 - a_i + tol``: one more reading from here, if it disagreed, would move the
+      belief across 1/2 (whether the rock is worth approaching). With no reading (``P = 1/2``) this holds;
+      after one reading from the same spot ``P_i = a_i`` and it does not (one consistent reading is
+      trusted as far as the decision to approach goes, never for sampling, below); after two readings
+      that disagree the belief is back near 1/2, so the rock is **re-checked**; a reading from farther
+      away is re-checked once the rover is close enough for a reading to outweigh it.
+    * **On a rock's own cell, check before sampling unless the rock is known.** There ``a_i = 1`` and the
+      rule above reads ``tol < P_i < 1 - tol``: the rover checks (a perfect reading, one step) and that
+      check is the *only* preferred action. With ``tol = 0.005`` "known good" is ``P_i >= 0.995``: a
+      sample is then worth ``+10`` with probability >= 0.995 against a check's sure cost of one step
+      (5 % of everything after it), while at any ``P_i < 0.995`` reached by distant readings an error
+      costs ``-20`` relative to a sample of a good rock (the issue measured 0.75 bad samples per
+      episode with the legacy rule). A sample is preferred only there: **sample a rock evaluated good**.
+    * **Approach the rock believed best.** Rocks with ``P_i >= 1/2`` (at least as many good readings as
+      bad, weighted) and not known bad (``P_i > tol``) are worth a visit; every such rock will be checked
+      on its cell, so the best to visit first is the nearest (discount 0.95 per step; Manhattan
+      distance, ties keep every nearest rock): the moves that bring the rover closer to it are preferred.
+      (Moving towards every candidate at once lets the rover oscillate between rocks on opposite sides.)
+    * **Head for the exit when nothing good is left**: no rock worth a visit -> ``east`` (plus any check
+      the first clause still asks for). ``east`` is also the fallback when nothing else is preferred.
+
+    ``rule="legacy"``: the first rule, kept for comparison: ``sample`` alone on the cell of a rock with
+    ``P > 0.5``; else ``check-i`` for ``lo < P_i < hi`` (0.1, 0.9) and moves towards the nearest rock with
+    ``P > 0.5``; ``east`` when no rock has ``P >= 0.5``. It trusts one distant reading and never checks
+    on a rock's cell.
+
+    Both rules read the belief of either model (``factorised`` or not) and batch over the rows.
     """
 
-    def __init__(self, layout: Layout, factorised: bool, strength: float = 3.0, lo: float = 0.1, hi: float = 0.9):
+    def __init__(self, layout: Layout, factorised: bool, strength: float = 3.0, lo: float = 0.1, hi: float = 0.9,
+                 rule: str = "paper", tol: float = 0.005):
         if not (math.isfinite(strength) and strength >= 0):
             raise ValueError(f"heuristic strength must be a finite number >= 0, got {strength}")
+        if rule not in HEURISTIC_RULES:
+            raise ValueError(f"heuristic rule must be one of {HEURISTIC_RULES}, got {rule!r}")
+        if not 0 <= tol < 0.5:
+            raise ValueError(f"heuristic tol must be in [0, 0.5), got {tol}")
         self.layout, self.factorised, self.strength, self.lo, self.hi = layout, factorised, strength, lo, hi
+        self.rule, self.tol = rule, tol
         n, k = layout.n, layout.k
         self.rx = torch.tensor([r[0] for r in layout.rocks])
         self.ry = torch.tensor([r[1] for r in layout.rocks])
         self.rock_cell = self.ry * n + self.rx
         self.shift = torch.tensor([k - 1 - i for i in range(k)])
+        eta = torch.as_tensor(efficiency(layout), dtype=torch.float64)          # [n^2, k]
+        self.accuracy = torch.cat([(1 + eta) / 2, torch.ones(1, k, dtype=torch.float64)])  # exit row: unused
 
     def marginals(self, belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
         """``(position [B] (n^2 = exit), P(rock i good) [B, k])`` from a belief batch."""
@@ -469,39 +510,69 @@ class RockSampleHeuristic:
         return pos, pg
 
     def __call__(self, model: GenerativeModel, belief: Belief) -> torch.Tensor:
-        n, k = self.layout.n, self.layout.k
         pos, pg = self.marginals(belief)
-        B = pos.shape[0]
-        U = 5 + k
-        x, y = pos % n, pos // n
-        pref = torch.zeros(B, U, dtype=torch.bool)
-        good = pg > 0.5
-        uncertain = (pg > self.lo) & (pg < self.hi)
-        here = (pos.unsqueeze(1) == self.rock_cell.unsqueeze(0))            # [B, k]
-        sample_now = (here & good).any(1)
-        pref[:, 5:] = uncertain
-        dx = self.rx.unsqueeze(0) - x.unsqueeze(1)                            # [B, k]
-        dy = self.ry.unsqueeze(0) - y.unsqueeze(1)
-        # approach the nearest rock believed good (Manhattan distance; ties keep all of them): moving
-        # towards every good rock at once lets the rover oscillate between rocks on opposite sides
-        dist = torch.where(good, dx.abs() + dy.abs(), torch.full_like(dx, 1 << 30))
-        target = good & (dist == dist.min(1, keepdim=True).values)
-        pref[:, NORTH] = (target & (dy > 0)).any(1)
-        pref[:, SOUTH] = (target & (dy < 0)).any(1)
-        pref[:, EAST] = (target & (dx > 0)).any(1)
-        pref[:, WEST] = (target & (dx < 0)).any(1)
-        worth = (pg >= 0.5).any(1)
-        pref[:, EAST] |= ~worth
-        pref[sample_now] = False
-        pref[sample_now, SAMPLE] = True
+        pref = self._paper(pos, pg) if self.rule == "paper" else self._legacy(pos, pg)
+        n, k = self.layout.n, self.layout.k
+        B, U = pos.shape[0], 5 + k
         pref[:, EAST] |= ~pref.any(1)
         pref[pos >= n * n] = True                                              # the exit: no preference
         lp = torch.where(pref, torch.zeros(B, U, dtype=torch.float64),
                          torch.full((B, U), -self.strength, dtype=torch.float64))
         return torch.log_softmax(lp, 1)
 
+    def _approach(self, pref: torch.Tensor, pos: torch.Tensor, target_set: torch.Tensor) -> None:
+        """Prefer the moves towards the nearest rock of ``target_set`` ``[B, k]`` (Manhattan; ties keep all)."""
+        n = self.layout.n
+        x, y = pos % n, pos // n
+        dx = self.rx.unsqueeze(0) - x.unsqueeze(1)                            # [B, k]
+        dy = self.ry.unsqueeze(0) - y.unsqueeze(1)
+        dist = torch.where(target_set, dx.abs() + dy.abs(), torch.full_like(dx, 1 << 30))
+        target = target_set & (dist == dist.min(1, keepdim=True).values)
+        pref[:, NORTH] |= (target & (dy > 0)).any(1)
+        pref[:, SOUTH] |= (target & (dy < 0)).any(1)
+        pref[:, EAST] |= (target & (dx > 0)).any(1)
+        pref[:, WEST] |= (target & (dx < 0)).any(1)
+
+    def _paper(self, pos: torch.Tensor, pg: torch.Tensor) -> torch.Tensor:
+        """Preferred actions ``[B, U]`` (bool) of the section 4.3 rule (class docstring)."""
+        n, k = self.layout.n, self.layout.k
+        B, U, tol = pos.shape[0], 5 + k, self.tol
+        acc = self.accuracy[pos.clamp(max=n * n)].to(pg.dtype)               # [B, k], 1 on a rock's cell
+        pref = torch.zeros(B, U, dtype=torch.bool)
+        check = torch.minimum(pg, 1 - pg) > (1 - acc) + tol                   # a reading could flip the decision
+        worth = (pg >= 0.5) & (pg > tol)                                      # worth a visit
+        here = pos.unsqueeze(1) == self.rock_cell.unsqueeze(0)               # [B, k]
+        pref[:, 5:] = check
+        self._approach(pref, pos, worth)
+        pref[:, EAST] |= ~worth.any(1)                                        # nothing good left: exit
+        on_unknown = (here & check).any(1)                                    # an undecided rock here: check it
+        pref[on_unknown] = False
+        pref[:, 5:] |= here & check & on_unknown.unsqueeze(1)
+        sample_now = (here & (pg >= 1 - tol)).any(1)                          # a rock known good here: sample it
+        pref[sample_now] = False
+        pref[sample_now, SAMPLE] = True
+        return pref
+
+    def _legacy(self, pos: torch.Tensor, pg: torch.Tensor) -> torch.Tensor:
+        """Preferred actions ``[B, U]`` (bool) of the first rule (class docstring)."""
+        k = self.layout.k
+        B, U = pos.shape[0], 5 + k
+        pref = torch.zeros(B, U, dtype=torch.bool)
+        good = pg > 0.5
+        uncertain = (pg > self.lo) & (pg < self.hi)
+        here = (pos.unsqueeze(1) == self.rock_cell.unsqueeze(0))            # [B, k]
+        sample_now = (here & good).any(1)
+        pref[:, 5:] = uncertain
+        self._approach(pref, pos, good)
+        pref[:, EAST] |= ~(pg >= 0.5).any(1)
+        pref[sample_now] = False
+        pref[sample_now, SAMPLE] = True
+        return pref
+
     def __repr__(self) -> str:
-        return f"RockSampleHeuristic(strength={self.strength}, lo={self.lo}, hi={self.hi})"
+        if self.rule == "paper":
+            return f"RockSampleHeuristic(rule='paper', strength={self.strength}, tol={self.tol})"
+        return f"RockSampleHeuristic(rule='legacy', strength={self.strength}, lo={self.lo}, hi={self.hi})"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -522,11 +593,13 @@ def paper_budget(n: int, k: int) -> int:
     Option("model", str, "unfactorised", "agent's model", ("unfactorised", "factorised")),
     Option("heuristic", bool, False, "use the heuristic policy of section 4.3 as a prior over actions"),
     Option("heuristic_strength", float, 3.0, "log-prior penalty of non-preferred actions in the heuristic"),
+    Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
+           "(legacy: trusts one distant reading, never checks on a rock's cell)", HEURISTIC_RULES),
     Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty)"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
-                    c: float = 1.0) -> Problem:
+                    heuristic_rule: str = "paper", c: float = 1.0) -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -545,7 +618,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         m = build_factorised(lay, c)
     else:
         raise ValueError(f"model must be 'unfactorised' or 'factorised', got {model!r}")
-    prior = RockSampleHeuristic(lay, model == "factorised", heuristic_strength) if heuristic else None
+    prior = (RockSampleHeuristic(lay, model == "factorised", heuristic_strength, rule=heuristic_rule)
+             if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
     return Problem(name="rocksample", env=RockSampleEnv(lay), model=m, defaults=defaults,

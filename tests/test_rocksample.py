@@ -210,11 +210,11 @@ def test_appendix_rocksample_2_1():
 
 
 # ---------------------------------------------------------------------------------------------- heuristic
-def test_heuristic_prefers_the_described_actions():
+def test_legacy_heuristic_prefers_the_described_actions():
     lay = SMALL
     for factorised in (False, True):
         m = build_factorised(lay) if factorised else build_unfactorised(lay)
-        h = RockSampleHeuristic(lay, factorised, strength=3.0)
+        h = RockSampleHeuristic(lay, factorised, strength=3.0, rule="legacy")
 
         def belief(x, y, p):
             if factorised:
