@@ -236,6 +236,110 @@ def test_legacy_heuristic_prefers_the_described_actions():
         assert torch.allclose(lp.exp().sum(1), torch.ones(1, dtype=torch.float64))
 
 
+def _hand_dense(m, lay, factorised, x, y, p):
+    """Dense factors of a belief: the rover certain at ``(x, y)``, independent rocks, ``P(rock i good) = p[i]``."""
+    k = lay.k
+    if factorised:
+        d = [torch.nn.functional.one_hot(torch.tensor([lay.cell(x, y)]), lay.n ** 2 + 1).double()]
+        return d + [torch.tensor([[1 - pi, pi]], dtype=torch.float64) for pi in p]
+    j = torch.zeros(1, m.num_states, dtype=torch.float64)
+    for q in range(2 ** k):
+        w = 1.0
+        for i in range(k):
+            w *= p[i] if (q >> (k - 1 - i)) & 1 else 1 - p[i]
+        j[0, lay.cell(x, y) * 2 ** k + q] = w
+    return [j]
+
+
+def _hand_belief(m, lay, factorised, x, y, p):
+    return m.belief_from_dense(_hand_dense(m, lay, factorised, x, y, p))
+
+
+@pytest.mark.parametrize("factorised", [False, True])
+def test_paper_heuristic_on_hand_made_beliefs(factorised):
+    lay = SMALL                                  # 3x3, rock 0 at (1, 1), rock 1 at (2, 0); start (0, 1)
+    m = build_factorised(lay) if factorised else build_unfactorised(lay)
+    h = RockSampleHeuristic(lay, factorised)     # rule="paper" is the default
+    assert h.rule == "paper"
+
+    def best(b):
+        lp = h(m, b)
+        assert lp.shape == (b.batch, m.num_actions)
+        assert torch.allclose(lp.exp().sum(1), torch.ones(b.batch, dtype=torch.float64))
+        return {m.actions[i] for i in (lp[0] == lp[0].max()).nonzero().flatten().tolist()}
+
+    hb = lambda x, y, p: _hand_belief(m, lay, factorised, x, y, p)  # noqa: E731
+    # on a rock's cell, believed good but not known: check it there (a perfect reading) before sampling
+    assert best(hb(1, 1, [0.7, 0.0])) == {"check-0"}
+    assert best(hb(1, 1, [0.99, 0.0])) == {"check-0"}
+    # known good: sample
+    assert best(hb(1, 1, [0.999, 0.0])) == {"sample"}
+    # every rock known bad: head east, from anywhere
+    assert best(hb(1, 1, [0.0, 0.0])) == {"east"}
+    assert best(hb(0, 2, [0.001, 0.002])) == {"east"}
+    # approach the nearest rock worth a visit, and check the rocks a reading could still decide
+    assert best(hb(2, 2, [0.0, 0.6])) == {"south", "check-1"}
+    # the legacy rule samples on the first belief (P = 0.7 > 0.5) without checking on the cell
+    legacy = RockSampleHeuristic(lay, factorised, rule="legacy")
+    lp = legacy(m, hb(1, 1, [0.7, 0.0]))[0]
+    assert int(lp.argmax()) == SAMPLE and lp[5] < lp[SAMPLE]
+
+
+@pytest.mark.parametrize("factorised", [False, True])
+def test_paper_heuristic_rechecks_disagreeing_readings(factorised):
+    """Readings taken through the model's own perception: one reading is trusted (as far as approaching
+    goes) from the cell it was taken on, two that disagree put the rock back in doubt and it is re-checked."""
+    lay = Layout(5, (0, 2), ((4, 2),))           # one rock 4 cells east: a reading is ~93 % accurate
+    m = build_factorised(lay) if factorised else build_unfactorised(lay)
+    h = RockSampleHeuristic(lay, factorised)
+    here = lay.cell(0, 2)
+    b0 = perceive(m, m.initial_belief(), None, [here, NONE, None])
+    best = lambda b: {m.actions[i] for i in (h(m, b)[0] == h(m, b)[0].max()).nonzero().flatten().tolist()}  # noqa: E731
+    assert "check-0" in best(b0)                                      # no reading yet
+    b1 = perceive(m, b0, 5, [here, GOOD, None])
+    p1 = float(h.marginals(b1)[1][0, 0])
+    assert p1 == pytest.approx((1 + 2 ** (-4 / 20)) / 2)
+    assert best(b1) == {"east"}                                       # trusted: approach, no re-check here
+    b2 = perceive(m, b1, 5, [here, BAD, None])                        # a second reading that disagrees
+    assert float(h.marginals(b2)[1][0, 0]) == pytest.approx(0.5)
+    assert "check-0" in best(b2)                                      # re-check
+    b3 = perceive(m, b2, 5, [here, BAD, None])                        # now two bad readings against one good
+    assert best(b3) == {"east"} and float(h.marginals(b3)[1][0, 0]) < 0.5   # nothing worth a visit: exit
+
+
+def test_paper_heuristic_batches_over_beliefs():
+    """One call on a batch of beliefs gives the rows of one call per belief (no per-row loop needed)."""
+    lay = SMALL
+    for factorised in (False, True):
+        m = build_factorised(lay) if factorised else build_unfactorised(lay)
+        h = RockSampleHeuristic(lay, factorised)
+        cases = [(1, 1, [0.7, 0.0]), (1, 1, [0.999, 0.3]), (0, 2, [0.0, 0.0]), (2, 2, [0.0, 0.6]), (0, 1, [0.5, 0.5])]
+        rows = [h(m, _hand_belief(m, lay, factorised, *c)) for c in cases]
+        dense = [_hand_dense(m, lay, factorised, *c) for c in cases]
+        batch = m.belief_from_dense([torch.cat([d[f] for d in dense]) for f in range(len(dense[0]))])
+        assert torch.equal(h(m, batch), torch.cat(rows))
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_paper_heuristic_episode_checks_on_the_cell_and_never_samples_a_bad_rock(seed):
+    p = problems.make("rocksample", n=5, k=3, layout="random", layout_seed=0, heuristic=True)
+    cfg = SearchConfig(**{**p.defaults, "simulations": 150})
+    rec = run_episode(p.env, p.model, ActPlanner(p.model, cfg, prior=p.prior), seed=seed, max_steps=40)
+    lay = p.env.layout
+    assert rec.done and rec.actions[-1] == "east" and p.env.info()["rocks_left_good"] == 0
+    assert -10.0 not in rec.rewards                                   # never samples a bad rock
+    replay = RockSampleEnv(lay)
+    replay.reset(seed)
+    samples = 0
+    for t, a in enumerate(rec.actions):
+        if a == "sample":                                             # on a rock's cell, right after checking it there
+            i = lay.rocks.index((replay.x, replay.y))
+            assert rec.actions[t - 1] == f"check-{i}", rec.actions
+            samples += 1
+        replay.step(p.model.actions.index(a))
+    assert samples >= 1
+
+
 # ---------------------------------------------------------------------------------------------- behaviour
 def _greedy_actions(model_kind: str, seed: int, steps: int = 8):
     p = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=1, model=model_kind, heuristic=True)
