@@ -73,6 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a loaded machine)")
     p.add_argument("--out", default="docs/results", help="output folder")
     p.add_argument("--report-only", action="store_true", help="only rebuild JSON/PNG/table from the JSONL files")
+    p.add_argument("--summarise", nargs="+", metavar="FILE.jsonl", default=None,
+                   help="print a markdown table of runner JSONL files (python -m torchact.run ... --out FILE) "
+                        "and exit; with --paired-with, the paired difference on the seeds both files hold")
+    p.add_argument("--g-table", action="store_true",
+                   help="print G(sample), G(move), G(check) on rock 0's cell of RS(7,8) against P(good) for "
+                        "c in {1, 3, 5, 10} (the other rocks at 1/2) and exit")
+    p.add_argument("--paired-with", metavar="FILE.jsonl", default=None,
+                   help="with --summarise: the reference file of the paired differences")
     return p
 
 
@@ -282,8 +290,78 @@ def _plots(res: dict, out: str) -> None:
         plt.close(fig)
 
 
+def _runner_rows(path: str) -> list[dict]:
+    """Episodes of a runner JSONL file (``python -m torchact.run ... --out path``), one per seed."""
+    rows: dict = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                d = json.loads(line)
+                rows.setdefault(d["seed"], d)
+    return [rows[s_] for s_ in sorted(rows)]
+
+
+def summarise_files(paths: list[str], paired_with: Optional[str] = None) -> str:
+    """A markdown table of runner JSONL files: ADR mean ± sd (± s.e.), steps, simulations per episode,
+    seconds per decision, bad samples (reward -10) and good rocks left at the end per episode, and the
+    paired difference ``file - paired_with`` (mean ± s.e. over the seeds both hold)."""
+    ref = {d["seed"]: d for d in _runner_rows(paired_with)} if paired_with else {}
+    head = ("| file | episodes | ADR mean ± sd (± s.e.) | steps | simulations/episode | s/decision | "
+            "bad samples/ep | good rocks left/ep | exited |")
+    lines = [head + (" paired − ref (± s.e., N) |" if paired_with else ""),
+             "|" + "---|" * (9 + bool(paired_with))]
+    for path in paths:
+        rows = _runner_rows(path)
+        m = summarise(rows)
+        bad = sum(x["rewards"].count(-10.0) for x in rows) / len(rows)
+        left = sum(x.get("rocks_left_good", 0) for x in rows) / len(rows)
+        line = (f"| {os.path.basename(path)} | {m['episodes']} | {m['adr_mean']:.2f} ± {m['adr_sd']:.2f} "
+                f"(± {m['adr_se']:.2f}) | {m['steps_mean']:.1f} | {m['simulations_per_episode']:.0f} | "
+                f"{m['seconds_per_decision']:.3f} | {bad:.2f} | {left:.2f} | {m['exited']:.2f} |")
+        if paired_with:
+            diff = [x["discounted_return"] - ref[x["seed"]]["discounted_return"] for x in rows if x["seed"] in ref]
+            N = len(diff)
+            mu = sum(diff) / N if N else float("nan")
+            se = math.sqrt(sum((v - mu) ** 2 for v in diff) / (N - 1) / N) if N > 1 else float("nan")
+            line += f" {mu:+.2f} ± {se:.2f} ({N}) |"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def g_table(cs=(1.0, 3.0, 5.0, 10.0), ps=(0.3, 0.5, 0.7, 0.9, 0.99, 0.999)) -> str:
+    """One-step ``G`` of ``sample``, ``north`` (a move) and ``check-0`` on rock 0's cell of RS(7,8), against
+    ``P(rock 0 good)`` (the other rocks at 1/2), for each preference scale ``c``: a markdown table."""
+    from problems.rocksample import NORTH, SAMPLE, build_factorised, standard_layout
+    from torchact.efe import efe, propagate
+    lay = standard_layout(7, 8)
+    cell = lay.cell(*lay.rocks[0])
+    lines = ["| c | " + " | ".join(f"P = {p}" for p in ps) + " |", "|---|" + "---|" * len(ps)]
+    for c in cs:
+        m = build_factorised(lay, c)
+        cells = []
+        for p in ps:
+            d = [torch.nn.functional.one_hot(torch.tensor([cell]), lay.n ** 2 + 1).double(),
+                 torch.tensor([[1 - p, p]], dtype=torch.float64)]
+            d += [torch.tensor([[0.5, 0.5]], dtype=torch.float64)] * (lay.k - 1)
+            b = m.belief_from_dense(d)
+            g = []
+            for u in (SAMPLE, NORTH, 5):
+                a = torch.tensor([u])
+                g.append(float(efe(m, b, a, propagate(m, b, a))))
+            cells.append("/".join(f"{v:.2f}" for v in g))
+        lines.append(f"| {c:g} | " + " | ".join(cells) + " |")
+    return "G(sample)/G(move)/G(check-0), nats, lower is better\n\n" + "\n".join(lines)
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.summarise:
+        print(summarise_files(args.summarise, args.paired_with))
+        return 0
+    if args.g_table:
+        torch.set_num_threads(args.threads)
+        print(g_table())
+        return 0
     torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     parts = [p for p in args.parts.split(",") if p]
