@@ -79,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--g-table", action="store_true",
                    help="print G(sample), G(move), G(check) on rock 0's cell of RS(7,8) against P(good) for "
                         "c in {1, 3, 5, 10} (the other rocks at 1/2) and exit")
+    p.add_argument("--root-children", nargs=2, metavar=("FILE.jsonl", "STEP"), default=None,
+                   help="replay the first episode of a runner JSONL file of RS(7,8) with the heuristic to STEP, "
+                        "plan once with the file's c and print the root's children (visits, running-mean G, "
+                        "G of the node alone) and exit")
     p.add_argument("--paired-with", metavar="FILE.jsonl", default=None,
                    help="with --summarise: the reference file of the paired differences")
     return p
@@ -353,10 +357,42 @@ def g_table(cs=(1.0, 3.0, 5.0, 10.0), ps=(0.3, 0.5, 0.7, 0.9, 0.99, 0.999)) -> s
     return "G(sample)/G(move)/G(check-0), nats, lower is better\n\n" + "\n".join(lines)
 
 
+def root_children(path: str, step: int) -> str:
+    """Replay the first episode of a runner JSONL file (RS(7,8), heuristic, the file's ``c``, the problem's
+    search defaults) up to ``step``, plan once and list the root's children: visits ``N``, Algorithm 1's
+    running mean ``G = G_sum / N`` and the node's own ``G``. The planner is seeded with 0."""
+    from torchact.efe import perceive
+    side = json.load(open(path + ".config.json"))["flags"]
+    rec = _runner_rows(path)[0]
+    p = problems.make("rocksample", heuristic=True, c=float(side["p_c"]), heuristic_rule=side["p_heuristic_rule"])
+    m = p.model
+    b = perceive(m, m.initial_belief(), None, p.env.reset(int(rec["seed"])))
+    for a in rec["actions"][:step]:
+        u = m.actions.index(a)
+        b = perceive(m, b, u, p.env.step(u).observation)
+    pos, pg = p.prior.marginals(b)
+    cfg = SearchConfig(**{k_: v for k_, v in p.defaults.items() if k_ in SearchConfig.__dataclass_fields__})
+    res = ActPlanner(m, cfg, prior=p.prior).plan(b, generator=torch.Generator().manual_seed(0))
+    T = res.tree
+    out = [f"seed {rec['seed']}, c = {side['p_c']}, step {step}: rover at {(p.env.x, p.env.y)}, "
+           f"P(good) = {[round(float(v), 3) for v in pg[0]]}", "| action | N | running-mean G | G(node) |",
+           "|---|---|---|---|"]
+    for u in range(m.num_actions):
+        i = int(T.children[0, u])
+        if i >= 0:
+            out.append(f"| {m.actions[u]} | {int(T.visits[i])} | {float(T.G_sum[i] / T.visits[i]):.3f} | "
+                       f"{float(T.G_node[i]):.3f} |")
+    return "\n".join(out + [f"chosen: {m.actions[res.action]}"])
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.summarise:
         print(summarise_files(args.summarise, args.paired_with))
+        return 0
+    if args.root_children:
+        torch.set_num_threads(args.threads)
+        print(root_children(args.root_children[0], int(args.root_children[1])))
         return 0
     if args.g_table:
         torch.set_num_threads(args.threads)
