@@ -375,6 +375,9 @@ def test_cli_smoke(tmp_path, capsys):
     rec = json.loads(out.read_text().splitlines()[0])
     assert rec["problem"] == "rocksample" and 1 <= rec["steps"] <= 3
     assert "summary" in capsys.readouterr().out
+    from torchact.reproduce.rocksample import summarise_files
+    table = summarise_files([str(out)], paired_with=str(out)).splitlines()
+    assert len(table) == 3 and "| rs.jsonl | 1 |" in table[2] and "+0.00" in table[2]
 
 
 def test_bad_options_raise():
