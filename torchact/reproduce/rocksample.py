@@ -361,6 +361,7 @@ def root_children(path: str, step: int) -> str:
     """Replay the first episode of a runner JSONL file (RS(7,8), heuristic, the file's ``c``, the problem's
     search defaults) up to ``step``, plan once and list the root's children: visits ``N``, Algorithm 1's
     running mean ``G = G_sum / N`` and the node's own ``G``. The planner is seeded with 0."""
+    from problems.rocksample import SAMPLE as SAMPLE_ACTION
     from torchact.efe import perceive
     side = json.load(open(path + ".config.json"))["flags"]
     rec = _runner_rows(path)[0]
@@ -375,13 +376,15 @@ def root_children(path: str, step: int) -> str:
     res = ActPlanner(m, cfg, prior=p.prior).plan(b, generator=torch.Generator().manual_seed(0))
     T = res.tree
     out = [f"seed {rec['seed']}, c = {side['p_c']}, step {step}: rover at {(p.env.x, p.env.y)}, "
-           f"P(good) = {[round(float(v), 3) for v in pg[0]]}", "| action | N | running-mean G | G(node) |",
-           "|---|---|---|---|"]
+           f"P(good) = {[round(float(v), 3) for v in pg[0]]}",
+           "| action | N | running-mean G | G(node) | its `sample` child: N, G(node) |", "|---|---|---|---|---|"]
     for u in range(m.num_actions):
         i = int(T.children[0, u])
         if i >= 0:
+            j = int(T.children[i, SAMPLE_ACTION])
+            grand = f"{int(T.visits[j])}, {float(T.G_node[j]):.3f}" if j >= 0 else "—"
             out.append(f"| {m.actions[u]} | {int(T.visits[i])} | {float(T.G_sum[i] / T.visits[i]):.3f} | "
-                       f"{float(T.G_node[i]):.3f} |")
+                       f"{float(T.G_node[i]):.3f} | {grand} |")
     return "\n".join(out + [f"chosen: {m.actions[res.action]}"])
 
 
