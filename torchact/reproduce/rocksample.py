@@ -13,7 +13,13 @@ Parts:
   kappa     with the heuristic, kappa in {1, 5, 10} (epsilon 0.4); ``--sweep-episodes`` each.
   readings  RS(7,8) with the heuristic: root_action x backup x absorbing (8 combinations);
             ``--readings-episodes`` each.
-Everything else is the problem's default (delta 0.95, the paper's budget, batch 16, root rule ``visits``).
+Everything else is the problem's default (delta 0.95, the paper's budget, batch 16, root rule ``efe``, the
+section 4.3 heuristic rule ``paper``, c = 1).
+
+Tools (each prints and exits): ``--summarise FILE.jsonl ... [--paired-with REF.jsonl]`` tabulates runner
+JSONL files (``python -m torchact.run rocksample ... --out FILE``); ``--g-table`` prints the one-step G of
+sample / move / check against P(good) and c; ``--root-children FILE.jsonl STEP`` replays a recorded
+episode and prints the root's children after one decision.
 """
 from __future__ import annotations
 
