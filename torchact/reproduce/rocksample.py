@@ -13,7 +13,13 @@ Parts:
   kappa     with the heuristic, kappa in {1, 5, 10} (epsilon 0.4); ``--sweep-episodes`` each.
   readings  RS(7,8) with the heuristic: root_action x backup x absorbing (8 combinations);
             ``--readings-episodes`` each.
-Everything else is the problem's default (delta 0.95, the paper's budget, batch 16, root rule ``visits``).
+Everything else is the problem's default (delta 0.95, the paper's budget, batch 16, root rule ``efe``, the
+section 4.3 heuristic rule ``paper``, c = 1).
+
+Tools (each prints and exits): ``--summarise FILE.jsonl ... [--paired-with REF.jsonl]`` tabulates runner
+JSONL files (``python -m torchact.run rocksample ... --out FILE``); ``--g-table`` prints the one-step G of
+sample / move / check against P(good) and c; ``--root-children FILE.jsonl STEP`` replays a recorded
+episode and prints the root's children after one decision.
 """
 from __future__ import annotations
 
@@ -73,6 +79,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a loaded machine)")
     p.add_argument("--out", default="docs/results", help="output folder")
     p.add_argument("--report-only", action="store_true", help="only rebuild JSON/PNG/table from the JSONL files")
+    p.add_argument("--summarise", nargs="+", metavar="FILE.jsonl", default=None,
+                   help="print a markdown table of runner JSONL files (python -m torchact.run ... --out FILE) "
+                        "and exit; with --paired-with, the paired difference on the seeds both files hold")
+    p.add_argument("--g-table", action="store_true",
+                   help="print G(sample), G(move), G(check) on rock 0's cell of RS(7,8) against P(good) for "
+                        "c in {1, 3, 5, 10} (the other rocks at 1/2) and exit")
+    p.add_argument("--root-children", nargs=2, metavar=("FILE.jsonl", "STEP"), default=None,
+                   help="replay the first episode of a runner JSONL file of RS(7,8) with the heuristic to STEP, "
+                        "plan once with the file's c and print the root's children (visits, running-mean G, "
+                        "G of the node alone) and exit")
+    p.add_argument("--paired-with", metavar="FILE.jsonl", default=None,
+                   help="with --summarise: the reference file of the paired differences")
     return p
 
 
@@ -282,8 +300,113 @@ def _plots(res: dict, out: str) -> None:
         plt.close(fig)
 
 
+def _runner_rows(path: str) -> list[dict]:
+    """Episodes of a runner JSONL file (``python -m torchact.run ... --out path``), one per seed."""
+    rows: dict = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                d = json.loads(line)
+                rows.setdefault(d["seed"], d)
+    return [rows[s_] for s_ in sorted(rows)]
+
+
+def summarise_files(paths: list[str], paired_with: Optional[str] = None) -> str:
+    """A markdown table of runner JSONL files: ADR mean ± sd (± s.e.), steps, simulations per episode,
+    seconds per decision, bad samples (reward -10) and good rocks left at the end per episode, and the
+    paired difference ``file - paired_with`` (mean ± s.e. over the seeds both hold)."""
+    ref = {d["seed"]: d for d in _runner_rows(paired_with)} if paired_with else {}
+    head = ("| file | episodes | ADR mean ± sd (± s.e.) | steps | simulations/episode | s/decision | "
+            "bad samples/ep | good rocks left/ep | exited |")
+    lines = [head + (" paired − ref (± s.e., N) |" if paired_with else ""),
+             "|" + "---|" * (9 + bool(paired_with))]
+    for path in paths:
+        rows = _runner_rows(path)
+        m = summarise(rows)
+        bad = sum(x["rewards"].count(-10.0) for x in rows) / len(rows)
+        left = sum(x.get("rocks_left_good", 0) for x in rows) / len(rows)
+        line = (f"| {os.path.basename(path)} | {m['episodes']} | {m['adr_mean']:.2f} ± {m['adr_sd']:.2f} "
+                f"(± {m['adr_se']:.2f}) | {m['steps_mean']:.1f} | {m['simulations_per_episode']:.0f} | "
+                f"{m['seconds_per_decision']:.3f} | {bad:.2f} | {left:.2f} | {m['exited']:.2f} |")
+        if paired_with:
+            diff = [x["discounted_return"] - ref[x["seed"]]["discounted_return"] for x in rows if x["seed"] in ref]
+            N = len(diff)
+            mu = sum(diff) / N if N else float("nan")
+            se = math.sqrt(sum((v - mu) ** 2 for v in diff) / (N - 1) / N) if N > 1 else float("nan")
+            line += f" {mu:+.2f} ± {se:.2f} ({N}) |"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def g_table(cs=(1.0, 3.0, 5.0, 10.0), ps=(0.3, 0.5, 0.7, 0.9, 0.99, 0.999)) -> str:
+    """One-step ``G`` of ``sample``, ``north`` (a move) and ``check-0`` on rock 0's cell of RS(7,8), against
+    ``P(rock 0 good)`` (the other rocks at 1/2), for each preference scale ``c``: a markdown table."""
+    from problems.rocksample import NORTH, SAMPLE, build_factorised, standard_layout
+    from torchact.efe import efe, propagate
+    lay = standard_layout(7, 8)
+    cell = lay.cell(*lay.rocks[0])
+    lines = ["| c | " + " | ".join(f"P = {p}" for p in ps) + " |", "|---|" + "---|" * len(ps)]
+    for c in cs:
+        m = build_factorised(lay, c)
+        cells = []
+        for p in ps:
+            d = [torch.nn.functional.one_hot(torch.tensor([cell]), lay.n ** 2 + 1).double(),
+                 torch.tensor([[1 - p, p]], dtype=torch.float64)]
+            d += [torch.tensor([[0.5, 0.5]], dtype=torch.float64)] * (lay.k - 1)
+            b = m.belief_from_dense(d)
+            g = []
+            for u in (SAMPLE, NORTH, 5):
+                a = torch.tensor([u])
+                g.append(float(efe(m, b, a, propagate(m, b, a))))
+            cells.append("/".join(f"{v:.2f}" for v in g))
+        lines.append(f"| {c:g} | " + " | ".join(cells) + " |")
+    return "G(sample)/G(move)/G(check-0), nats, lower is better\n\n" + "\n".join(lines)
+
+
+def root_children(path: str, step: int) -> str:
+    """Replay the first episode of a runner JSONL file (RS(7,8), heuristic, the file's ``c``, the problem's
+    search defaults) up to ``step``, plan once and list the root's children: visits ``N``, Algorithm 1's
+    running mean ``G = G_sum / N`` and the node's own ``G``. The planner is seeded with 0."""
+    from problems.rocksample import SAMPLE as SAMPLE_ACTION
+    from torchact.efe import perceive
+    side = json.load(open(path + ".config.json"))["flags"]
+    rec = _runner_rows(path)[0]
+    p = problems.make("rocksample", heuristic=True, c=float(side["p_c"]), heuristic_rule=side["p_heuristic_rule"])
+    m = p.model
+    b = perceive(m, m.initial_belief(), None, p.env.reset(int(rec["seed"])))
+    for a in rec["actions"][:step]:
+        u = m.actions.index(a)
+        b = perceive(m, b, u, p.env.step(u).observation)
+    pos, pg = p.prior.marginals(b)
+    cfg = SearchConfig(**{k_: v for k_, v in p.defaults.items() if k_ in SearchConfig.__dataclass_fields__})
+    res = ActPlanner(m, cfg, prior=p.prior).plan(b, generator=torch.Generator().manual_seed(0))
+    T = res.tree
+    out = [f"seed {rec['seed']}, c = {side['p_c']}, step {step}: rover at {(p.env.x, p.env.y)}, "
+           f"P(good) = {[round(float(v), 3) for v in pg[0]]}",
+           "| action | N | running-mean G | G(node) | its `sample` child: N, G(node) |", "|---|---|---|---|---|"]
+    for u in range(m.num_actions):
+        i = int(T.children[0, u])
+        if i >= 0:
+            j = int(T.children[i, SAMPLE_ACTION])
+            grand = f"{int(T.visits[j])}, {float(T.G_node[j]):.3f}" if j >= 0 else "—"
+            out.append(f"| {m.actions[u]} | {int(T.visits[i])} | {float(T.G_sum[i] / T.visits[i]):.3f} | "
+                       f"{float(T.G_node[i]):.3f} | {grand} |")
+    return "\n".join(out + [f"chosen: {m.actions[res.action]}"])
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.summarise:
+        print(summarise_files(args.summarise, args.paired_with))
+        return 0
+    if args.root_children:
+        torch.set_num_threads(args.threads)
+        print(root_children(args.root_children[0], int(args.root_children[1])))
+        return 0
+    if args.g_table:
+        torch.set_num_threads(args.threads)
+        print(g_table())
+        return 0
     torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     parts = [p for p in args.parts.split(",") if p]
