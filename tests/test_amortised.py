@@ -170,9 +170,11 @@ def _cue_then_reward(records):
 
 
 @pytest.mark.parametrize("sims", [4])
-def test_tmaze_greedy_keeps_cue_then_reward_cli(ckpt, tmp_path, sims):
+@pytest.mark.parametrize("kind", ["paper", "sophisticated"])
+def test_tmaze_greedy_keeps_cue_then_reward_cli(ckpt, tmp_path, sims, kind):
+    """The network scores new nodes (paper) or edges' G1 (sophisticated): either search takes it."""
     out = tmp_path / f"ep{sims}.jsonl"
-    assert run_main(["tmaze", "--greedy", "--episodes", "6", "--sims", str(sims), "--evaluator",
+    assert run_main(["tmaze", "--search", kind, "--greedy", "--episodes", "6", "--sims", str(sims), "--evaluator",
                      f"amortised:{ckpt}", "--out", str(out), "--quiet"]) == 0
     recs = [json.loads(l) for l in out.read_text().splitlines()]
     assert {r["context"] for r in recs} == {"left", "right"}
