@@ -23,12 +23,17 @@ import time
 from typing import Any, Optional
 
 __all__ = ["ConfigError", "load_config_file", "config_defaults", "sidecar_path", "write_sidecar",
-           "read_sidecar", "resume_mismatch", "RESUME_KEYS"]
+           "read_sidecar", "resume_mismatch", "RESUME_KEYS", "search_memory", "check_search_budget",
+           "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES"]
 
 #: flags that cannot be set from a config file
 _NOT_IN_FILE = {"help", "config"}
 #: resolved-config entries that must agree for ``--resume`` to continue a file (same seeds, same results)
 RESUME_KEYS = ("problem", "problem_options", "planner", "evaluator", "search", "seed", "max_steps")
+
+
+#: a config file larger than this is not a config file (read no further)
+MAX_CONFIG_BYTES = 1 << 20
 
 
 class ConfigError(ValueError):
@@ -41,9 +46,19 @@ def load_config_file(path: str) -> dict[str, Any]:
 
     try:
         with open(path, "rb") as f:
-            raw = tomllib.load(f)
+            data = f.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"config file {path!r} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {path!r} is a directory") from None
+    except OSError as e:
+        raise ConfigError(f"config file {path!r} cannot be read ({e.strerror or e})") from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file {path!r} is larger than {MAX_CONFIG_BYTES} bytes: not a config file")
+    try:
+        raw = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {path!r} is not UTF-8 text (byte {e.start}): is it a binary file?") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {path!r} is not valid TOML: {e}") from None
     flat: dict[str, Any] = {}
@@ -135,13 +150,22 @@ def write_sidecar(path: str, resolved: dict[str, Any]) -> None:
 
 
 def read_sidecar(path: str) -> Optional[dict[str, Any]]:
+    """The resolved config at ``path`` (None if there is none); :class:`ConfigError` if it is unusable."""
     if not os.path.exists(path):
         return None
     try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
+        with open(path, "rb") as f:
+            data = f.read(MAX_CONFIG_BYTES * 16 + 1)
+        if len(data) > MAX_CONFIG_BYTES * 16:
+            raise ConfigError(f"resolved config {path!r} is larger than {MAX_CONFIG_BYTES * 16} bytes")
+        out = json.loads(data.decode("utf-8"))
+    except OSError as e:
+        raise ConfigError(f"resolved config {path!r} cannot be read ({e.strerror or e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"resolved config {path!r} is not valid JSON: {e}") from None
+    if not isinstance(out, dict):
+        raise ConfigError(f"resolved config {path!r} holds a JSON {type(out).__name__}, not an object")
+    return out
 
 
 def _canon(x: Any) -> Any:
@@ -164,3 +188,78 @@ def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+# ---------------------------------------------------------------------------------------------------
+# memory budget of one search (checked before anything is allocated)
+# ---------------------------------------------------------------------------------------------------
+def _budget_from_env(default: int) -> int:
+    raw = os.environ.get("TORCHACT_SEARCH_MEMORY", "").strip()
+    if not raw:
+        return default
+    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}.get(raw[-1].upper(), 1)
+    try:
+        v = float(raw[:-1] if mult > 1 else raw) * mult
+    except ValueError:
+        raise ConfigError(f"TORCHACT_SEARCH_MEMORY={raw!r}: expected bytes, e.g. 8G or 500M") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise ConfigError(f"TORCHACT_SEARCH_MEMORY={raw!r}: must be a positive size")
+    return int(v)
+
+
+#: Default memory budget of one search (tree + per-iteration buffers); ``TORCHACT_SEARCH_MEMORY=8G`` raises it.
+SEARCH_MEMORY_BUDGET = 2 * 2**30
+
+
+def search_memory(model: Any, config: Any) -> dict[str, int]:
+    """An estimate, in bytes, of what one AcT search allocates before it can grow (torchact.search):
+
+    ``noise``: the per-iteration Gumbel draws ``[d_max + 2, K, U]`` float64; ``tree``: the preallocated
+    tree, ``(simulations or 4096) + 1 + K U`` nodes, each with 9 int64/float64 fields, a bool, the
+    ``[U]`` children and prior rows and its belief (``S_f`` numbers per dense factor, a pair per sparse one).
+    Also returns the sizes it used (``depth``, ``batch``, ``nodes``).
+    """
+    U = int(model.num_actions)
+    K = int(config.batch)
+    depth = int(config.max_depth)
+    nodes = int(config.simulations if config.simulations is not None else 4096) + 1 + K * U
+    item = torch_itemsize(model.dtype)
+    belief = sum(int(S) * item if dense else 16 for S, dense in zip(model.sizes, model.dense))
+    per_node = 9 * 8 + 1 + 16 * U + belief
+    return {"noise": (depth + 2) * K * U * 8, "tree": nodes * per_node, "depth": depth, "batch": K, "nodes": nodes,
+            "per_node": per_node}
+
+
+def torch_itemsize(dtype: Any) -> int:
+    import torch
+
+    return torch.empty((), dtype=dtype).element_size()
+
+
+def check_search_budget(model: Any, config: Any, budget: Optional[int] = None) -> dict[str, int]:
+    """Raise ``ValueError`` naming the sizes when :func:`search_memory` exceeds ``budget`` bytes
+    (default :data:`SEARCH_MEMORY_BUDGET`, or ``TORCHACT_SEARCH_MEMORY``); returns the estimate.
+
+    The depth ``d_max = ceil(ln eps / ln delta)`` grows without bound as delta -> 1 (delta = 0.999999999 gives
+    d_max ~ 9e8), the batch K and the simulation budget scale the tree: each is checked here, before the
+    search allocates, so a bad flag is an error message instead of a MemoryError minutes later.
+    """
+    budget = _budget_from_env(SEARCH_MEMORY_BUDGET) if budget is None else int(budget)
+    try:
+        est = search_memory(model, config)
+    except OverflowError:  # d_max beyond an int
+        raise ValueError(f"delta={config.delta}, epsilon={config.epsilon}: the depth limit ceil(ln eps / ln delta) "
+                         f"is too large to represent; lower --delta or raise --epsilon") from None
+    gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
+    if est["noise"] > budget:
+        raise ValueError(f"delta={config.delta}, epsilon={config.epsilon} give a depth limit d_max={est['depth']}: "
+                         f"the search would draw {gib(est['noise'])} of selection noise per iteration "
+                         f"([d_max + 2, K={est['batch']}, U={model.num_actions}] float64), more than the budget of "
+                         f"{gib(budget)}; lower --delta, raise --epsilon or lower --batch (or raise the budget with "
+                         f"TORCHACT_SEARCH_MEMORY=8G)")
+    if est["tree"] + est["noise"] > budget:
+        raise ValueError(f"the search tree would hold {est['nodes']} nodes of {est['per_node']} bytes "
+                         f"({gib(est['tree'])}; simulations + 1 + batch K={est['batch']} x U={model.num_actions}), more "
+                         f"than the budget of {gib(budget)}; lower --sims or --batch (or raise the budget with "
+                         f"TORCHACT_SEARCH_MEMORY=8G)")
+    return est

@@ -39,8 +39,8 @@ import torch
 import problems as problem_registry
 
 from .agent import EpisodeRecord, run_episode
-from .config import (ConfigError, config_defaults, environment_info, load_config_file, now_iso, read_sidecar,
-                     resume_mismatch, sidecar_path, write_sidecar)
+from .config import ConfigError, check_search_budget, config_defaults, environment_info, load_config_file, now_iso
+from .results import ResultsError, ResultsSink, check_out_path, no_sigint, read_records, write_record
 from .evaluators import make_evaluator
 from .planners import make_planner, planner_names
 from .search import SearchConfig
@@ -51,6 +51,12 @@ __all__ = ["main", "build_parser", "parse_args", "build", "Built", "run_one", "d
 DEFAULT_PROBLEM = "tmaze"
 #: exit status of a run stopped by Ctrl-C (the shell's convention, 128 + SIGINT)
 INTERRUPTED = 130
+#: exit status of a usage error (argparse's): bad flags, files that cannot be used, budgets exceeded
+USAGE = 2
+#: largest seed torch's generator takes (every episode's seed, ``seed + episode``, must fit)
+MAX_SEED = 2**64 - 1
+#: bound on --gamma and --kappa: they multiply G (and ln E); beyond this, -gamma G overflows to -inf
+MAX_PRECISION = 1e6
 
 
 class UsageError(Exception):
@@ -118,7 +124,8 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
     g = p.add_argument_group("episodes")
     g.add_argument("--episodes", type=_positive_int("--episodes"), default=None,
                    help="number of episodes (default 4 for the demo, else 1)")
-    g.add_argument("--seed", type=_nonneg_int("--seed"), default=0, help="base seed; episode i uses seed + i")
+    g.add_argument("--seed", type=_nonneg_int("--seed"), default=0,
+                   help=f"base seed; episode i uses seed + i (at most {MAX_SEED})")
     g.add_argument("--max-steps", type=_positive_int("--max-steps"), default=None,
                    help="episode length cap (default: the problem's)")
     g.add_argument("--out", metavar="FILE.jsonl", default=None, help="write one JSON object per episode")
@@ -134,9 +141,9 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
     s.add_argument("--batch", type=_positive_int("--batch"), default=None,
                    help="K: leaves selected and evaluated together per iteration")
     s.add_argument("--expand", choices=("one", "all"), default=None, help="children created per expansion")
-    s.add_argument("--kappa", type=_float_in("--kappa", 0, math.inf, lo_open=False), default=None,
+    s.add_argument("--kappa", type=_float_in("--kappa", 0, MAX_PRECISION, lo_open=False, hi_open=False), default=None,
                    help="kappa_p, weight of the exploration prior E (0 = FE)")
-    s.add_argument("--gamma", type=_float_in("--gamma", 0, math.inf, lo_open=False), default=None,
+    s.add_argument("--gamma", type=_float_in("--gamma", 0, MAX_PRECISION, lo_open=False, hi_open=False), default=None,
                    help="precision gamma")
     s.add_argument("--delta", type=_float_in("--delta", 0, 1), default=None, help="discount delta")
     s.add_argument("--epsilon", type=_float_in("--epsilon", 0, 1), default=None,
@@ -152,6 +159,8 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
                         "2-core machine 2 threads made small ops ~300x slower; raise it for large models)")
     g.add_argument("--resume", action="store_true",
                    help="continue --out FILE: skip the episodes already in it (same seeds, same results)")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out FILE and its sidecar (without it, or --resume, the run refuses)")
     g.add_argument("--config", metavar="FILE.toml", default=None,
                    help="read flags from a TOML file (keys are flag names; command-line flags override it)")
     g.add_argument("--workers", type=_positive_int("--workers"), default=1,
@@ -275,6 +284,16 @@ def parse_args(argv: Sequence[str], *, raise_errors: bool = False) -> tuple[RunP
         args.episodes = 4 if args.demo else 1
     if args.resume and not args.out:
         parser.error("--resume needs --out FILE.jsonl (the file to continue)")
+    if args.overwrite and not args.out:
+        parser.error("--overwrite needs --out FILE.jsonl (the file to replace)")
+    if args.seed + args.episodes - 1 > MAX_SEED:
+        parser.error(f"--seed {args.seed} with {args.episodes} episodes: the last episode's seed "
+                     f"{args.seed + args.episodes - 1} is above {MAX_SEED}, the largest torch takes")
+    if args.out:
+        try:
+            check_out_path(args.out, resume=args.resume, overwrite=args.overwrite)
+        except ResultsError as e:
+            parser.error(str(e))
     if args.log_images and not args.logdir:
         parser.error("--log-images needs --logdir DIR")
     return parser, args
@@ -307,7 +326,11 @@ def build(args: argparse.Namespace) -> Built:
     popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
     problem = problem_registry.make(args.problem, **popts)
     config = search_config(args, problem.defaults)
+    check_search_budget(problem.model, config)  # depth from delta/eps, batch, nodes: before any allocation
     evaluator = make_evaluator(args.evaluator, problem)
+    check = getattr(evaluator, "check_search", None)  # e.g. a checkpoint trained at another delta
+    if check is not None:
+        check(config)
     planner = make_planner(args.planner, problem, config, evaluator)
     return Built(problem, config, evaluator, planner, args.max_steps or problem.max_steps)
 
@@ -401,61 +424,67 @@ def threads_per_worker(args: argparse.Namespace, workers: int) -> int:
 
 
 def process_pool(workers: int, threads: int):
-    """A 'spawn' pool (no forked torch state); every worker ignores SIGINT and uses ``threads`` threads."""
-    return multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(threads,))
+    """A 'spawn' pool (no forked torch state); every worker ignores SIGINT and uses ``threads`` threads.
+
+    The workers are started with SIGINT ignored (an ignored signal stays ignored across exec, and Python
+    then installs no KeyboardInterrupt handler): a Ctrl-C that reaches the whole process group while a
+    worker is still importing torch, before its initializer runs, would otherwise kill that worker with a
+    traceback of its own. Meanwhile the main process holds SIGINT blocked (Linux keeps a blocked signal
+    pending even while it is ignored) and gets it as soon as the pool exists.
+    """
+    import threading
+
+    ctx = multiprocessing.get_context("spawn")
+    if threading.current_thread() is not threading.main_thread():
+        return ctx.Pool(workers, initializer=_worker_init, initargs=(threads,))
+    with no_sigint():
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            return ctx.Pool(workers, initializer=_worker_init, initargs=(threads,))
+        finally:
+            signal.signal(signal.SIGINT, old)
+
+
+def bounded_imap(pool, fn: Callable, items, window: int, *, ordered: bool = True) -> Iterator:
+    """``pool.imap`` with at most ``window`` tasks submitted ahead: ``items`` is consumed lazily (the pool's
+    own imap reads the whole iterable into its queue at once, which for ``--episodes 10**9`` is a list of
+    every episode). ``ordered=False`` yields results as they finish."""
+    import queue
+    from collections import deque
+
+    it = iter(items)
+    if ordered:
+        pending: deque = deque()
+        for x in it:
+            pending.append(pool.apply_async(fn, (x,)))
+            if len(pending) >= window:
+                yield pending.popleft().get()
+        while pending:
+            yield pending.popleft().get()
+        return
+    done: "queue.Queue" = queue.Queue()
+    outstanding = 0
+    for x in it:
+        pool.apply_async(fn, (x,), callback=lambda r: done.put((True, r)), error_callback=lambda e: done.put((False, e)))
+        outstanding += 1
+        while outstanding >= window:
+            ok, r = done.get()
+            outstanding -= 1
+            if not ok:
+                raise r
+            yield r
+    while outstanding:
+        ok, r = done.get()
+        outstanding -= 1
+        if not ok:
+            raise r
+        yield r
 
 
 # ---------------------------------------------------------------------------------------------------
 # results files
 # ---------------------------------------------------------------------------------------------------
-def read_records(path: str, *, repair: bool = False) -> list[dict]:
-    """The episode records of a JSONL file. A truncated last line (a run killed mid-write) is dropped,
-    and with ``repair`` cut from the file; a bad line elsewhere is an error."""
-    records, good_end = [], 0
-    with open(path, "rb") as f:
-        data = f.read()
-    lines = data.split(b"\n")
-    pos = 0
-    for i, line in enumerate(lines):
-        end = pos + len(line) + 1
-        if line.strip():
-            try:
-                rec = json.loads(line)
-                if not isinstance(rec, dict) or "episode" not in rec:
-                    raise ValueError("not an episode record")
-                if i == len(lines) - 1:  # no newline after it: the write did not finish
-                    raise ValueError("unterminated")
-                records.append(rec)
-            except ValueError:
-                if i < len(lines) - 1 and any(x.strip() for x in lines[i + 1:]):
-                    raise ValueError(f"{path}: line {i + 1} is not a JSON episode record") from None
-                break
-        good_end = min(end, len(data))
-        pos = end
-    if repair and good_end < len(data):
-        with open(path, "r+b") as f:
-            f.truncate(good_end)
-    return records
-
-
-@contextmanager
-def _no_sigint():
-    """Hold Ctrl-C while a record is written, so the file never ends in half a line."""
-    can = hasattr(signal, "pthread_sigmask") and multiprocessing.current_process().name == "MainProcess"
-    if can:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        if can:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def write_record(f, rec: dict) -> None:
-    with _no_sigint():
-        f.write(json.dumps(rec) + "\n")
-        f.flush()
-
+# read_records / write_record live in torchact.results (one sink for run and sweep); re-exported here
 
 def resolved_config(args: argparse.Namespace, built: Built, argv: Sequence[str]) -> dict:
     """Every parameter of the run after all defaults are applied, plus versions (the sidecar JSON)."""
@@ -511,27 +540,15 @@ class Runner:
         self.logger = None
 
     # -- pieces -----------------------------------------------------------------------------------
-    def _prepare_out(self, resolved: dict) -> list[dict]:
-        """Check / write the sidecar; return the records already in ``--out`` when resuming."""
+    def _open_sink(self, resolved: dict) -> ResultsSink:
+        """The results sink (checks ``--out``, reads back a file to resume, writes the sidecar)."""
         a = self.args
-        done: list[dict] = []
-        side = sidecar_path(a.out)
-        if a.resume and os.path.exists(a.out):
-            old = read_sidecar(side)
-            if old is None:
-                self.parser.error(f"--resume: {a.out} has no resolved config {side}; cannot check it is the same run")
-            diffs = resume_mismatch(old, resolved)
-            if diffs:
-                self.parser.error(f"--resume: {a.out} was written with other settings:\n  " + "\n  ".join(diffs))
-            try:
-                done = read_records(a.out, repair=True)
-            except ValueError as e:
-                self.parser.error(f"--resume: {e}")
-            resolved["created"] = old.get("created", resolved["created"])
-            resolved["resumed"] = list(old.get("resumed", [])) + [now_iso()]
-            if old.get("run_name") and old.get("logdir") == a.logdir:
-                resolved["run_name"] = old["run_name"]
-        return done
+        sink = ResultsSink(a.out, resolved, episodes=a.episodes, resume=a.resume, overwrite=a.overwrite,
+                           problem=a.problem, seed=a.seed, logdir=a.logdir)
+        try:
+            return sink.open()
+        except ResultsError as e:
+            self.parser.error(str(e))
 
     def _open_logger(self, resolved: dict, resumed: bool) -> None:
         from .logging import RunLogger, run_name
@@ -541,7 +558,7 @@ class Runner:
         resolved["run_name"] = name
         self.logger = RunLogger(a.logdir, name, hparams(resolved), log_hparams=not resumed)
 
-    def _episodes_in_process(self, todo: list[int], inner) -> Iterator[tuple[dict, list]]:
+    def _episodes_in_process(self, todo, inner) -> Iterator[tuple[dict, list]]:
         live = None
         if self.logger is not None:
             def live(d):
@@ -556,10 +573,10 @@ class Runner:
                           hooks=[close] if close is not None else [])
             yield rec, []
 
-    def _episodes_in_pool(self, pool, todo: list[int]) -> Iterator[tuple[dict, list]]:
+    def _episodes_in_pool(self, pool, todo, workers: int) -> Iterator[tuple[dict, list]]:
         argsd = vars(self.args)
         fn = partial(episode_task, argsd, collect=self.logger is not None)
-        for _tag, _ep, rec, decisions in pool.imap(fn, todo, chunksize=1):  # in episode order
+        for _tag, _ep, rec, decisions in bounded_imap(pool, fn, todo, 2 * workers):  # in episode order
             yield rec, decisions
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -568,17 +585,13 @@ class Runner:
 
         a, built = self.args, self.built
         resolved = resolved_config(a, built, self.argv)
-        done = self._prepare_out(resolved) if a.out else []
-        done = [r for r in done if r["episode"] < a.episodes]
-        have = {r["episode"] for r in done}
-        todo = [ep for ep in range(a.episodes) if ep not in have]
+        sink = self._open_sink(resolved)
+        done = list(sink.done)
+        n_todo = sink.remaining
         self.step = sum(r["steps"] for r in done)
         if a.logdir:
             self._open_logger(resolved, resumed=bool(done))
-        out = None
-        if a.out:
-            write_sidecar(sidecar_path(a.out), resolved)
-            out = open(a.out, "a" if a.resume else "w")
+            sink.write_sidecar()  # now with the run name
         if a.threads is not None and a.workers == 1:
             torch.set_num_threads(a.threads)
         if not a.quiet:
@@ -589,30 +602,31 @@ class Runner:
                  f"workers {a.workers} x threads {threads_per_worker(a, a.workers)}")
             print(f"planner {a.planner}, evaluator {a.evaluator}, {built.config}, {w}")
             if done:
-                print(f"resume: {len(done)} episodes already in {a.out}, {len(todo)} to run")
+                print(f"resume: {len(done)} episodes already in {a.out}, {n_todo} to run")
         bars = bars_enabled(a.quiet)
         bar = episode_bar(a.episodes, len(done), bars)
         inner = SimulationBar(built.config.simulations, bars) if bars and a.workers == 1 else None
-        records = list(done)
+        records = sink.done  # what the file holds (the episodes resumed, then each one written)
         info_keys: list[str] = []
         pool = None
         interrupted = False
+        restore: Callable[[], None] = lambda: None  # noqa: E731
+        failed: Optional[str] = None
         std_keys = None
         try:
-            if a.workers > 1 and len(todo) > 1:
-                pool = process_pool(min(a.workers, len(todo)), threads_per_worker(a, a.workers))
-                results = self._episodes_in_pool(pool, todo)
+            if a.workers > 1 and n_todo > 1:
+                workers = min(a.workers, n_todo)
+                pool = process_pool(workers, threads_per_worker(a, a.workers))
+                results = self._episodes_in_pool(pool, sink.todo(), workers)
             else:
-                results = self._episodes_in_process(todo, inner)
+                results = self._episodes_in_process(sink.todo(), inner)
             for rec, decisions in results:
                 if self.logger is not None:
                     for d in decisions:
                         self.step += 1
                         self.logger.decision(self.step, d)
                     self.logger.episode(self.step, rec)
-                if out is not None:
-                    write_record(out, rec)
-                records.append(rec)
+                sink.put(rec)  # in order already: written (with --out) now, and appended to records
                 if std_keys is None:
                     std_keys = set(EpisodeRecord(seed=0).to_dict()) | {"problem", "episode"}
                     info_keys = [k for k in rec if k not in std_keys]
@@ -625,28 +639,45 @@ class Runner:
             if pool is not None:
                 pool.close()
                 pool.join()
+                pool = None
         except KeyboardInterrupt:
             interrupted = True
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+            restore = _ignore_sigint()  # the first Ctrl-C stops the run; a second must not lose the summary
+        except ResultsError as e:  # e.g. the disk filled up: what is in the file stays, whole
+            failed = str(e)
         finally:
-            if inner is not None:
-                inner.close()
-            bar.close()
-            if out is not None:
-                out.close()
-        records.sort(key=lambda r: r["episode"])
+            with no_sigint():
+                if pool is not None:
+                    pool.terminate()
+                    pool.join()
+                if inner is not None:
+                    inner.close()
+                bar.close()
+                sink.close()
+        records = sorted(records, key=lambda r: r["episode"])
         summary = summarise(records)
         if self.logger is not None:
             self.logger.summary(self.step, summary)
             self.logger.close()
+        if failed:
+            print(f"error: {failed}", file=sys.stderr)
         if interrupted:
             print(f"interrupted: {len(records)} of {a.episodes} episodes done"
                   + (f"; continue with --resume --out {a.out}" if a.out else ""), file=sys.stderr)
         print(format_summary(summary))
         sys.stdout.flush()
-        return INTERRUPTED if interrupted else 0
+        restore()
+        return USAGE if failed else INTERRUPTED if interrupted else 0
+
+
+def _ignore_sigint() -> Callable[[], None]:
+    """Ignore SIGINT from now on (main thread only); returns the function that restores the old handler."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return lambda: signal.signal(signal.SIGINT, old)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -660,8 +691,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if getattr(args, "plot_tree", None):  # matplotlib and the file type, checked before the run
             from .viz import LastTreePlot
             LastTreePlot(args.plot_tree)
-    except (ValueError, TypeError, ImportError) as e:
-        parser.error(str(e))
+    except (ValueError, TypeError, ImportError, OSError) as e:  # ModelError, ConfigError, CheckpointError too
+        parser.error(str(e) or type(e).__name__)
+    except MemoryError:
+        parser.error(f"building {args.problem} ran out of memory; choose a smaller problem")
     return Runner(args, built, argv, parser).run()
 
 

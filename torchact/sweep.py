@@ -28,12 +28,13 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator, Optional, Sequence
 
 from . import run as runner
-from .config import ConfigError, read_sidecar, resume_mismatch, sidecar_path, write_sidecar
+from .config import ConfigError
+from .results import ResultsError, ResultsSink, check_out_path
 
 __all__ = ["main", "parse_grid", "GridError", "SweepError", "Point", "check_ray_address"]
 
 #: run flags the sweep owns (they cannot be grid keys or base flags)
-_RESERVED = {"out", "resume", "workers", "logdir", "quiet", "config", "help", "log_images", "tag"}
+_RESERVED = {"out", "resume", "overwrite", "workers", "logdir", "quiet", "config", "help", "log_images", "tag"}
 
 
 class GridError(ValueError):
@@ -109,12 +110,14 @@ class Point:
     args: argparse.Namespace
     out: str
     resolved: dict
-    done: list = field(default_factory=list)
-    pending: dict = field(default_factory=dict)  # episode -> (record, decisions), waiting for its turn
-    expect: list = field(default_factory=list)  # episodes still to write, in order
-    file: Any = None
+    sink: Any = None  # its ResultsSink (torchact.results): resume, sidecar, writes in episode order
+    decisions: dict = field(default_factory=dict)  # episode -> decision stats, until its record is written
     logger: Any = None
     step: int = 0
+
+    @property
+    def done(self) -> list:
+        return self.sink.done if self.sink is not None else []
 
     @property
     def name(self) -> str:
@@ -162,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-cpus", type=runner._positive_int("--ray-cpus"), default=2,
                    help="ray backend: CPUs of the local instance (default 2)")
     p.add_argument("--resume", action="store_true", help="skip the episodes already in OUT_DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace results files already in OUT_DIR")
     p.add_argument("--logdir", default=None, help="TensorBoard: one run per grid point under DIR")
     p.add_argument("--quiet", action="store_true", help="print only the summary table")
     p.add_argument("--no-plot", action="store_true", help="do not draw summary.png")
@@ -171,15 +175,17 @@ def build_parser() -> argparse.ArgumentParser:
 # ---------------------------------------------------------------------------------------------------
 # backends: each yields (point index, episode, record, decision stats) as results arrive
 # ---------------------------------------------------------------------------------------------------
-def _local(tasks: list[tuple], workers: int, threads: int) -> Iterator[tuple]:
-    if workers == 1 or len(tasks) <= 1:
+def _local(tasks: Iterator[tuple], n_tasks: int, workers: int, threads: int) -> Iterator[tuple]:
+    if workers == 1 or n_tasks <= 1:
         for argsd, ep, collect, pi in tasks:  # in this process, with --threads if given
             yield runner.episode_task(argsd, ep, collect, argsd.get("threads"), pi)
         return
-    pool = runner.process_pool(min(workers, len(tasks)), threads)
+    workers = min(workers, n_tasks)
+    pool = runner.process_pool(workers, threads)
     try:
-        yield from pool.imap_unordered(_star_task, [(argsd, ep, collect, None, pi) for argsd, ep, collect, pi in tasks],
-                                       chunksize=1)
+        yield from runner.bounded_imap(pool, _star_task, ((argsd, ep, collect, None, pi)
+                                                          for argsd, ep, collect, pi in tasks),
+                                       4 * workers, ordered=False)  # lazily: --episodes 10**9 is no list
         pool.close()
     except BaseException:
         pool.terminate()
@@ -214,16 +220,23 @@ def start_ray(address: Optional[str], cpus: int):
     return ray
 
 
-def _ray(tasks: list[tuple], ray, cpus: int, threads: int) -> Iterator[tuple]:
+def _ray(tasks: Iterator[tuple], ray, cpus: int, threads: int) -> Iterator[tuple]:
     """Each episode a Ray task (at most a few per CPU in flight); results as they finish."""
     remote = ray.remote(num_cpus=1)(runner.episode_task)
     window = max(4, 2 * int(ray.cluster_resources().get("CPU", cpus)))
-    queue = list(tasks)
+    queue = iter(tasks)  # generated lazily
     pending: list = []
-    while queue or pending:
-        while queue and len(pending) < window:
-            argsd, ep, collect, pi = queue.pop(0)
+    more = True
+    while more or pending:
+        while more and len(pending) < window:
+            t = next(queue, None)
+            if t is None:
+                more = False
+                break
+            argsd, ep, collect, pi = t
             pending.append(remote.remote(argsd, ep, collect, threads, pi))
+        if not pending:
+            break
         ready, pending = ray.wait(pending, num_returns=1)
         for r in ready:
             yield ray.get(r)
@@ -359,6 +372,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if sw.backend != "ray" and (sw.ray_address is not None):
             raise SweepError("--ray-address needs --backend ray")
         points = _points(sw, base, grid)
+        for pt in points:  # before any file is touched: an existing file needs --resume or --overwrite
+            try:
+                check_out_path(pt.out, resume=sw.resume, overwrite=sw.overwrite)
+            except ResultsError as e:
+                raise SweepError(f"{e} (or --resume / --overwrite for the whole sweep)") from None
         ray = start_ray(sw.ray_address, sw.ray_cpus) if sw.backend == "ray" else None  # before any file is touched
     except (GridError, SweepError, ConfigError, runner.UsageError) as e:
         p.error(str(e))
@@ -374,82 +392,89 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
 
     keys = [k for k, _ in grid]
     out_dir = os.path.dirname(points[0].out) or "."
-    os.makedirs(out_dir, exist_ok=True)
-    tasks = []
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as e:
+        print(f"error: --out-dir {out_dir}: cannot create it ({e.strerror or e})", file=sys.stderr)
+        return 2
     for pt in points:
         a = pt.args
-        if sw.resume and os.path.exists(pt.out):
-            old = read_sidecar(sidecar_path(pt.out))
-            diffs = resume_mismatch(old, pt.resolved) if old else ["no resolved config"]
-            if diffs:
-                print(f"error: --resume: {pt.out} was written with other settings: {'; '.join(diffs)}", file=sys.stderr)
-                return 2
-            pt.done = [r for r in runner.read_records(pt.out, repair=True) if r["episode"] < a.episodes]
-            if old.get("run_name"):
-                pt.resolved["run_name"] = old["run_name"]
-        have = {r["episode"] for r in pt.done}
-        pt.expect = [ep for ep in range(a.episodes) if ep not in have]
+        pt.sink = ResultsSink(pt.out, pt.resolved, episodes=a.episodes, resume=sw.resume, overwrite=sw.overwrite,
+                              problem=a.problem, seed=a.seed, logdir=sw.logdir)
+        try:
+            pt.sink.open()
+        except ResultsError as e:
+            print(f"error: {e}", file=sys.stderr)
+            for q in points:
+                if q.sink is not None:
+                    q.sink.close()
+            return 2
         pt.step = sum(r["steps"] for r in pt.done)
         if sw.logdir:
             pt.resolved["logdir"] = sw.logdir
             name = pt.resolved.get("run_name") or run_name(a.problem, pt.name, a.seed)
             pt.resolved["run_name"] = name
             pt.logger = RunLogger(sw.logdir, name, runner.hparams(pt.resolved), log_hparams=not pt.done)
-        write_sidecar(sidecar_path(pt.out), pt.resolved)
-        pt.file = open(pt.out, "a" if sw.resume else "w")
-        argsd = vars(a)
-        tasks += [(argsd, ep, sw.logdir is not None, pt.index) for ep in pt.expect]
+            pt.sink.write_sidecar()
+    collect = sw.logdir is not None
+    tasks = ((vars(pt.args), ep, collect, pt.index) for pt in points for ep in pt.sink.todo())  # lazily
+    n_tasks = sum(pt.sink.remaining for pt in points)
     total = sum(pt.args.episodes for pt in points)
     bars = bars_enabled(sw.quiet)
-    bar = episode_bar(total, total - len(tasks), bars)
+    bar = episode_bar(total, total - n_tasks, bars)
     if not sw.quiet:
-        print(f"sweep: {len(points)} points x episodes -> {out_dir} ({len(tasks)} episodes to run, backend "
+        print(f"sweep: {len(points)} points x episodes -> {out_dir} ({n_tasks} episodes to run, backend "
               f"{sw.backend})")
     threads = points[0].args.threads or (1 if sw.backend == "ray" else runner.threads_per_worker(points[0].args,
                                                                                                     sw.workers))
     interrupted = False
+    restore = lambda: None  # noqa: E731
+    failed = None
     results = None
     try:
         if sw.backend == "ray":
             results = _ray(tasks, ray, sw.ray_cpus, threads)
         else:
-            results = _local(tasks, sw.workers, threads)
+            results = _local(tasks, n_tasks, sw.workers, threads)
         for pi, ep, rec, decisions in results:
             pt = points[pi]
-            pt.pending[ep] = (rec, decisions)
-            while pt.expect and pt.expect[0] in pt.pending:  # write in episode order
-                e = pt.expect.pop(0)
-                r, ds = pt.pending.pop(e)
+            pt.decisions[ep] = decisions
+            for r in pt.sink.put(rec):  # written in episode order (a record that comes early waits)
+                e = r["episode"]
+                ds = pt.decisions.pop(e)
                 if pt.logger is not None:
                     for d in ds:
                         pt.step += 1
                         pt.logger.decision(pt.step, d)
                     pt.logger.episode(pt.step, r)
-                runner.write_record(pt.file, r)
-                pt.done.append(r)
                 if not sw.quiet:
                     line = f"{pt.name}: episode {e} discounted return {r['discounted_return']:.4f}, {r['steps']} steps"
                     bar.write(line, file=sys.stdout) if bars else print(line)
                 bar.update(1)
     except KeyboardInterrupt:
         interrupted = True
+        restore = runner._ignore_sigint()  # a second Ctrl-C must not lose the summary
+    except ResultsError as e:  # e.g. the disk filled up: the files hold whole records
+        failed = str(e)
     finally:
         if results is not None:
             results.close()  # stops the process pool / leaves Ray's tasks to the shutdown
         bar.close()
         for pt in points:
-            if pt.file is not None:
-                pt.file.close()
+            pt.sink.close()
             if pt.logger is not None:
                 pt.logger.summary(pt.step, runner.summarise(pt.done))
                 pt.logger.close()
     table = write_summary(points, keys, out_dir, points[0].args.problem, plot=not sw.no_plot)
+    if failed:
+        print(f"error: {failed}", file=sys.stderr)
     if interrupted:
         print(f"interrupted: {sum(len(p.done) for p in points)} of {total} episodes done; continue with --resume "
               f"--out-dir {out_dir}", file=sys.stderr)
     print(table)
     sys.stdout.flush()
-    return runner.INTERRUPTED if interrupted else 0
+    restore()
+    return 2 if failed else runner.INTERRUPTED if interrupted else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,273 @@
+"""Results files: one JSONL record per episode plus the resolved-config sidecar, shared by
+:mod:`torchact.run` and :mod:`torchact.sweep` (one sink, so both refuse and repair the same things).
+
+Rules (docs/running.md, "Results files"):
+
+- ``--out FILE`` onto an existing non-empty file refuses unless ``--resume`` (continue it) or
+  ``--overwrite`` (replace it and its sidecar); ``FILE`` must be a regular file (not a directory or a
+  device such as ``/dev/full``); a missing parent directory is created.
+- Resuming reads every line back and refuses, naming the line: a line that is not a JSON object with an
+  integer ``episode``, a record of another problem or seed, and an episode given twice. The one thing it
+  repairs is a *truly partial* last line: no newline after it and a prefix of what the writer writes
+  (``{"problem": "NAME", ...``) -- the trace of a run killed in the middle of a write. Anything else
+  (a complete junk line, binary data) is left in place and reported.
+- Records are written whole (Ctrl-C is held during a write) and in episode order: :meth:`ResultsSink.put`
+  keeps a record that arrives early (from a pool or Ray) until the episodes before it are written.
+- Every failure is a :class:`ResultsError` (a ``ValueError``) whose message names the file and the fault;
+  the runner turns it into one ``error:`` line and exit status 2.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+from contextlib import contextmanager
+from typing import Any, Iterator, Optional
+
+from .config import ConfigError, now_iso, read_sidecar, resume_mismatch, sidecar_path, write_sidecar
+
+__all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record"]
+
+
+class ResultsError(ValueError):
+    """A results file that cannot be written or continued (the message names the file, line and fault)."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------------------------------
+def _record_prefix(problem: Optional[str]) -> Optional[bytes]:
+    """The bytes every record of ``problem`` starts with (``json.dumps`` of a dict whose first key is it)."""
+    if problem is None:
+        return None
+    return ('{"problem": ' + json.dumps(problem)).encode()
+
+
+def _is_partial(line: bytes, prefix: Optional[bytes]) -> bool:
+    """Whether an unterminated last line is what a killed writer leaves: printable ASCII (``json.dumps``
+    escapes everything else) that agrees with the start of a record of this problem."""
+    if not line or any(b < 0x20 or b > 0x7e for b in line):
+        return False
+    if prefix is None:
+        return line.startswith(b"{")
+    n = min(len(line), len(prefix))
+    return line[:n] == prefix[:n]
+
+
+def read_records(path: str, *, repair: bool = False, problem: Optional[str] = None,
+                 seed: Optional[int] = None) -> list[dict]:
+    """The episode records of a JSONL results file, checked line by line.
+
+    Raises :class:`ResultsError` naming the line for anything but a truly partial last line (see the
+    module docstring), which is dropped, and with ``repair`` cut from the file. ``problem`` / ``seed``:
+    every record must belong to this problem and to base seed ``seed`` (``record.seed = seed + episode``).
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ResultsError(f"{path}: cannot read the results file ({e.strerror or e})") from None
+    prefix = _record_prefix(problem)
+    lines = data.split(b"\n")
+    records: list[dict] = []
+    first_line: dict[int, int] = {}
+    good_end = pos = 0
+    for i, line in enumerate(lines):
+        end = pos + len(line) + 1
+        last = i == len(lines) - 1  # no newline after it (empty when the file ends in one)
+        if last and line:
+            if _is_partial(line, prefix):
+                break  # a write cut short: drop it (and with repair, cut it)
+            raise ResultsError(f"{path}: line {i + 1} is not a JSON episode record and has no newline, but it is "
+                               f"not the start of a record either ({_show(line)}); refusing to cut it")
+        if not line.strip():
+            if not last:
+                raise ResultsError(f"{path}: line {i + 1} is empty; a results file holds one record per line")
+            pos = end
+            continue
+        try:
+            rec = json.loads(line)
+        except (ValueError, UnicodeDecodeError):
+            raise ResultsError(f"{path}: line {i + 1} is not a JSON episode record ({_show(line)})") from None
+        ep = rec.get("episode") if isinstance(rec, dict) else None
+        if not isinstance(ep, int) or isinstance(ep, bool) or ep < 0:
+            raise ResultsError(f"{path}: line {i + 1} is not an episode record (a JSON object with an integer "
+                               f"'episode' >= 0): {_show(line)}")
+        if problem is not None and rec.get("problem") != problem:
+            raise ResultsError(f"{path}: line {i + 1} is a record of problem {rec.get('problem')!r}, this run is "
+                               f"{problem!r}")
+        if seed is not None and "seed" in rec and rec["seed"] != seed + ep:
+            raise ResultsError(f"{path}: line {i + 1} (episode {ep}) has seed {rec['seed']!r}, this run gives "
+                               f"episode {ep} seed {seed + ep}")
+        if ep in first_line:
+            raise ResultsError(f"{path}: line {i + 1} repeats episode {ep} (first at line {first_line[ep]})")
+        first_line[ep] = i + 1
+        records.append(rec)
+        good_end = min(end, len(data))
+        pos = end
+    if repair and good_end < len(data):
+        try:
+            with open(path, "r+b") as f:
+                f.truncate(good_end)
+        except OSError as e:
+            raise ResultsError(f"{path}: cannot cut its partial last line ({e.strerror or e})") from None
+    return records
+
+
+def _show(line: bytes, n: int = 60) -> str:
+    s = line[:n].decode("ascii", "backslashreplace")
+    return repr(s) + ("..." if len(line) > n else "")
+
+
+# ---------------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------------
+def check_out_path(path: str, *, resume: bool, overwrite: bool) -> None:
+    """Refuse an ``--out`` that would lose data or cannot be a results file (before anything runs)."""
+    if resume and overwrite:
+        raise ResultsError("--resume and --overwrite contradict each other: continue the file or replace it")
+    if os.path.isdir(path):
+        raise ResultsError(f"--out {path} is a directory; give a file name such as {os.path.join(path, 'run.jsonl')}")
+    if os.path.exists(path):
+        if not os.path.isfile(path):
+            raise ResultsError(f"--out {path} is not a regular file (a device or a pipe); give a file name")
+        if os.path.getsize(path) > 0 and not (resume or overwrite):
+            raise ResultsError(f"--out {path} already exists ({os.path.getsize(path)} bytes): add --resume to "
+                               f"continue it, or --overwrite to replace it and its sidecar")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise ResultsError(f"--out {path}: {parent} is not a directory")
+
+
+@contextmanager
+def no_sigint():
+    """Hold Ctrl-C (in the main thread of the main process) for the duration; it is delivered after."""
+    import threading
+
+    can = (hasattr(signal, "pthread_sigmask") and multiprocessing.current_process().name == "MainProcess"
+           and threading.current_thread() is threading.main_thread())
+    if can:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        if can:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def write_record(f, rec: dict) -> None:
+    """One record and its newline, flushed, with Ctrl-C held so the file never ends in half a line."""
+    with no_sigint():
+        f.write(json.dumps(rec) + "\n")
+        f.flush()
+
+
+class ResultsSink:
+    """The results file of one run: checks, resume, sidecar, ordered writes.
+
+    ``episodes``: episodes of the run (``0 .. episodes - 1``); ``resolved``: the resolved config (the
+    sidecar; on resume its ``created`` / ``resumed`` / ``run_name`` are carried over). After
+    :meth:`open`: ``done`` (records already in the file, episode < ``episodes``), :meth:`todo` (a lazy
+    iterator of the episodes to run, in order) and :attr:`remaining` (their number). With ``path=None``
+    nothing is written, but the episode bookkeeping is the same (a run without ``--out``).
+    """
+
+    def __init__(self, path: Optional[str], resolved: dict, *, episodes: int, resume: bool = False, overwrite: bool = False,
+                 problem: Optional[str] = None, seed: Optional[int] = None, logdir: Any = None):
+        self.path, self.resolved, self.episodes = path, resolved, int(episodes)
+        self.resume, self.overwrite, self.problem, self.seed, self.logdir = resume, overwrite, problem, seed, logdir
+        self.done: list[dict] = []
+        self._have: set[int] = set()
+        self._next = 0          # the next episode to write
+        self._pending: dict[int, dict] = {}
+        self._file = None
+
+    # -- opening ----------------------------------------------------------------------------------
+    def open(self) -> "ResultsSink":
+        if self.path is None:
+            return self
+        check_out_path(self.path, resume=self.resume, overwrite=self.overwrite)
+        side = sidecar_path(self.path)
+        if self.resume and os.path.exists(self.path) and os.path.getsize(self.path) > 0:
+            try:
+                old = read_sidecar(side)
+            except ConfigError as e:
+                raise ResultsError(f"--resume: {e}") from None
+            if old is None:
+                raise ResultsError(f"--resume: {self.path} has no resolved config {side}; cannot check it is the "
+                                   f"same run")
+            diffs = resume_mismatch(old, self.resolved)
+            if diffs:
+                raise ResultsError(f"--resume: {self.path} was written with other settings:\n  " + "\n  ".join(diffs))
+            recs = read_records(self.path, repair=True, problem=self.problem, seed=self.seed)
+            self.done = [r for r in recs if r["episode"] < self.episodes]
+            self.resolved["created"] = old.get("created", self.resolved.get("created"))
+            self.resolved["resumed"] = list(old.get("resumed", [])) + [now_iso()]
+            if old.get("run_name") and old.get("logdir") == self.logdir:
+                self.resolved["run_name"] = old["run_name"]
+        self._have = {r["episode"] for r in self.done}
+        self._advance()
+        parent = os.path.dirname(self.path)
+        try:
+            if parent:
+                os.makedirs(parent, exist_ok=True)
+            self.write_sidecar()
+            self._file = open(self.path, "a" if self.resume else "w")
+        except OSError as e:
+            raise ResultsError(f"--out {self.path}: cannot write ({e.strerror or e})") from None
+        return self
+
+    def write_sidecar(self) -> None:
+        """(Re)write the resolved config (e.g. once the TensorBoard run name is known)."""
+        if self.path is None:
+            return
+        try:
+            write_sidecar(sidecar_path(self.path), self.resolved)
+        except OSError as e:
+            raise ResultsError(f"--out {self.path}: cannot write its sidecar {sidecar_path(self.path)} "
+                               f"({e.strerror or e})") from None
+
+    # -- episodes ---------------------------------------------------------------------------------
+    @property
+    def remaining(self) -> int:
+        return self.episodes - len(self._have)
+
+    def todo(self) -> Iterator[int]:
+        """The episodes still to run, in order, generated lazily (``--episodes 10**9`` builds no list)."""
+        return (ep for ep in range(self.episodes) if ep not in self._have)
+
+    def _advance(self) -> None:
+        while self._next in self._have:
+            self._next += 1
+
+    # -- writing ----------------------------------------------------------------------------------
+    def put(self, rec: dict) -> list[dict]:
+        """Hand over a finished episode; returns the records written now (in episode order)."""
+        ep = rec["episode"]
+        if ep in self._have or ep in self._pending or not 0 <= ep < self.episodes:
+            raise ResultsError(f"{self.path}: episode {ep} was delivered twice or is not part of this run")
+        self._pending[ep] = rec
+        out = []
+        while self._next in self._pending:
+            with no_sigint():  # the line and the bookkeeping together: done is what the file holds
+                r = self._pending.pop(self._next)
+                try:
+                    if self._file is not None:
+                        write_record(self._file, r)
+                except OSError as e:
+                    raise ResultsError(f"--out {self.path}: cannot write episode {r['episode']} "
+                                       f"({e.strerror or e}); the episodes before it are in the file") from None
+                self.done.append(r)
+                self._have.add(self._next)
+                self._advance()
+                out.append(r)
+        return out
+
+    def close(self) -> None:
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass  # the failed write was already reported
+            self._file = None
