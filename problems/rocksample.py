@@ -514,6 +514,10 @@ def paper_budget(n: int, k: int) -> int:
     return 1350
 
 
+#: Largest n^2 * 2^k accepted (the models' tables grow with it: about 8 kB of peak memory per joint state).
+MAX_JOINT_STATES = 1_000_000
+
+
 @register("rocksample", options=(
     Option("n", int, 7, "grid side"),
     Option("k", int, 8, "number of rocks"),
@@ -530,6 +534,11 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
+    if k > 64 or n * n * 2 ** k > MAX_JOINT_STATES:  # before any allocation; both models' tables scale with it
+        size = n * n * 2 ** k if k <= 64 else f"{n * n} * 2^{k}"
+        raise ValueError(f"RockSample({n},{k}) has n^2 * 2^k = {size} joint states (position x rock "
+                         f"qualities), more than the budget of {MAX_JOINT_STATES} (problems.rocksample."
+                         f"MAX_JOINT_STATES; RS(11,11), 247,808, takes about 2 GB to build): choose a smaller n or k")
     if model == "unfactorised" and k > 14:
         raise ValueError(f"an unfactorised RockSample with k={k} has {n * n * 2 ** k + 1} states: use the "
                          f"factorised model")

@@ -252,11 +252,11 @@ def check_search_budget(model: Any, config: Any, budget: Optional[int] = None) -
                          f"is too large to represent; lower --delta or raise --epsilon") from None
     gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
     if est["noise"] > budget:
-        raise ValueError(f"delta={config.delta}, epsilon={config.epsilon} give a depth limit d_max={est['depth']}: "
-                         f"the search would draw {gib(est['noise'])} of selection noise per iteration "
-                         f"([d_max + 2, K={est['batch']}, U={model.num_actions}] float64), more than the budget of "
-                         f"{gib(budget)}; lower --delta, raise --epsilon or lower --batch (or raise the budget with "
-                         f"TORCHACT_SEARCH_MEMORY=8G)")
+        raise ValueError(f"the search would draw {gib(est['noise'])} of selection noise per iteration "
+                         f"([d_max + 2, K, U] float64 with depth limit d_max={est['depth']} from delta={config.delta}, "
+                         f"epsilon={config.epsilon}; batch K={est['batch']}; U={model.num_actions} actions), more than "
+                         f"the budget of {gib(budget)}; lower --delta, raise --epsilon or lower --batch (or raise the "
+                         f"budget with TORCHACT_SEARCH_MEMORY=8G)")
     if est["tree"] + est["noise"] > budget:
         raise ValueError(f"the search tree would hold {est['nodes']} nodes of {est['per_node']} bytes "
                          f"({gib(est['tree'])}; simulations + 1 + batch K={est['batch']} x U={model.num_actions}), more "

@@ -34,12 +34,16 @@ __all__ = [
     "GenerativeModel",
     "ModelError",
     "DENSE_FACTOR_LIMIT",
+    "MAX_ABS_C",
 ]
 
 #: Factors with more states than this are stored sparse at the tree's nodes.
 DENSE_FACTOR_LIMIT = 4096
 #: Tolerance on ``sum = 1`` for every probability column.
 PROB_TOL = 1e-4
+#: Largest |C| (a utility, in nats) accepted: ``ln C = log_softmax(C)`` and ``-gamma G`` stay finite in
+#: float32 and float64 (C = 1e308 overflows the softmax; beyond ~50 nats the softmax is one-hot anyway).
+MAX_ABS_C = 1e6
 
 TensorLike = Union[torch.Tensor, np.ndarray, Sequence]
 
@@ -291,7 +295,10 @@ class GenerativeModel:
         E: optional prior over actions ``[U]`` (used as ``ln E`` by planners that want it).
         absorbing: per factor, an optional bool mask ``[S_f]`` of absorbing states; by default it is
             derived from B for factors whose transition depends only on themselves (a state is
-            absorbing when every action keeps it there with probability 1).
+            absorbing when every action keeps it there with probability 1). A *static* factor, whose B
+            is the identity for every action (a context such as the tiger's side), is set aside: its
+            states never change, so none of them is absorbing (else every belief would be terminal).
+            A problem that means "absorbing" declares the mask.
         dtype: floating dtype of tables and beliefs.
         dense_limit: factors larger than this are held sparse in beliefs.
     """
@@ -360,6 +367,14 @@ class GenerativeModel:
                     raise ModelError(f"C[{m.name}]: expected shape ({m.size},), got {tuple(c.shape)}")
                 if torch.isnan(c).any():
                     raise ModelError(f"C[{m.name}]: NaN at index {int(torch.isnan(c).nonzero()[0])}")
+                if not torch.isfinite(c).all():
+                    i = int((~torch.isfinite(c)).nonzero()[0])
+                    raise ModelError(f"C[{m.name}]: non-finite value {float(c[i])} at index {i}; preferences are "
+                                     f"utilities in nats and must be finite (|C| <= {MAX_ABS_C:g})")
+                if (c.abs() > MAX_ABS_C).any():
+                    i = int(torch.argmax(c.abs()))
+                    raise ModelError(f"C[{m.name}]: value {float(c[i]):g} at index {i} exceeds |C| <= {MAX_ABS_C:g} "
+                                     f"nats; scale the preferences down (e.g. a smaller reward scale)")
             self.lnC.append(torch.log_softmax(c, 0))  # ln C, normalised per modality
 
         # D, E --------------------------------------------------------------------------------------
@@ -382,6 +397,8 @@ class GenerativeModel:
                 tab = self.B[f].table
                 stay = (tab.index == torch.arange(self.sizes[f]).view(1, -1, 1)) & (tab.prob > 0)
                 mask = ((tab.prob * stay).sum(-1) >= 1 - 1e-9).all(0)
+                if bool(mask.all()):  # a static factor: nothing moves, so "staying" says nothing
+                    mask = None
             else:
                 mask = None
             self.absorbing.append(mask if mask is not None and bool(mask.any()) else None)
@@ -411,6 +428,76 @@ class GenerativeModel:
         return d / d.sum()
 
     # ------------------------------------------------------------------------------------------
+    def is_static(self, f: int) -> bool:
+        """Whether factor ``f``'s B is the identity for every action (its state never changes)."""
+        c = self.B[f]
+        if c.parents != (f,):
+            return False
+        tab = c.table
+        stay = (tab.index == torch.arange(self.sizes[f]).view(1, -1, 1)) & (tab.prob > 0)
+        return bool(((tab.prob * stay).sum(-1) >= 1 - 1e-9).all())
+
+    def check_belief(self, belief: "Belief", what: str = "root belief") -> None:
+        """Raise :class:`ModelError` unless ``belief`` is a batch of beliefs of this model.
+
+        Checks, per factor (the message names the factor and the fault): the storage the model uses for
+        it (dense ``[B, S_f]``, or sparse ``(index, value)`` pairs ``[B, K_f]`` for factors larger than
+        ``dense_limit``, see :meth:`belief_from_dense`), the size, a floating dtype, finite non-negative
+        values, indices in ``[0, S_f)``, and every row summing to 1 within :data:`PROB_TOL`. A batch
+        of any size ``B >= 1`` is allowed; every factor must have the same batch.
+        """
+        if not isinstance(belief, Belief):
+            raise ModelError(f"{what}: expected a torchact Belief (see GenerativeModel.belief_from_dense), got "
+                             f"{type(belief).__name__}")
+        F = len(self.sizes)
+        if len(belief.val) != F or len(belief.idx) != F:
+            raise ModelError(f"{what}: has {len(belief.val)} factor marginals, the model has {F} factors "
+                             f"({', '.join(f.name for f in self.factors)})")
+        batch = None
+        for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
+            name, S = self.factors[f].name, self.sizes[f]
+            where = f"{what}, factor {name!r}"
+            if not isinstance(v, torch.Tensor) or v.dim() != 2:
+                shape = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+                raise ModelError(f"{where}: expected a [batch, {S if i is None else 'K'}] tensor, got {shape}")
+            if not v.is_floating_point():
+                raise ModelError(f"{where}: probabilities must be floating point, got {v.dtype}")
+            if batch is None:
+                batch = v.shape[0]
+            if v.shape[0] != batch or v.shape[0] < 1:
+                raise ModelError(f"{where}: batch {v.shape[0]}, the first factor's is {batch} (batch must be >= 1 "
+                                 f"and the same for every factor)")
+            if self.dense[f]:
+                if i is not None:
+                    raise ModelError(f"{where}: given sparse, but this model stores factor {name!r} (size {S}) "
+                                     f"dense; use model.belief_from_dense")
+                if v.shape[1] != S:
+                    raise ModelError(f"{where}: size {v.shape[1]}, the factor has {S} states")
+            else:
+                if i is None:
+                    raise ModelError(f"{where}: given dense, but this model stores factor {name!r} (size {S}) "
+                                     f"as (index, value) pairs; use model.belief_from_dense")
+                if not isinstance(i, torch.Tensor) or tuple(i.shape) != tuple(v.shape):
+                    shape = tuple(i.shape) if isinstance(i, torch.Tensor) else type(i).__name__
+                    raise ModelError(f"{where}: index shape {shape} differs from value shape {tuple(v.shape)}")
+                if i.is_floating_point() or i.dtype == torch.bool:
+                    raise ModelError(f"{where}: indices must be integers, got {i.dtype}")
+                bad = (i < 0) | (i >= S)
+                if bool(bad.any()):
+                    b, k = (int(x) for x in bad.nonzero()[0])
+                    raise ModelError(f"{where}: state index {int(i[b, k])} (row {b}) is outside [0, {S})")
+            if not bool(torch.isfinite(v).all()):
+                b, k = (int(x) for x in (~torch.isfinite(v)).nonzero()[0])
+                raise ModelError(f"{where}: non-finite value {float(v[b, k])} (row {b}, entry {k})")
+            if bool((v < 0).any()):
+                b, k = (int(x) for x in (v < 0).nonzero()[0])
+                raise ModelError(f"{where}: negative probability {float(v[b, k]):.6g} (row {b}, entry {k})")
+            sums = v.sum(1)
+            off = (sums - 1).abs() > PROB_TOL
+            if bool(off.any()):
+                b = int(off.nonzero()[0])
+                raise ModelError(f"{where}: row {b} sums to {float(sums[b]):.6g}, expected 1 (tolerance {PROB_TOL})")
+
     @property
     def num_actions(self) -> int:
         return len(self.actions)

@@ -52,15 +52,18 @@ from .model import Factor, GenerativeModel, Modality, Transition
 from .types import StepResult
 
 __all__ = ["PomdpError", "PomdpParseError", "PomdpSpec", "parse_pomdp", "load_pomdp", "build_model",
-           "PomdpEnv", "PROB_TOL", "MAX_CELLS"]
+           "PomdpEnv", "PROB_TOL", "MAX_CELLS", "MAX_COUNT", "MAX_FILE_BYTES"]
 
 #: Tolerance on ``sum = 1`` for every T row, O row and the start distribution.
 PROB_TOL = 1e-4
 #: Refuse a table whose entries cover more cells than this in all (a wildcard ``uniform`` over a huge
-#: space is dense by definition; such a file should be written sparsely).
+#: space is dense by definition; such a file should be written sparsely). ``identity`` counts its
+#: diagonal, and ``states x actions`` (one T row and one O row each) is checked against it in the preamble.
 MAX_CELLS = 10_000_000
-#: Largest count accepted for states / actions / observations.
-MAX_COUNT = 10_000_000
+#: Largest count accepted for states / actions / observations (each gets a list of labels).
+MAX_COUNT = 2_000_000
+#: Largest file read (``--pomdp /dev/zero`` must not read forever); a file is text, about 10 bytes a cell.
+MAX_FILE_BYTES = 256 * 2**20
 
 
 class PomdpError(ValueError):
@@ -89,7 +92,7 @@ _PREAMBLE = ("discount", "values", "states", "actions", "observations")
 _KEYWORDS = set(_PREAMBLE) | {"start", "T", "O", "R"}
 
 
-@dataclass
+@dataclass(slots=True)
 class _Tok:
     kind: str  # colon | star | number | name | eof
     text: str
@@ -127,6 +130,7 @@ class _Op:
     fixed: tuple[Optional[int], ...]  # per axis: an index, or None (free: wildcard or row/matrix axis)
     values: np.ndarray                # broadcastable to the free axes' sizes (size-1 where constant)
     line: int
+    diag: bool = False                # ``identity``: 1 on the cells whose last two indices agree (values unused)
 
 
 class _Table:
@@ -145,6 +149,8 @@ class _Table:
         """Per pattern of fixed axes: sorted keys and, per key, the last op (seq, value offset, strides)."""
         groups: dict[tuple[bool, ...], list[_Op]] = {}
         for op in self.ops:
+            if op.diag:
+                continue  # applied in query(), one comparison per identity entry
             groups.setdefault(tuple(f is not None for f in op.fixed), []).append(op)
         index = {}
         for pat, ops in groups.items():
@@ -201,12 +207,29 @@ class _Table:
             j = pos_c[hit]
             flat = offs[j] + (strides[j] * pts[hit]).sum(1)
             val[hit], seq[hit], line[hit] = buf[flat], seqs[j], lines[j]
+        for op in self.ops:
+            if not op.diag:
+                continue
+            hit = (pts[:, -1] == pts[:, -2]) & (op.seq > seq)
+            if op.fixed[0] is not None:
+                hit &= pts[:, 0] == op.fixed[0]
+            val[hit], seq[hit], line[hit] = 1.0, op.seq, op.line
         return val, seq, line
 
     def candidates(self) -> np.ndarray:
         """Every cell some op sets to a non-zero value, ``[Q, naxes]`` (unique, C order)."""
         chunks, single, total = [], [], 0
         for op in self.ops:
+            if op.diag:  # identity: the diagonal of one action, or of every action
+                acts = np.arange(self.sizes[0]) if op.fixed[0] is None else np.array([op.fixed[0]], dtype=np.int64)
+                r = self.sizes[-1]
+                total += len(acts) * r
+                if total > MAX_CELLS:
+                    raise PomdpError(f"{self.name}: the entries up to line {op.line} cover {total} cells in all (more "
+                                     f"than {MAX_CELLS}, 'identity' counting its diagonal); write a smaller model")
+                a, k = np.repeat(acts, r), np.tile(np.arange(r, dtype=np.int64), len(acts))
+                chunks.append(np.stack([a, k, k], 1))
+                continue
             v = np.asarray(op.values)
             if not (v != 0).any():
                 continue
@@ -236,7 +259,8 @@ class _Table:
 
     def depends_on(self, axis: int) -> bool:
         """Whether any op fixes ``axis`` or gives values varying along it."""
-        return any(op.fixed[axis] is not None or np.asarray(op.values).shape[axis] > 1 for op in self.ops)
+        return any(op.fixed[axis] is not None or np.asarray(op.values).shape[axis] > 1
+                   or (op.diag and axis >= len(self.axes) - 2) for op in self.ops)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -413,6 +437,9 @@ class _Parser:
                                   f"the preamble line(s) {', '.join(m + ':' for m in missing)} "
                                   f"(all five must precede start, T, O and R)", t.describe())
         self.S, self.A, self.Ob = (len(self.pre[k]) for k in ("states", "actions", "observations"))
+        if self.S * self.A > MAX_CELLS:  # T and O each need a row per (action, state): checked before any
+            raise PomdpError(f"{self.f}: {self.S} states x {self.A} actions = {self.S * self.A} rows of T (and of O), "
+                             f"more than MAX_CELLS = {MAX_CELLS} (torchact.pomdp_file.MAX_CELLS)")
 
     # -- references -------------------------------------------------------------------------------
     def ref(self, what: str, allow_star: bool = True) -> Optional[int]:
@@ -574,11 +601,11 @@ class _Parser:
             if not square:
                 self.fail(f"'uniform' or a {r} x {c} matrix ('identity' needs as many observations as states)")
             self.next()
-            # identity: the whole matrix set to 0 (one op), then its diagonal as r one-cell ops ranked just
-            # after it, so that together they override what came before and are overridden by what follows
+            # identity: the whole matrix set to 0 (one op), then its diagonal as one op ranked just after
+            # it, so that together they override what came before and are overridden by what follows
+            # (one op, not r: 'states: 9000000' with 'T: * identity' must not build 9e6 Python objects)
             self._emit(table, fixed, np.zeros((1, 1, 1)), line, "prob")
-            for k in range(r):
-                table.add(_Op(self.seq, (fixed[0], k, k), np.ones((1, 1, 1)), line))
+            table.add(_Op(self.seq, (fixed[0], None, None), np.ones((1, 1, 1)), line, diag=True))
             self.seq += 1
             return
         vals = self.numbers(r * c, f"'uniform'{', identity' if square else ''} or a {r} x {c} matrix")
@@ -640,10 +667,17 @@ def parse_pomdp(text: str, filename: str = "<string>", *, tol: float = PROB_TOL)
 def load_pomdp(path: str, *, tol: float = PROB_TOL) -> PomdpSpec:
     """Read and parse a ``.pomdp`` file."""
     try:
-        with open(path, "r", encoding="utf-8", errors="strict") as fh:
-            text = fh.read()
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)  # bounded: /dev/zero or a huge file is refused, not read
     except OSError as e:
-        raise PomdpError(f"{path}: cannot read the file ({e.strerror})") from None
+        raise PomdpError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise PomdpError(f"{path}: larger than {MAX_FILE_BYTES} bytes (torchact.pomdp_file.MAX_FILE_BYTES); "
+                         f"not read further")
+    if b"\0" in data:
+        raise PomdpError(f"{path}: not a text file (a NUL byte at byte {data.index(0)})")
+    try:
+        text = data.decode("utf-8", errors="strict")
     except UnicodeDecodeError as e:
         raise PomdpError(f"{path}: not a UTF-8 text file (byte {e.start})") from None
     return parse_pomdp(text, os.fspath(path), tol=tol)
