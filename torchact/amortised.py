@@ -206,6 +206,11 @@ class AmortisedEFE:
             g = g + self.own_weight * efe(model, parent, actions, child).to(torch.float64)
         return g
 
+    def check_search(self, config: Any) -> None:
+        """Refuse a search whose ``delta`` differs from the one the targets were generated with (the
+        runner calls this once the search config is known)."""
+        check_delta(self.meta, getattr(config, "delta", None), path=f"checkpoint {self.meta.get('path', '?')!r}")
+
     def __repr__(self) -> str:
         src = self.meta.get("path")
         return f"AmortisedEFE(target={self.target!r}{', path=' + repr(src) if src else ''})"
@@ -268,6 +273,22 @@ def save_checkpoint(path: Union[str, Path], net: ValueNet, *, target: str, probl
     return meta
 
 
+#: metadata a checkpoint must carry (key -> the sub-keys read from it)
+_META_KEYS = {"format": (), "target": (), "architecture": ("class", "hidden", "embed"), "features": ("max_depth",),
+              "problem": ("name", "params"), "model": (), "model_fingerprint": (), "search": ()}
+
+
+def _load_failure(e: BaseException) -> str:
+    """What went wrong in ``torch.load``, without torch's advice to retry with ``weights_only=False`` (which
+    would execute whatever the file holds: never the right advice for a file that is not ours)."""
+    text = str(e)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0]
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "weights_only" not in ln]
+    detail = lines[0] if lines else ""
+    return f"{type(e).__name__}{': ' + detail[:200] if detail else ''}"
+
+
 def _read(path: Union[str, Path]) -> tuple[dict, dict]:
     path = Path(path)
     if not path.is_file():
@@ -275,13 +296,36 @@ def _read(path: Union[str, Path]) -> tuple[dict, dict]:
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise CheckpointError(f"{str(path)!r} is not a loadable torchact checkpoint: {e}") from e
+        raise CheckpointError(f"{str(path)!r} is not a loadable torchact checkpoint ({_load_failure(e)}); "
+                              f"checkpoints are written by python -m train.amortised") from None
     if not isinstance(blob, dict) or "state_dict" not in blob or "meta_json" not in blob:
         raise CheckpointError(f"{str(path)!r} is not a torchact amortised checkpoint (no state_dict/meta_json)")
-    meta = json.loads(blob["meta_json"])
+    try:
+        meta = json.loads(blob["meta_json"])
+    except (TypeError, ValueError):
+        raise CheckpointError(f"{str(path)!r}: its metadata (meta_json) is not a JSON string") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{str(path)!r}: its metadata is a JSON {type(meta).__name__}, not an object")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{str(path)!r}: checkpoint format {meta.get('format')!r}, this library reads {FORMAT!r}")
+    missing = [k for k in _META_KEYS if k not in meta]
+    missing += [f"{k}.{kk}" for k, sub in _META_KEYS.items() if k in meta for kk in sub
+                if not isinstance(meta[k], dict) or kk not in meta[k]]
+    if missing:
+        raise CheckpointError(f"{str(path)!r}: its metadata lacks {', '.join(missing)} (not written by this "
+                              f"library's save_checkpoint)")
+    if not isinstance(blob["state_dict"], dict):
+        raise CheckpointError(f"{str(path)!r}: state_dict is a {type(blob['state_dict']).__name__}, not a dict")
     return blob["state_dict"], meta
+
+
+def check_delta(meta: dict, delta: Optional[float], *, path: str = "checkpoint") -> None:
+    """Raise :class:`CheckpointError` if the targets were generated at another ``delta`` than the search's."""
+    s = meta.get("search", {})
+    if delta is not None and isinstance(s, dict) and "delta" in s and abs(float(s["delta"]) - float(delta)) > 1e-12:
+        raise CheckpointError(f"{path}: targets were generated with delta={s['delta']}, the search uses "
+                              f"delta={delta}; the target (a discounted subtree mean) would mean something else "
+                              f"(run with --delta {s['delta']}, or train at this delta)")
 
 
 def check_fit(meta: dict, problem: Any, *, path: str = "checkpoint", max_depth: Optional[int] = None,
@@ -308,10 +352,7 @@ def check_fit(meta: dict, problem: Any, *, path: str = "checkpoint", max_depth: 
     layout = FeatureLayout.for_model(problem.model, meta["features"]["max_depth"])
     if layout != FeatureLayout.from_dict(meta["features"]):
         raise CheckpointError(f"{path}: feature layout {meta['features']} does not fit this model ({layout})")
-    s = meta.get("search", {})
-    if delta is not None and "delta" in s and abs(float(s["delta"]) - float(delta)) > 1e-12:
-        raise CheckpointError(f"{path}: targets were generated with delta={s['delta']}, the search uses "
-                              f"delta={delta}; the target (a discounted subtree mean) would mean something else")
+    check_delta(meta, delta, path=path)
 
 
 def load_checkpoint(path: Union[str, Path], problem: Any = None, *, delta: Optional[float] = None) -> AmortisedEFE:
@@ -322,10 +363,13 @@ def load_checkpoint(path: Union[str, Path], problem: Any = None, *, delta: Optio
     arch = meta["architecture"]
     if arch.get("class") != "ValueNet":
         raise CheckpointError(f"{str(path)!r}: unknown architecture {arch.get('class')!r}")
-    net = ValueNet(FeatureLayout.from_dict(meta["features"]), hidden=arch["hidden"], embed=arch["embed"])
+    try:
+        net = ValueNet(FeatureLayout.from_dict(meta["features"]), hidden=arch["hidden"], embed=arch["embed"])
+    except (TypeError, KeyError, ValueError) as e:
+        raise CheckpointError(f"{str(path)!r}: its metadata does not describe a network ({type(e).__name__}: {e})") from None
     try:
         net.load_state_dict(state)
-    except RuntimeError as e:
+    except (RuntimeError, TypeError, KeyError) as e:
         raise CheckpointError(f"{str(path)!r}: weights do not match the architecture in its metadata: {e}") from e
     meta["path"] = str(path)
     return AmortisedEFE(net, target=meta["target"], own_weight=float(meta.get("own_weight", 1.0)), meta=meta)
