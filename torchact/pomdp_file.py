@@ -668,7 +668,9 @@ def load_pomdp(path: str, *, tol: float = PROB_TOL) -> PomdpSpec:
     """Read and parse a ``.pomdp`` file."""
     try:
         with open(path, "rb") as fh:
-            data = fh.read(MAX_FILE_BYTES + 1)  # bounded: /dev/zero or a huge file is refused, not read
+            data = fh.read(1 << 16)
+            if b"\0" not in data:  # bounded: /dev/zero or a huge file is refused, not read to the end
+                data += fh.read(max(0, MAX_FILE_BYTES + 1 - len(data)))
     except OSError as e:
         raise PomdpError(f"{path}: cannot read the file ({e.strerror or e})") from None
     if len(data) > MAX_FILE_BYTES:
@@ -776,7 +778,8 @@ def build_model(spec: PomdpSpec, *, reward_scale: float = 1.0, dtype: torch.dtyp
         Rtab, rdet = imap, True
     else:
         Rtab, rdet = _coo((U, K, S), (ra, rk, rs), rp, dtype), False
-    utilities = reward_scale * values  # C = scale * reward, ln C = log_softmax(scale * reward)
+    with np.errstate(over="ignore"):  # an overflow is reported by the model's check of C, naming C[reward]
+        utilities = reward_scale * values  # C = scale * reward, ln C = log_softmax(scale * reward)
     mods = [
         Modality("observation", Ob, Atab, (0,), C=None, labels=list(spec.observations)),
         Modality("reward", K, Rtab, (0,), C=utilities, pre_action=True, deterministic=rdet,
