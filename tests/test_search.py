@@ -164,12 +164,61 @@ def test_root_rules_and_depth_limit():
         assert res.action == int(torch.argmax(res.policy))
 
 
+def _check_sums_relative(tree, rel=1e-9):
+    """Path integration's sums, with a tolerance relative to their size (a sum of ~1e4 G values carries
+    ~1e-12 relative rounding: an absolute 1e-9 fails once enough simulations fit in the budget)."""
+    n = tree.num_nodes
+    for v in range(n):
+        ch = tree.children[v]
+        kids = ch[ch != UNVISITED]
+        gk = float(tree.G_sum[kids].sum()) if kids.numel() else 0.0
+        if v == 0:
+            assert float(tree.G_sum[0]) == pytest.approx(gk, rel=rel, abs=1e-9)
+        elif not bool(tree.terminal[v]):
+            assert float(tree.G_sum[v]) == pytest.approx(float(tree.G_delta[v]) + gk, rel=rel, abs=1e-9)
+
+
 def test_time_budget_and_growth():
     m = tmaze()
-    cfg = SearchConfig(simulations=None, seconds=0.2, batch=8, delta=0.9, epsilon=0.1)
+    # a time budget alone: it stops (how many simulations fit depends on the machine)
+    cfg = SearchConfig(simulations=None, seconds=0.05, batch=8, delta=0.9, epsilon=0.1)
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
     assert res.stats["simulations"] > 0 and res.stats["seconds"] < 2.0
-    check_invariants(res.tree, cfg)
+    _check_sums_relative(res.tree)
+    # a fixed simulation budget under a loose time budget: the same tree on any machine
+    cfg = SearchConfig(simulations=6000, seconds=120.0, batch=8, delta=0.9, epsilon=0.1)
+    res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
+    assert res.stats["simulations"] == 6000
+    _check_sums_relative(res.tree)
+    assert float(res.tree.visits[0]) == 6000
+
+
+def test_tree_grows_past_its_capacity():
+    from torchact.tree import NO_PARENT, Tree
+
+    m = tmaze()
+    cfg = SearchConfig(simulations=40, batch=4, delta=0.9)
+    res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
+    t = res.tree
+    n, cap = t.num_nodes, t.capacity
+    fields = ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node", "G_delta",
+              "terminal", "prior", "n_allowed")
+    before = {k: getattr(t, k)[:n].clone() for k in fields}
+    beliefs = [v[:n].clone() for v in t.bval]
+    t.ensure_capacity(cap + 1)  # one past: it doubles
+    assert t.capacity == 2 * cap
+    for k in fields:
+        assert getattr(t, k).shape[0] == 2 * cap
+        assert torch.equal(getattr(t, k)[:n], before[k]), k
+    assert torch.equal(t.parent[cap:], torch.full((cap,), NO_PARENT))
+    assert bool((t.children[cap:] == UNVISITED).all()) and bool((t.n_allowed[cap:] == m.num_actions).all())
+    assert all(torch.equal(v[:n], b) for v, b in zip(t.bval, beliefs))
+    t.ensure_capacity(5 * cap)  # far past: exactly what is asked
+    assert t.capacity == 5 * cap
+    check_invariants(t, cfg)
+    empty = Tree.empty(m, 8)
+    empty.ensure_capacity(9)
+    assert empty.capacity == 16 and empty.bval[0].shape == (16, m.sizes[0])
 
 
 def test_heuristic_prior_orders_and_forbids():
