@@ -48,6 +48,8 @@ from . import Option, Problem, register
 
 FORWARD, LEAF = 0, 1  # the paper's actions "1" and "2"
 ACTIONS = ("1-forward", "2-leaf")
+#: Largest depth D accepted (2D + 1 states; the paper's figures use D <= 1000): checked before allocation.
+MAX_DEPTH = 100_000
 
 
 class BinaryTreeSpec:
@@ -56,6 +58,9 @@ class BinaryTreeSpec:
     def __init__(self, D: int):
         if not isinstance(D, (int, np.integer)) or D < 1:
             raise ValueError(f"binary tree depth D must be a positive integer, got {D!r}")
+        if D > MAX_DEPTH:
+            raise ValueError(f"binary tree depth D={D} gives {2 * D + 1} states, more than the budget of D <= "
+                             f"{MAX_DEPTH} (problems.binary_tree.MAX_DEPTH)")
         self.D = int(D)
         self.num_states = 2 * self.D + 1
         self.optimal = 2 * self.D
