@@ -216,6 +216,20 @@ class _Table:
             val[hit], seq[hit], line[hit] = 1.0, op.seq, op.line
         return val, seq, line
 
+    def check_cells(self) -> None:
+        """Count the cells the entries cover (no allocation) and refuse more than :data:`MAX_CELLS`, so
+        that a file whose O is too large is refused before its T is materialised."""
+        total = 0
+        for op in self.ops:
+            if op.diag:
+                total += (self.sizes[0] if op.fixed[0] is None else 1) * self.sizes[-1]
+            elif (np.asarray(op.values) != 0).any():
+                total += int(np.prod([self.sizes[a] for a, f in enumerate(op.fixed) if f is None]))
+            if total > MAX_CELLS:
+                raise PomdpError(f"{self.name}: the entries up to line {op.line} cover {total} cells in all (more "
+                                 f"than {MAX_CELLS}, torchact.pomdp_file.MAX_CELLS, 'identity' counting its "
+                                 f"diagonal); write the table sparsely or the model smaller")
+
     def candidates(self) -> np.ndarray:
         """Every cell some op sets to a non-zero value, ``[Q, naxes]`` (unique, C order)."""
         chunks, single, total = [], [], 0
@@ -630,6 +644,8 @@ class _Parser:
                                  f"{'before start and ' if t.text != 'start' else ''}before every T, O and R entry")
             else:
                 self.fail("an entry 'T:', 'O:' or 'R:'")
+        T.check_cells()
+        O.check_cells()
         Tc = self._resolve(T, "T", lambda k: f"action {self.pre['actions'][k[0]]!r}, state {self.pre['states'][k[1]]!r}")
         Oc = self._resolve(O, "O", lambda k: f"action {self.pre['actions'][k[0]]!r}, next state "
                                               f"{self.pre['states'][k[1]]!r}")
