@@ -431,3 +431,24 @@ def test_pomdp_file_read_is_bounded(tmp_path, monkeypatch):
     f.write_text("# " + "x" * 2000 + "\n")
     with pytest.raises(pf.PomdpError, match="larger than 1000 bytes"):
         pf.load_pomdp(str(f))
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--epochs", "0"], "--epochs must be a positive integer"),
+    (["--delta", "0.999999999"], "selection noise per iteration"),
+    (["--hidden", "0"], "give positive widths"),
+    (["--data", "GARBAGE"], "is not a torchact dataset (UnpicklingError"),
+    (["--out", "DIR"], "is a directory"),
+])
+def test_train_cli_errors_are_one_line(tmp_path, capsys, extra, message):
+    from train.amortised import main as train_main
+
+    garbage = tmp_path / "g.pt"
+    garbage.write_bytes(bytes(np.random.default_rng(2).integers(0, 256, 300, dtype=np.uint8)))
+    extra = [{"GARBAGE": str(garbage), "DIR": str(tmp_path)}.get(a, a) for a in extra]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        train_main(["--out", str(tmp_path / "ck.pt"), "--episodes", "1", "--sims", "4", "--epochs", "1", "--quiet",
+                    *extra])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err and "Traceback" not in err and "weights_only" not in err

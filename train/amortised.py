@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ import torch
 
 import problems as problem_registry
 from torchact.amortised import TARGETS, ValueNet, save_checkpoint
+from torchact.config import check_search_budget
 from torchact.search import SearchConfig
 
 from .data import NodeData, generate
@@ -189,6 +191,18 @@ def search_config(problem, args) -> SearchConfig:
     return SearchConfig(**kw)
 
 
+def _load_data(parser: argparse.ArgumentParser, path: str) -> NodeData:
+    """A cached dataset, or one ``error:`` line naming the file (never torch's weights_only advice)."""
+    from torchact.amortised import _load_failure
+
+    try:
+        return NodeData.from_dict(torch.load(path, map_location="cpu", weights_only=True))
+    except FileNotFoundError:
+        parser.error(f"dataset {path!r} does not exist")
+    except Exception as e:  # noqa: BLE001 - any unpickling or layout failure is a bad file
+        parser.error(f"dataset {path!r} is not a torchact dataset ({_load_failure(e)})")
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
@@ -203,16 +217,30 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
+    for name in ("episodes", "epochs", "batch_size", "embed"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if not 0 < args.holdout < 1:
+        parser.error(f"--holdout must be in (0, 1), got {args.holdout}")
+    if args.horizon < 0 or args.n_min < 1:
+        parser.error("--horizon must be >= 0 and --n-min >= 1")
+    if not (math.isfinite(args.lr) and args.lr > 0) or not math.isfinite(args.explore) or not 0 <= args.explore <= 1:
+        parser.error("--lr must be a finite number > 0 and --explore in [0, 1]")
+    if os.path.isdir(args.out):
+        parser.error(f"--out {args.out} is a directory; give a checkpoint file name")
     try:
         problem = problem_registry.make(args.problem, **popts)
         config = search_config(problem, args)
+        check_search_budget(problem.model, config)  # depth from delta/eps, batch, nodes (torchact.config)
         hidden = tuple(int(h) for h in args.hidden.split(",") if h)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"--hidden {args.hidden!r}: give positive widths, e.g. 128,128")
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     show = not args.quiet
     t0 = time.perf_counter()
     if args.data and Path(args.data).is_file():
-        data = NodeData.from_dict(torch.load(args.data, weights_only=True))
+        data = _load_data(parser, args.data)
         gen_seconds = 0.0
     else:
         data = generate(problem, config, episodes=args.episodes, seed=args.seed, n_min=args.n_min,
@@ -223,7 +251,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             Path(args.data).parent.mkdir(parents=True, exist_ok=True)
             torch.save(data.to_dict(), args.data)
     for extra in args.also_data:
-        more = NodeData.from_dict(torch.load(extra, weights_only=True))
+        more = _load_data(parser, extra)
         if more.layout != data.layout:
             parser.error(f"--also-data {extra}: feature layout {more.layout} differs from {data.layout}")
         more.episode = more.episode + int(data.episode.max()) + 1
