@@ -234,6 +234,13 @@ def test_workers_under_sigint_print_the_summary_and_keep_whole_episodes(tmp_path
     recs = _lines(out)
     assert f"summary: {len(recs)} episodes" in stdout
     assert [r["episode"] for r in recs] == list(range(len(recs)))
+    # resume with workers: no episode lost or duplicated, the same records as one uninterrupted run
+    total = len(recs) + 4
+    assert main([*FAST, "--episodes", str(total), "--workers", "2", "--threads", "1", "--out", str(out),
+                 "--resume"]) == 0
+    ref = tmp_path / "ref.jsonl"
+    assert main([*FAST, "--episodes", str(total), "--out", str(ref)]) == 0
+    assert _untimed(_lines(out)) == _untimed(_lines(ref))
 
 
 # ---------------------------------------------------------------------------------------------------
