@@ -29,7 +29,6 @@ import os
 import signal
 import sys
 from collections import OrderedDict
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable, Iterator, Optional, Sequence
@@ -40,7 +39,7 @@ import problems as problem_registry
 
 from .agent import EpisodeRecord, run_episode
 from .config import ConfigError, check_search_budget, config_defaults, environment_info, load_config_file, now_iso
-from .results import ResultsError, ResultsSink, check_out_path, no_sigint, read_records, write_record
+from .results import ResultsError, ResultsSink, check_out_path, no_sigint, read_records, write_record  # noqa: F401
 from .evaluators import make_evaluator
 from .planners import make_planner, planner_names
 from .search import SearchConfig
