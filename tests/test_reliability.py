@@ -282,6 +282,10 @@ def _pomdp(tmp_path, text) -> str:
     (["--pomdp", "STATESxACTIONS"], "1500000 states x 10 actions = 15000000 rows"),
     (["--config", "BINARY"], "is not UTF-8 text"),
     (["--config", "DIR"], "is a directory"),
+    (["--logdir", "/dev/full"], "--logdir /dev/full: cannot write TensorBoard events"),
+    (["--plot-tree", "/dev/full/x.png"], "--plot-tree /dev/full/x.png: cannot write it"),
+    (["--threads", "100000"], "--threads 100000: at most"),
+    (["--workers", "100000", "--episodes", "2"], "--workers 100000: at most"),
 ])
 def test_probe_is_one_error_line(tmp_path, capsys, argv, message):
     subst = {"DIR": str(tmp_path), "BINARY": str(tmp_path / "b.toml")}

@@ -56,6 +56,9 @@ USAGE = 2
 MAX_SEED = 2**64 - 1
 #: bound on --gamma and --kappa: they multiply G (and ln E); beyond this, -gamma G overflows to -inf
 MAX_PRECISION = 1e6
+#: bound on --workers and --threads: every worker is a process that imports torch (~0.3 GB), every thread a
+#: torch pool thread (--threads 100000 could not start its threads)
+MAX_PARALLEL = max(8, 4 * (os.cpu_count() or 1))
 
 
 class UsageError(Exception):
@@ -285,6 +288,11 @@ def parse_args(argv: Sequence[str], *, raise_errors: bool = False) -> tuple[RunP
         parser.error("--resume needs --out FILE.jsonl (the file to continue)")
     if args.overwrite and not args.out:
         parser.error("--overwrite needs --out FILE.jsonl (the file to replace)")
+    for flag, v in (("--workers", args.workers), ("--threads", args.threads)):
+        if v is not None and v > MAX_PARALLEL:
+            why = ("each worker is a process importing torch, ~0.3 GB" if flag == "--workers" else
+                   "torch starts a pool thread for each")
+            parser.error(f"{flag} {v}: at most {MAX_PARALLEL} (4 x the {os.cpu_count()} cores, at least 8; {why})")
     if args.seed + args.episodes - 1 > MAX_SEED:
         parser.error(f"--seed {args.seed} with {args.episodes} episodes: the last episode's seed "
                      f"{args.seed + args.episodes - 1} is above {MAX_SEED}, the largest torch takes")
@@ -589,8 +597,15 @@ class Runner:
         n_todo = sink.remaining
         self.step = sum(r["steps"] for r in done)
         if a.logdir:
-            self._open_logger(resolved, resumed=bool(done))
-            sink.write_sidecar()  # now with the run name
+            try:
+                self._open_logger(resolved, resumed=bool(done))
+            except OSError as e:
+                sink.close()
+                self.parser.error(f"--logdir {a.logdir}: cannot write TensorBoard events ({e.strerror or e})")
+            try:
+                sink.write_sidecar()  # now with the run name
+            except ResultsError as e:
+                self.parser.error(str(e))
         if a.threads is not None and a.workers == 1:
             torch.set_num_threads(a.threads)
         if not a.quiet:
@@ -679,6 +694,20 @@ def _ignore_sigint() -> Callable[[], None]:
     return lambda: signal.signal(signal.SIGINT, old)
 
 
+def _check_writable(path: str, flag: str) -> None:
+    """Raise ValueError unless ``path`` can be created or written (a file made by the check is removed)."""
+    existed = os.path.exists(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a directory")
+    try:
+        with open(path, "ab"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot write it ({e.strerror or e})") from None
+    if not existed:
+        os.remove(path)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -687,9 +716,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         build_parser(None).error(str(e))
     try:
         built = build(args)
-        if getattr(args, "plot_tree", None):  # matplotlib and the file type, checked before the run
+        if getattr(args, "plot_tree", None):  # matplotlib, the file type and that it can be written, before the run
             from .viz import LastTreePlot
             LastTreePlot(args.plot_tree)
+            _check_writable(args.plot_tree, "--plot-tree")
     except (ValueError, TypeError, ImportError, OSError) as e:  # ModelError, ConfigError, CheckpointError too
         parser.error(str(e) or type(e).__name__)
     except MemoryError:

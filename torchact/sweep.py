@@ -368,6 +368,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = build_parser()
     sw, base = p.parse_known_args(argv)
     try:
+        if sw.workers > runner.MAX_PARALLEL:
+            raise SweepError(f"--workers {sw.workers}: at most {runner.MAX_PARALLEL} (each worker is a process "
+                             f"importing torch, ~0.3 GB)")
         grid = parse_grid(sw.grid)
         if sw.backend != "ray" and (sw.ray_address is not None):
             raise SweepError("--ray-address needs --backend ray")
