@@ -214,7 +214,9 @@ SEARCH_MEMORY_BUDGET = 2 * 2**30
 def search_memory(model: Any, config: Any) -> dict[str, int]:
     """An estimate, in bytes, of what one AcT search allocates before it can grow (torchact.search):
 
-    ``noise``: the per-iteration Gumbel draws ``[d_max + 2, K, U]`` float64; ``tree``: the preallocated
+    ``noise``: the per-iteration Gumbel draws ``[d_max + 2, K, U]`` float64 at their peak, three arrays of
+    that size (the uniform draw and the temporaries of ``-log(-log u)``; measured on the T-maze at
+    delta = 0.999999: +1.49 GB of peak memory for a 0.47 GB array, 3.2x); ``tree``: the preallocated
     tree, ``(simulations or 4096) + 1 + K U`` nodes, each with 9 int64/float64 fields, a bool, the
     ``[U]`` children and prior rows and its belief (``S_f`` numbers per dense factor, a pair per sparse one).
     Also returns the sizes it used (``depth``, ``batch``, ``nodes``).
@@ -226,8 +228,9 @@ def search_memory(model: Any, config: Any) -> dict[str, int]:
     item = torch_itemsize(model.dtype)
     belief = sum(int(S) * item if dense else 16 for S, dense in zip(model.sizes, model.dense))
     per_node = 9 * 8 + 1 + 16 * U + belief
-    return {"noise": (depth + 2) * K * U * 8, "tree": nodes * per_node, "depth": depth, "batch": K, "nodes": nodes,
-            "per_node": per_node}
+    array = (depth + 2) * K * U * 8
+    return {"noise": 3 * array, "noise_array": array, "tree": nodes * per_node, "depth": depth, "batch": K,
+            "nodes": nodes, "per_node": per_node}
 
 
 def torch_itemsize(dtype: Any) -> int:
@@ -252,11 +255,11 @@ def check_search_budget(model: Any, config: Any, budget: Optional[int] = None) -
                          f"is too large to represent; lower --delta or raise --epsilon") from None
     gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
     if est["noise"] > budget:
-        raise ValueError(f"the search would draw {gib(est['noise'])} of selection noise per iteration "
+        raise ValueError(f"the search would draw {gib(est['noise_array'])} of selection noise per iteration "
                          f"([d_max + 2, K, U] float64 with depth limit d_max={est['depth']} from delta={config.delta}, "
-                         f"epsilon={config.epsilon}; batch K={est['batch']}; U={model.num_actions} actions), more than "
-                         f"the budget of {gib(budget)}; lower --delta, raise --epsilon or lower --batch (or raise the "
-                         f"budget with TORCHACT_SEARCH_MEMORY=8G)")
+                         f"epsilon={config.epsilon}; batch K={est['batch']}; U={model.num_actions} actions), "
+                         f"{gib(est['noise'])} at its peak, more than the budget of {gib(budget)}; lower --delta, raise "
+                         f"--epsilon or lower --batch (or raise the budget with TORCHACT_SEARCH_MEMORY=8G)")
     if est["tree"] + est["noise"] > budget:
         raise ValueError(f"the search tree would hold {est['nodes']} nodes of {est['per_node']} bytes "
                          f"({gib(est['tree'])}; simulations + 1 + batch K={est['batch']} x U={model.num_actions}), more "
