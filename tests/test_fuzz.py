@@ -5,8 +5,12 @@ Every example must end in success or in one ``error:`` line with exit status 2: 
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
+import os
+import shutil
+import tempfile
 import time
 
 import pytest
@@ -49,6 +53,13 @@ FLAGS = {
     "--context": ["left", "right", "random", "up"],
 }
 SIMS = ["1", "2", "4", "0", "-1", str(10**9), "x", "1e3"]
+#: results paths: new, existing results, another file, a device, a directory, a missing directory
+_TMP = tempfile.mkdtemp(prefix="torchact_fuzz_")
+atexit.register(shutil.rmtree, _TMP, ignore_errors=True)
+with open(os.path.join(_TMP, "model.pomdp"), "w") as _f:
+    _f.write("discount: 0.9\n")
+OUTS = [os.path.join(_TMP, "r.jsonl"), os.path.join(_TMP, "model.pomdp"), "/dev/full", _TMP,
+        os.path.join(_TMP, "new", "r.jsonl"), os.path.join(_TMP, "r.jsonl.config.json")]
 
 
 @st.composite
@@ -56,6 +67,9 @@ def argvs(draw):
     argv = [draw(st.sampled_from(["tmaze", "tmaze", "nosuch", "binary_tree"]))]
     for flag in draw(st.lists(st.sampled_from(sorted(FLAGS)), max_size=6, unique=True)):
         argv += [flag, draw(st.sampled_from(FLAGS[flag]))]
+    if draw(st.integers(0, 2)) == 0:  # results files, resumed or replaced
+        argv += ["--out", draw(st.sampled_from(OUTS))]
+        argv += draw(st.sampled_from([[], [], ["--resume"], ["--overwrite"], ["--resume", "--overwrite"]]))
     argv += ["--sims", draw(st.sampled_from(SIMS)), "--quiet"]  # a finite simulation budget, always
     if draw(st.booleans()):
         argv += ["--greedy"]
