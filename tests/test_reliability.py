@@ -82,6 +82,7 @@ def test_out_onto_a_pomdp_file_refuses(tmp_path, capsys):
     (lambda t: t + "\n" + t.splitlines(keepends=True)[0], "line 4 is empty"),
     (lambda t: t.replace('"problem": "tmaze"', '"problem": "rocksample"', 1), "line 1 is a record of problem 'rocksample'"),
     (lambda t: t + "garbage without newline", "has no newline, but it is not the start of a record"),
+    (lambda t: t + '{"problem": "tmaze", "episode": 3, "seed": 3}\n', "line 4 (episode 3) is not a complete episode"),
 ])
 def test_resume_refuses_naming_the_line(run3, capsys, edit, message):
     run3.write_text(edit(run3.read_text()))

@@ -30,6 +30,10 @@ from .config import ConfigError, now_iso, read_sidecar, resume_mismatch, sidecar
 __all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record"]
 
 
+#: what the summary reads from every record (a line without them cannot be resumed)
+RECORD_NUMBERS = ("steps", "return", "discounted_return", "simulations", "seconds")
+
+
 class ResultsError(ValueError):
     """A results file that cannot be written or continued (the message names the file, line and fault)."""
 
@@ -94,6 +98,10 @@ def read_records(path: str, *, repair: bool = False, problem: Optional[str] = No
         if not isinstance(ep, int) or isinstance(ep, bool) or ep < 0:
             raise ResultsError(f"{path}: line {i + 1} is not an episode record (a JSON object with an integer "
                                f"'episode' >= 0): {_show(line)}")
+        missing = [k for k in RECORD_NUMBERS if not isinstance(rec.get(k), (int, float)) or isinstance(rec.get(k), bool)]
+        if missing:
+            raise ResultsError(f"{path}: line {i + 1} (episode {ep}) is not a complete episode record: no number "
+                               f"for {', '.join(missing)}")
         if problem is not None and rec.get("problem") != problem:
             raise ResultsError(f"{path}: line {i + 1} is a record of problem {rec.get('problem')!r}, this run is "
                                f"{problem!r}")
