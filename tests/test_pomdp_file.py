@@ -11,6 +11,7 @@ import torch
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from torchact.efe import efe, propagate
+from torchact.model import ModelError
 from torchact.pomdp_file import (PomdpEnv, PomdpError, PomdpParseError, build_model, load_pomdp, parse_pomdp,
                                  reward_distribution)
 
@@ -386,7 +387,11 @@ def test_fuzz_mutated_files(text):
         spec = parse_pomdp(text, "fuzz.pomdp")
     except PomdpError:
         return
-    model = build_model(spec)  # a file the parser accepts builds a valid model
+    try:
+        model = build_model(spec)  # a file the parser accepts builds a valid model ...
+    except ModelError as e:  # ... or is refused with the fault named (rewards too large for finite C)
+        assert "C[reward]" in str(e)
+        return
     assert model.num_states == spec.num_states
     env = PomdpEnv(spec)
     env.reset(0)

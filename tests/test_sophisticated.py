@@ -318,3 +318,15 @@ def test_cli_search_flag(tmp_path, capsys):
     assert cfg["search"]["search"] == "sophisticated" and cfg["search"]["absorbing"] == "continue"
     with pytest.raises(SystemExit):
         main(["tmaze", "--search", "nope"])
+
+
+@pytest.mark.parametrize("kind", ["paper", "sophisticated"])
+def test_search_refuses_a_bad_root_belief(kind):
+    from torchact.model import Belief, ModelError
+    m = tmaze()
+    bad = [Belief([torch.full((1, 8), 0.2, dtype=torch.float64)], [None]),       # sums to 1.6
+           Belief([torch.full((1, 7), 1 / 7, dtype=torch.float64)], [None])]     # wrong size
+    for b in bad:
+        with pytest.raises(ModelError, match="root belief"):
+            search(m, b, config=SearchConfig(search=kind, simulations=8, delta=0.9),
+                   generator=torch.Generator().manual_seed(0))

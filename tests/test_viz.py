@@ -105,8 +105,8 @@ def test_cli_plot_tree(tmp_path):
         main(["tmaze", "--search", "paper", "--sims", "4", "--plot-tree", str(tmp_path / "cli.nope"), "--quiet"])
 
 
-def test_cli_plot_tree_refuses_the_sophisticated_tree(capsys):
+def test_cli_plot_tree_refuses_the_sophisticated_tree(tmp_path, capsys):
     from torchact.run import main
     with pytest.raises(SystemExit):
-        main(["tmaze", "--search", "sophisticated", "--sims", "4", "--plot-tree", "x.png", "--quiet"])
+        main(["tmaze", "--search", "sophisticated", "--sims", "4", "--plot-tree", str(tmp_path / "x.png"), "--quiet"])
     assert "--search paper" in capsys.readouterr().err

@@ -341,6 +341,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
                                     prior=prior, progress=progress, on_iteration=on_iteration)
     if root.batch != 1:
         raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
+    model.check_belief(root, what="root belief")
     evaluator = evaluator if evaluator is not None else ExactEFE()
     U, K, dmax = model.num_actions, config.batch, config.max_depth
     budget = config.simulations

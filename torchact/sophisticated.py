@@ -267,6 +267,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     :func:`torchact.search.search` for ``config.search == "sophisticated"``; same arguments and result."""
     if root.batch != 1:
         raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
+    model.check_belief(root, what="root belief")
     if bool(is_terminal(model, root)[0]):
         raise ValueError("the root belief lies entirely on absorbing states: there is nothing to plan")
     evaluator = evaluator if evaluator is not None else ExactEFE()
