@@ -23,11 +23,13 @@ DEFAULT_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__fi
 
 #: (label, extra flags) of the planner rows
 ROWS = (
-    ("paper search (default)", []),
-    ("sophisticated (default)", ["--search", "sophisticated"]),
+    ("paper search", ["--search", "paper"]),
+    ("sophisticated (the .pomdp default)", ["--search", "sophisticated"]),
     ("sophisticated, greedy", ["--search", "sophisticated", "--greedy"]),
     ("sophisticated, greedy, 1000 sims", ["--search", "sophisticated", "--greedy", "--sims", "1000"]),
     ("sophisticated, greedy, d_max 3", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574"]),
+    ("exact EFE plan, d_max 3 (whole tree)", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574",
+                                              "--sims", "100000", "--batch", "256", "--expand", "all"]),
 )
 
 

@@ -34,7 +34,7 @@ def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0) -> Problem
     path = file or DEFAULT_FILE
     spec = load_pomdp(path)
     model = build_model(spec, reward_scale=reward_scale)
-    defaults = {"simulations": 100}
+    defaults = {"simulations": 100, "search": "sophisticated"}  # Tiger: 2.72 vs -47.27 (benchmarks/tiger.py)
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
     return Problem(name="pomdp", env=PomdpEnv(spec, info={"file": path, "reward_scale": reward_scale}), model=model, defaults=defaults, max_steps=MAX_STEPS,
