@@ -48,6 +48,11 @@ def grow_beliefs(bval: list, bidx: list, new: int) -> None:
             bidx[f] = i
 
 
+def read_beliefs(bval: list, bidx: list, nodes: torch.Tensor) -> Belief:
+    """The beliefs at rows ``nodes`` as a :class:`Belief` batch."""
+    return Belief([v[nodes] for v in bval], [None if i is None else i[nodes] for i in bidx])
+
+
 def write_beliefs(bval: list, bidx: list, nodes: torch.Tensor, belief: Belief) -> None:
     """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes``, widening a sparse store when needed."""
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
@@ -140,7 +145,7 @@ class Tree:
 
     def read_beliefs(self, nodes: torch.Tensor) -> Belief:
         """The beliefs at ``nodes`` as a :class:`Belief` batch."""
-        return Belief([v[nodes] for v in self.bval], [None if i is None else i[nodes] for i in self.bidx])
+        return read_beliefs(self.bval, self.bidx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's child per action (0 where not expanded)."""
@@ -277,7 +282,7 @@ class AndOrTree:
         write_beliefs(self.bval, self.bidx, nodes, belief)
 
     def read_beliefs(self, nodes: torch.Tensor) -> Belief:
-        return Belief([v[nodes] for v in self.bval], [None if i is None else i[nodes] for i in self.bidx])
+        return read_beliefs(self.bval, self.bidx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's edge per action (0 where not expanded)."""
