@@ -168,6 +168,9 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
     s.add_argument("--leaf", choices=("zero", "horizon"), default=None,
                    help="sophisticated: value of an unexpanded leaf: 0, or the root's cheapest G1 per remaining "
                         "step (default horizon)")
+    s.add_argument("--widen", type=_float_in("--widen", 0, math.inf, lo_open=False), default=None,
+                   help="sophisticated: progressive widening, at most 1 + W sqrt(N) edges per node in the "
+                        "heuristic's order (default 0: every allowed action first)")
     s.add_argument("--threads", type=_positive_int("--threads"), default=1,
                    help="torch intra-op threads (default 1: the search's tensors are small, and on a loaded "
                         "2-core machine 2 threads made small ops ~300x slower; raise it for large models)")
@@ -210,7 +213,7 @@ def search_config(args: argparse.Namespace, defaults: dict) -> SearchConfig:
              "kappa": args.kappa, "gamma": args.gamma, "delta": args.delta, "epsilon": args.epsilon,
              "root_action": args.root_action, "greedy": args.greedy, "backup": args.backup,
              "absorbing": args.absorbing, "search": args.search, "outcome_threshold": args.outcome_threshold,
-             "value": args.value, "leaf": args.leaf}
+             "value": args.value, "leaf": args.leaf, "widen": args.widen}
     kw = {k: v for k, v in defaults.items() if k in SearchConfig.__dataclass_fields__}
     kw.update({k: v for k, v in flags.items() if v is not None})
     if args.seconds is not None and args.sims is None:

@@ -94,6 +94,9 @@ class SearchConfig:
         ``min_a G1(b0, a) * sum_{j < d_max - d} delta^j``: not admissible, but it shifts with ``G``, so a
         constant added to every ``G1`` changes no decision). An evaluator with a ``leaf_value`` method
         overrides both.
+    widen: sophisticated only: progressive widening; a node gets a new edge only while it has fewer than
+        ``1 + widen * sqrt(N(b))`` (or all its edges are solved), in the order of the heuristic prior plus
+        Gumbel noise. 0 (the default) expands every allowed action before descending.
     """
 
     simulations: Optional[int] = 200
@@ -112,6 +115,7 @@ class SearchConfig:
     outcome_threshold: float = 1e-3
     value: Literal["min", "expected"] = "min"
     leaf: Literal["zero", "horizon"] = "horizon"
+    widen: float = 0.0
 
     def __post_init__(self):
         if self.search not in SEARCHES:
@@ -135,6 +139,8 @@ class SearchConfig:
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if not math.isfinite(self.gamma) or self.gamma < 0:
             raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
+        if not (isinstance(self.widen, (int, float)) and math.isfinite(self.widen) and self.widen >= 0):
+            raise ValueError(f"widen must be a finite number >= 0, got {self.widen!r}")
         if not (isinstance(self.outcome_threshold, (int, float)) and 0 < self.outcome_threshold < 1):
             raise ValueError(f"outcome_threshold must be in (0, 1), got {self.outcome_threshold!r}")
         max_depth(self.delta, self.epsilon)  # validates delta and epsilon

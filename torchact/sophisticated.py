@@ -19,7 +19,9 @@ stages and its EFE, and changes what the tree holds:
   path has the same length) or 0 (``"terminal"``); at a leaf not yet expanded the ``leaf`` rule (0, or the
   root's cheapest ``G1`` per remaining step) or the evaluator's ``leaf_value``.
 * **selection** (eq. 5, second line, as Algorithm 1 but on ``Q``): ``K`` walkers descend together; at a node
-  with an unexpanded allowed action a walker expands one (unexpanded actions first), else it samples
+  with an unexpanded allowed action a walker expands one (unexpanded actions first; with ``widen > 0`` only
+  while the node has fewer than ``1 + widen * sqrt(N(b))`` edges, progressive widening in the order of the
+  heuristic prior, so that a strong prior makes the tree deep rather than wide), else it samples
   ``a ~ softmax(kappa ln E - gamma Q + ln E_h)`` among the edges not yet solved; at an edge it goes to the
   outcome child that most needs visits, the largest ``P(o) / (1 + N)`` (walkers meeting at one edge take the
   first, second, ... of that order). A node is *solved* when every path below it ends at a terminal node;
@@ -113,6 +115,11 @@ class _Search:
             live, nodes = live[ok], nodes[ok]
             passed_nodes.append(nodes)
             expandable = n_edges[nodes] < n_allowed[nodes]   # unexpanded actions first
+            if cfg.widen:  # progressive widening: at most 1 + widen * sqrt(N(b)) edges, unless all are solved
+                ed0 = edge[nodes]
+                all_solved = np.where(ed0 != UNVISITED, e_solved[np.maximum(ed0, 0)], True).all(1)
+                room = n_edges[nodes] < 1 + np.floor(cfg.widen * np.sqrt(visits[nodes]))
+                expandable &= room | all_solved
             at_expand.append(nodes[expandable])
             live, nodes = live[~expandable], nodes[~expandable]
             if not live.size:
