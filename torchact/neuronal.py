@@ -233,7 +233,6 @@ def record_episode(env, model: GenerativeModel, config: SearchConfig, *, seed: i
     belief = perceive(model, model.initial_belief(), None, obs)
     filtered, actions, observations, results, states, rewards, dones = [], [], [obs], [], [], [], []
     cols, col_epoch = [], []
-    n = config.simulations
     for t in range(epochs):
         filtered.append(belief.dense(model.sizes)[0][0].to(torch.float64))
         if true_state is not None:
