@@ -313,21 +313,22 @@ def _runner_rows(path: str) -> list[dict]:
 
 def summarise_files(paths: list[str], paired_with: Optional[str] = None) -> str:
     """A markdown table of runner JSONL files: ADR mean ± sd (± s.e.), steps, simulations per episode,
-    seconds per decision, bad samples (reward -10) and good rocks left at the end per episode, and the
+    seconds per decision, checks, bad samples (reward -10) and good rocks left at the end per episode, and the
     paired difference ``file - paired_with`` (mean ± s.e. over the seeds both hold)."""
     ref = {d["seed"]: d for d in _runner_rows(paired_with)} if paired_with else {}
     head = ("| file | episodes | ADR mean ± sd (± s.e.) | steps | simulations/episode | s/decision | "
-            "bad samples/ep | good rocks left/ep | exited |")
+            "checks/ep | bad samples/ep | good rocks left/ep | exited |")
     lines = [head + (" paired − ref (± s.e., N) |" if paired_with else ""),
-             "|" + "---|" * (9 + bool(paired_with))]
+             "|" + "---|" * (10 + bool(paired_with))]
     for path in paths:
         rows = _runner_rows(path)
         m = summarise(rows)
         bad = sum(x["rewards"].count(-10.0) for x in rows) / len(rows)
         left = sum(x.get("rocks_left_good", 0) for x in rows) / len(rows)
+        checks = sum(sum(a.startswith("check") for a in x["actions"]) for x in rows) / len(rows)
         line = (f"| {os.path.basename(path)} | {m['episodes']} | {m['adr_mean']:.2f} ± {m['adr_sd']:.2f} "
                 f"(± {m['adr_se']:.2f}) | {m['steps_mean']:.1f} | {m['simulations_per_episode']:.0f} | "
-                f"{m['seconds_per_decision']:.3f} | {bad:.2f} | {left:.2f} | {m['exited']:.2f} |")
+                f"{m['seconds_per_decision']:.3f} | {checks:.1f} | {bad:.2f} | {left:.2f} | {m['exited']:.2f} |")
         if paired_with:
             diff = [x["discounted_return"] - ref[x["seed"]]["discounted_return"] for x in rows if x["seed"] in ref]
             N = len(diff)
