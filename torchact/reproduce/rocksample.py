@@ -1,7 +1,8 @@
 """RockSample (section 4.3): Fig. 7 (ADR vs time step), Fig. 8 (ADR vs epsilon, kappa), note 3, readings table.
 
 ``python -m torchact.reproduce rocksample [--parts main,eps,kappa,readings] [--episodes N] ...`` runs AcT
-episodes and appends one JSON object per episode to ``docs/results/rocksample_<part>.jsonl`` (a rerun
+episodes and appends one JSON object per episode to ``docs/results/rocksample_<part>_paper.jsonl`` (the
+section 4.3 heuristic rule; ``--heuristic-rule legacy`` uses the untagged files of the first rule; a rerun
 skips episodes already there, so a long run can be stopped and resumed), then writes
 ``rocksample.json`` (every summary), ``rocksample_table.md`` (the README table) and the PNGs
 ``rocksample_fig7.png`` and ``rocksample_fig8.png`` from whatever the JSONL files hold.
@@ -71,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", default="standard", choices=("standard", "random"),
                    help="standard layouts, or a random layout per episode (seeded by the episode's seed)")
     p.add_argument("--c", type=float, default=1.0, help="preference scale c of C = [c, -c]")
+    p.add_argument("--heuristic-rule", default="paper", choices=("paper", "legacy"),
+                   help="the heuristic's rule (problems/rocksample.py); records without one are 'legacy'")
     p.add_argument("--batch", type=int, default=None, help="K (default: the problem's)")
     p.add_argument("--sims", type=int, default=None, help="simulations per decision (default: the paper's)")
     p.add_argument("--heuristic-only", action="store_true", help="main part: only the rows with the heuristic")
@@ -94,9 +97,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _tag(rule: str) -> str:
+    """File-name tag of a heuristic rule: the part files before issue 12 (no tag) hold the legacy rule's
+    episodes, so the section 4.3 rule's go to ``rocksample_<part>_paper.jsonl`` and never mix with them."""
+    return "" if rule == "legacy" else f"_{rule}"
+
+
 def _key(d: dict) -> tuple:
+    # records written before issue 12 carry no heuristic_rule: they used the first rule ("legacy")
     return (d["n"], d["k"], d["heuristic"], d["epsilon"], d["kappa"], d["root_action"], d["backup"],
-            d["absorbing"], d["c"], d["model"], d["layout"], d["seed"])
+            d["absorbing"], d["c"], d["model"], d["layout"], d["seed"], d.get("heuristic_rule", "legacy"))
 
 
 def _done(path: str) -> set:
@@ -117,7 +127,8 @@ def run_condition(path: str, *, n: int, k: int, heuristic: bool, episodes: int, 
     problem = None
     for i in range(episodes):
         seed = args.seed + i
-        opts = dict(n=n, k=k, model=args.model, heuristic=heuristic, c=args.c, layout=args.layout)
+        opts = dict(n=n, k=k, model=args.model, heuristic=heuristic, c=args.c, layout=args.layout,
+                    heuristic_rule=args.heuristic_rule)
         if args.layout == "random":
             opts["layout_seed"] = seed
         if problem is None or args.layout == "random":
@@ -131,7 +142,8 @@ def run_condition(path: str, *, n: int, k: int, heuristic: bool, episodes: int, 
         cfg = SearchConfig(**kw)
         meta = {"n": n, "k": k, "heuristic": heuristic, "epsilon": cfg.epsilon, "kappa": cfg.kappa,
                 "root_action": cfg.root_action, "backup": cfg.backup, "absorbing": cfg.absorbing, "c": args.c,
-                "model": args.model, "layout": args.layout, "greedy": cfg.greedy, "seed": seed}
+                "model": args.model, "layout": args.layout, "greedy": cfg.greedy, "seed": seed,
+                "heuristic_rule": args.heuristic_rule}
         if _key(meta) in done:
             continue
         planner = ActPlanner(problem.model, cfg, prior=problem.prior)
@@ -194,10 +206,11 @@ def adr_by_step(rows: list[dict], delta: float = 0.95, T: Optional[int] = None) 
     return [a / len(rows) for a in acc]
 
 
-def report(out: str) -> dict:
+def report(out: str, tag: str = "") -> dict:
+    """Summaries, table and figures of the part files ``rocksample_<part><tag>.jsonl`` (``tag``: :func:`_tag`)."""
     res: dict = {"main": [], "eps": [], "kappa": [], "readings": []}
-    main = _load(os.path.join(out, "rocksample_main.jsonl"))
-    rd = _load(os.path.join(out, "rocksample_readings.jsonl"))
+    main = _load(os.path.join(out, f"rocksample_main{tag}.jsonl"))
+    rd = _load(os.path.join(out, f"rocksample_readings{tag}.jsonl"))
     # readings episodes with the mean backup and terminal absorbing states, kappa 1 and epsilon 0.4 are
     # main-row episodes of that root rule (same config), and the other way round
     seen_main = {_key(x) for x in main}
@@ -210,7 +223,7 @@ def report(out: str) -> dict:
                  adr_by_step=adr_by_step(rows))
         res["main"].append(s)
     for part, field in (("eps", "epsilon"), ("kappa", "kappa")):
-        rows_all = _load(os.path.join(out, f"rocksample_{part}.jsonl"))
+        rows_all = _load(os.path.join(out, f"rocksample_{part}{tag}.jsonl"))
         for (n, k, v), rows in sorted(_groups(rows_all, ("n", "k", field)).items()):
             s = summarise(rows)
             s.update(n=n, k=k, **{field: v})
@@ -227,14 +240,14 @@ def report(out: str) -> dict:
         s = summarise(rows)
         s.update(root_action=ra, backup=bk, absorbing=ab, n=rows[0]["n"], k=rows[0]["k"])
         res["readings"].append(s)
-    with open(os.path.join(out, "rocksample.json"), "w") as f:
+    with open(os.path.join(out, f"rocksample{tag}.json"), "w") as f:
         json.dump(res, f, indent=1)
-    _table(res, out)
-    _plots(res, out)
+    _table(res, out, tag)
+    _plots(res, out, tag)
     return res
 
 
-def _table(res: dict, out: str) -> None:
+def _table(res: dict, out: str, tag: str = "") -> None:
     lines = ["| problem | heuristic | epsilon | episodes | ADR mean ± sd (± s.e.) | steps | simulations/episode | "
              "s/decision | paper ADR ± sd | paper steps | paper simulations |", "|" + "---|" * 11]
     for s in res["main"]:
@@ -258,11 +271,11 @@ def _table(res: dict, out: str) -> None:
             for s in res[part]:
                 lines.append(f"| RS({s['n']},{s['k']}) | {s[field]} | {s['episodes']} | {s['adr_mean']:.2f} ± "
                              f"{s['adr_sd']:.2f} (± {s['adr_se']:.2f}) | {s['steps_mean']:.1f} |")
-    with open(os.path.join(out, "rocksample_table.md"), "w") as f:
+    with open(os.path.join(out, f"rocksample_table{tag}.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
 
 
-def _plots(res: dict, out: str) -> None:
+def _plots(res: dict, out: str, tag: str = "") -> None:
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -281,7 +294,7 @@ def _plots(res: dict, out: str) -> None:
         ax.set_title("Fig. 7: AcT on RockSample")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(os.path.join(out, "rocksample_fig7.png"), dpi=120)
+        fig.savefig(os.path.join(out, f"rocksample_fig7{tag}.png"), dpi=120)
         plt.close(fig)
     if res["eps"] or res["kappa"]:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
@@ -296,7 +309,7 @@ def _plots(res: dict, out: str) -> None:
         axes[0].set_title("Fig. 8A: ADR vs epsilon (kappa 1)")
         axes[1].set_title("Fig. 8B: ADR vs kappa (epsilon 0.4)")
         fig.tight_layout()
-        fig.savefig(os.path.join(out, "rocksample_fig8.png"), dpi=120)
+        fig.savefig(os.path.join(out, f"rocksample_fig8{tag}.png"), dpi=120)
         plt.close(fig)
 
 
@@ -416,7 +429,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         raise SystemExit(f"unknown part(s) {bad}; parts are main, eps, kappa, readings")
     if not args.report_only:
         for part in parts:
-            path = os.path.join(args.out, f"rocksample_{part}.jsonl")
+            path = os.path.join(args.out, f"rocksample_{part}{_tag(args.heuristic_rule)}.jsonl")
             for n, k in _sizes(args.sizes):
                 if part == "main":
                     hs = [True] if args.heuristic_only else [False] if args.no_heuristic_only else [True, False]
@@ -438,6 +451,6 @@ def main(argv: Optional[list[str]] = None) -> int:
                     for ra, bk, ab in combos:
                         run_condition(path, n=n, k=k, heuristic=True, episodes=args.readings_episodes, args=args,
                                       root_action=ra, backup=bk, absorbing=ab)
-    res = report(args.out)
-    print(open(os.path.join(args.out, "rocksample_table.md")).read())
+    res = report(args.out, _tag(args.heuristic_rule))
+    print(open(os.path.join(args.out, f"rocksample_table{_tag(args.heuristic_rule)}.md")).read())
     return 0
