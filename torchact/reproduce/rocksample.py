@@ -324,13 +324,37 @@ def _runner_rows(path: str) -> list[dict]:
     return [rows[s_] for s_ in sorted(rows)]
 
 
+def _checks_on_cell(path: str, rows: list[dict]) -> str:
+    """Checks per episode taken on the checked rock's own cell, replaying the moves on the layout named by
+    the file's sidecar config (``?`` without one, or for random layouts)."""
+    from problems.rocksample import action_names, standard_layout
+    try:
+        flags = json.load(open(path + ".config.json"))["flags"]
+        if flags.get("p_layout", "standard") != "standard":
+            return "?"
+        lay = standard_layout(int(flags["p_n"]), int(flags["p_k"]))
+    except (OSError, KeyError, ValueError):
+        return "?"
+    moves = dict(zip(action_names(lay.k)[:4], ((0, 1), (0, -1), (1, 0), (-1, 0))))
+    total = 0
+    for x in rows:
+        px, py = lay.start
+        for a in x["actions"]:
+            if a in moves:
+                px = min(max(px + moves[a][0], 0), lay.n - 1)   # east off the grid ends the episode
+                py = min(max(py + moves[a][1], 0), lay.n - 1)
+            elif a.startswith("check"):
+                total += lay.rocks[int(a.split("-")[1])] == (px, py)
+    return f"{total / len(rows):.1f}"
+
+
 def summarise_files(paths: list[str], paired_with: Optional[str] = None) -> str:
     """A markdown table of runner JSONL files: ADR mean ± sd (± s.e.), steps, simulations per episode,
     seconds per decision, checks, bad samples (reward -10) and good rocks left at the end per episode, and the
     paired difference ``file - paired_with`` (mean ± s.e. over the seeds both hold)."""
     ref = {d["seed"]: d for d in _runner_rows(paired_with)} if paired_with else {}
     head = ("| file | episodes | ADR mean ± sd (± s.e.) | steps | simulations/episode | s/decision | "
-            "checks/ep | bad samples/ep | good rocks left/ep | exited |")
+            "checks/ep (on the rock's cell) | bad samples/ep | good rocks left/ep | exited |")
     lines = [head + (" paired − ref (± s.e., N) |" if paired_with else ""),
              "|" + "---|" * (10 + bool(paired_with))]
     for path in paths:
@@ -339,9 +363,11 @@ def summarise_files(paths: list[str], paired_with: Optional[str] = None) -> str:
         bad = sum(x["rewards"].count(-10.0) for x in rows) / len(rows)
         left = sum(x.get("rocks_left_good", 0) for x in rows) / len(rows)
         checks = sum(sum(a.startswith("check") for a in x["actions"]) for x in rows) / len(rows)
+        on_cell = _checks_on_cell(path, rows)
         line = (f"| {os.path.basename(path)} | {m['episodes']} | {m['adr_mean']:.2f} ± {m['adr_sd']:.2f} "
                 f"(± {m['adr_se']:.2f}) | {m['steps_mean']:.1f} | {m['simulations_per_episode']:.0f} | "
-                f"{m['seconds_per_decision']:.3f} | {checks:.1f} | {bad:.2f} | {left:.2f} | {m['exited']:.2f} |")
+                f"{m['seconds_per_decision']:.3f} | {checks:.1f} ({on_cell}) | {bad:.2f} | {left:.2f} | "
+                f"{m['exited']:.2f} |")
         if paired_with:
             diff = [x["discounted_return"] - ref[x["seed"]]["discounted_return"] for x in rows if x["seed"] in ref]
             N = len(diff)
