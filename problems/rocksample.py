@@ -446,8 +446,9 @@ class RockSampleHeuristic:
       check is the *only* preferred action. With ``tol = 0.005`` "known good" is ``P_i >= 0.995``: a
       sample is then worth ``+10`` with probability >= 0.995 against a check's sure cost of one step
       (5 % of everything after it), while at any ``P_i < 0.995`` reached by distant readings an error
-      costs ``-20`` relative to a sample of a good rock (the issue measured 0.75 bad samples per
-      episode with the legacy rule). A sample is preferred only there: **sample a rock evaluated good**.
+      costs ``-20`` relative to a sample of a good rock (the legacy rule sampled 0.57 bad rocks per
+      RS(7,8) episode, this rule 0.01; docs/rocksample.md §6). A sample is preferred only there:
+      **sample a rock evaluated good**.
     * **Approach the rock believed best.** Rocks with ``P_i >= 1/2`` (at least as many good readings as
       bad, weighted) and not known bad (``P_i > tol``) are worth a visit; every such rock will be checked
       on its cell, so the best to visit first is the nearest (discount 0.95 per step; Manhattan
