@@ -128,20 +128,11 @@ def test_outcome_threshold_drops_and_reports_mass():
 
 
 # --- exactness ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("depth", [1, 2, 3, 4])
-def test_full_tree_equals_exhaustive_recursion_tmaze(depth):
-    m = tmaze()
-    cfg = full(0.9, depth)
-    res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(depth))
-    assert res.stats["solved"]
-    ref = exhaustive_q(m, m.initial_belief(), cfg)
-    assert torch.allclose(res.q, ref, atol=1e-9, rtol=0)
-
-
-@pytest.mark.parametrize("depth", [1, 2, 3, 4, 5])
-def test_full_tree_equals_exhaustive_recursion_tiger(depth):
-    m = tiger()
-    cfg = full(0.95, depth)
+@pytest.mark.parametrize("name, delta, depth", [("tmaze", 0.9, d) for d in (1, 2, 3, 4)]
+                         + [("tiger", 0.95, d) for d in (1, 2, 3, 4, 5)])
+def test_full_tree_equals_exhaustive_recursion(name, delta, depth):
+    m = {"tmaze": tmaze, "tiger": tiger}[name]()
+    cfg = full(delta, depth)
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(depth))
     assert res.stats["solved"]
     ref = exhaustive_q(m, m.initial_belief(), cfg)
