@@ -337,3 +337,15 @@ def test_progressive_widening_still_converges_to_the_recursion():
     assert thin.stats["max_depth"] > wide.stats["max_depth"]
     with pytest.raises(ValueError, match="widen"):
         SearchConfig(search="sophisticated", widen=-1.0)
+
+
+def test_resume_accepts_files_written_before_the_search_options():
+    """A results file from before ``--search`` existed ran the paper search: resuming it with the paper
+    search is no difference, with the sophisticated one it is."""
+    from torchact.config import resume_mismatch
+    new_paper = {"search": SearchConfig().to_dict()}
+    old = {"search": {k: v for k, v in new_paper["search"].items()
+                      if k not in ("search", "outcome_threshold", "value", "leaf", "widen")}}
+    assert resume_mismatch(old, new_paper) == []
+    new_soph = {"search": SearchConfig(search="sophisticated", absorbing="terminal").to_dict()}
+    assert resume_mismatch(old, new_soph) == ["search.search: 'paper' -> 'sophisticated'"]

@@ -172,12 +172,21 @@ def _canon(x: Any) -> Any:
     return json.loads(json.dumps(x, sort_keys=True, default=str))
 
 
+#: search settings added after results files were first written, with the value that reproduces what a
+#: file without them ran (the paper search, exactly): a missing key equal to this is not a difference
+ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0}
+
+
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
-    """The :data:`RESUME_KEYS` on which two resolved configs differ, as ``key: old -> new`` lines."""
+    """The :data:`RESUME_KEYS` on which two resolved configs differ, as ``key: old -> new`` lines.
+
+    A search setting that the old file predates (:data:`ADDED_SEARCH_KEYS`) counts as its old behaviour."""
     diffs = []
     for k in RESUME_KEYS:
         a, b = _canon(old.get(k)), _canon(new.get(k))
         if isinstance(a, dict) and isinstance(b, dict):
+            if k == "search":
+                a = {**{kk: v for kk, v in ADDED_SEARCH_KEYS.items() if kk in b}, **a}
             for kk in sorted(set(a) | set(b)):
                 if a.get(kk) != b.get(kk):
                     diffs.append(f"{k}.{kk}: {a.get(kk)!r} -> {b.get(kk)!r}")
