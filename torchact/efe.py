@@ -34,6 +34,15 @@ def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple
         p, s = parents[0], sizes[0]
         v, i = belief.val[p], belief.idx[p]
         return (_arange(s).expand(v.shape[0], s) if i is None else i), v
+    _, strides, v, li = _joint_entries(belief, parents, sizes)
+    return (li * strides.view(1, -1, 1)).sum(1), v.prod(1)
+
+
+def _joint_entries(belief: Belief, parents: Sequence[int], sizes: Sequence[int]
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The mean-field joint over ``parents`` entry by entry: the combination table ``cols [n, J]`` (into the
+    parents' concatenated entries, last parent fastest), the C-order ``strides [n]``, each parent's value
+    ``[B, n, J]`` and state ``[B, n, J]`` at every joint entry."""
     vals, locs, widths = [], [], []
     for p, s in zip(parents, sizes):
         v, i = belief.val[p], belief.idx[p]
@@ -46,7 +55,7 @@ def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple
     c = cols.view(1, -1).expand(B, -1)  # torch.gather: ~4x faster than advanced indexing along dim 1
     v = torch.gather(torch.cat(vals, 1), 1, c).view(B, n, J)                  # [B, n, J]
     li = torch.gather(torch.cat(locs, 1), 1, c).view(B, n, J)
-    return (li * strides.view(1, n, 1)).sum(1), v.prod(1)
+    return cols, strides, v, li
 
 
 _ARANGE: dict[int, torch.Tensor] = {}
@@ -374,19 +383,10 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
                          f"{[model.modalities[m].name for m in obs]} has {n_codes} outcomes: too large to "
                          f"enumerate (limit {MAX_OUTCOME_CODES // max(M, 1)} for a batch of {M})")
     # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry)
-    sizes = tuple(model.sizes[f] for f in fo)
-    vals, locs, widths = [], [], []
-    for f in fo:
-        v, i = predicted.val[f], predicted.idx[f]
-        vals.append(v)
-        locs.append(_arange(model.sizes[f]).expand(M, -1) if i is None else i)
-        widths.append(v.shape[1])
-    cols, _ = _combinations(tuple(widths), sizes)                        # [n, J] into the concatenation
+    cols, _, v, js = _joint_entries(predicted, fo, [model.sizes[f] for f in fo])   # js: [M, n, J] states
+    widths = [predicted.val[f].shape[1] for f in fo]
     offs = torch.cumsum(torch.tensor((0,) + tuple(widths[:-1])), 0)
-    n, J = cols.shape
-    c = cols.view(1, -1).expand(M, -1)
-    jv = torch.gather(torch.cat(vals, 1), 1, c).view(M, n, J).prod(1)    # [M, J]
-    js = torch.gather(torch.cat(locs, 1), 1, c).view(M, n, J)            # [M, n, J] state of each factor
+    jv = v.prod(1)                                                       # [M, J]
     rr, jj = (jv > 0).nonzero(as_tuple=True)                             # only the support: [E]
     w = jv[rr, jj]                                                       # [E]
     st = js[rr, :, jj]                                                   # [E, n]

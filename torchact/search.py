@@ -40,7 +40,7 @@ from .action_selection import choose, exploration_log_prior, ln_action_prior, ro
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .tree import ROOT, UNVISITED, Tree
+from .tree import ROOT, UNVISITED, Tree, root_values
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["SearchConfig", "SearchResult", "search", "ActPlanner", "max_depth", "exploration_log_prior",
@@ -180,6 +180,15 @@ def _checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief
     if (lp == -math.inf).all(1).any():
         raise ValueError(f"heuristic prior {prior!r} forbids every action at some node")
     return lp
+
+
+def check_root(model: GenerativeModel, root: Belief) -> None:
+    """A search starts from one valid belief that is not entirely on absorbing states (both searches)."""
+    if root.batch != 1:
+        raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
+    model.check_belief(root, what="root belief")
+    if bool(is_terminal(model, root)[0]):
+        raise ValueError("the root belief lies entirely on absorbing states: there is nothing to plan")
 
 
 def _checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tensor:
@@ -345,9 +354,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
         from .sophisticated import search_sophisticated
         return search_sophisticated(model, root, config=config, generator=generator, evaluator=evaluator,
                                     prior=prior, progress=progress, on_iteration=on_iteration)
-    if root.batch != 1:
-        raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
-    model.check_belief(root, what="root belief")
+    check_root(model, root)
     evaluator = evaluator if evaluator is not None else ExactEFE()
     U, K, dmax = model.num_actions, config.batch, config.max_depth
     budget = config.simulations
@@ -355,8 +362,6 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     tree = Tree.empty(model, (budget if budget is not None else 4096) + 1 + K * U)
     tree.write_beliefs(torch.tensor([ROOT]), root)
     tree.num_nodes = 1
-    if bool(is_terminal(model, root)[0]):
-        raise ValueError("the root belief lies entirely on absorbing states: there is nothing to plan")
     if prior is not None:
         tree.prior[ROOT] = _checked_prior(prior, model, root)[0]
         tree.n_allowed[ROOT] = int((tree.prior[ROOT] > -math.inf).sum())
@@ -398,9 +403,8 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
 
     q = tree.root_q()
     ch = tree.children[ROOT]
-    g_sum = torch.where(ch != UNVISITED, tree.G_sum[ch.clamp_min(0)], torch.full_like(q, math.nan))
-    policy = root_policy(g_sum, tree.visits[ch.clamp_min(0)], rule=config.root_action, gamma=config.gamma,
-                         per_visit=config.root_action == "efe")
+    policy = root_policy(root_values(ch, tree.G_sum, math.nan), tree.visits[ch.clamp_min(0)],
+                         rule=config.root_action, gamma=config.gamma, per_visit=config.root_action == "efe")
     if policy.sum() <= 0:
         raise RuntimeError("the search expanded no child of the root (budget too small?)")
     action = choose(policy, q, config.greedy, generator)

@@ -49,7 +49,7 @@ from .action_selection import choose, ln_action_prior, root_policy, selection_lo
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search import (SearchConfig, SearchResult, _checked_prior, _checked_values, _gumbel, _walker_ranks,
+from .search import (SearchConfig, SearchResult, _checked_prior, check_root, _checked_values, _gumbel, _walker_ranks,
                      expansion_actions)
 from .tree import ROOT, UNVISITED, AndOrTree
 from .types import Evaluator, HeuristicPrior
@@ -227,11 +227,10 @@ class _Search:
         V, V0, solved, edge = t.V.numpy(), t.V0.numpy(), t.solved.numpy(), t.edge.numpy()
         n_edges, n_allowed = t.n_edges.numpy(), t.n_allowed.numpy()
         delta, gamma = cfg.delta, cfg.gamma
-        edge_depth = lambda e: depth[e_node[e]]  # noqa: E731
         pending = np.unique(new_edges)
         while pending.size:
-            d = edge_depth(pending).max()                                   # the deepest level first
-            at = edge_depth(pending) == d
+            pd = depth[e_node[pending]]
+            at = pd == pd.max()                                             # the deepest level first
             edges, pending = pending[at], pending[~at]
             # Q(b, a) = G1 + delta * sum_o P(o | b, a) V(b'_o), over each edge's children
             cnt = n_child[edges]
@@ -272,11 +271,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                          on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
     """The sophisticated search from ``root`` (batch 1): see the module docstring. Called by
     :func:`torchact.search.search` for ``config.search == "sophisticated"``; same arguments and result."""
-    if root.batch != 1:
-        raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
-    model.check_belief(root, what="root belief")
-    if bool(is_terminal(model, root)[0]):
-        raise ValueError("the root belief lies entirely on absorbing states: there is nothing to plan")
+    check_root(model, root)
     evaluator = evaluator if evaluator is not None else ExactEFE()
     t0 = time.perf_counter()
     s = _Search(model, root, config, evaluator, prior)

@@ -53,6 +53,15 @@ def read_beliefs(bval: list, bidx: list, nodes: torch.Tensor) -> Belief:
     return Belief([v[nodes] for v in bval], [None if i is None else i[nodes] for i in bidx])
 
 
+def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.Tensor:
+    """``values[ids]`` as float64 where ``ids >= 0`` (an expanded child or edge of the root), ``fill`` elsewhere:
+    the root's per-action view of a node or edge field, ``[U]``."""
+    ok = ids >= 0
+    out = torch.full((ids.shape[0],), fill, dtype=torch.float64)
+    out[ok] = values[ids[ok]].to(torch.float64)
+    return out
+
+
 def write_beliefs(bval: list, bidx: list, nodes: torch.Tensor, belief: Belief) -> None:
     """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes``, widening a sparse store when needed."""
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
@@ -149,20 +158,13 @@ class Tree:
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's child per action (0 where not expanded)."""
-        ch = self.children[ROOT]
-        ok = ch >= 0
-        v = torch.zeros(ch.shape[0], dtype=torch.float64)
-        v[ok] = self.visits[ch[ok]].to(torch.float64)
-        return v
+        return root_values(self.children[ROOT], self.visits, 0.0)
 
     def root_q(self) -> torch.Tensor:
         """``[U]`` the path-integrated ``G`` of the root's children (Algorithm 1's running mean; NaN where
         not expanded): the paper search's counterpart of the sophisticated search's ``Q(b0, a)``."""
         ch = self.children[ROOT]
-        ok = ch != UNVISITED
-        q = torch.full((ch.shape[0],), math.nan, dtype=torch.float64)
-        q[ok] = self.G_sum[ch[ok]] / self.visits[ch[ok]]
-        return q
+        return root_values(ch, self.G_sum, math.nan) / root_values(ch, self.visits, math.nan)
 
     def path(self, node: int) -> list[int]:
         """Node ids from the root to ``node``."""
@@ -286,19 +288,11 @@ class AndOrTree:
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's edge per action (0 where not expanded)."""
-        e = self.edge[ROOT]
-        ok = e >= 0
-        v = torch.zeros(e.shape[0], dtype=torch.float64)
-        v[ok] = self.e_visits[e[ok]]
-        return v
+        return root_values(self.edge[ROOT], self.e_visits, 0.0)
 
     def root_q(self) -> torch.Tensor:
         """``[U]`` ``Q(b0, a)`` of the root's edges (NaN where not expanded)."""
-        e = self.edge[ROOT]
-        ok = e >= 0
-        q = torch.full((e.shape[0],), math.nan, dtype=torch.float64)
-        q[ok] = self.Q[e[ok]]
-        return q
+        return root_values(self.edge[ROOT], self.Q, math.nan)
 
     def to_dict(self) -> dict:
         """A JSON-able snapshot of the structure and values (for tests and pictures)."""
