@@ -6,7 +6,8 @@ import pytest
 import torch
 
 import problems
-from torchact import Belief, Factor, GenerativeModel, Modality, Transition, efe, efe_terms, perceive, propagate
+from torchact import Belief, Factor, GenerativeModel, Modality, Transition, efe_terms, perceive, propagate
+from torchact.efe import efe
 
 
 def two_state_model(**kw):

@@ -214,3 +214,18 @@ def test_demo_without_arguments_still_works(capsys):
     out = capsys.readouterr().out
     assert out.startswith("demo: T-maze") and "summary: 4 episodes" in out
     assert out.count("go-cue -> go-") >= 3  # the epistemic detour, as before
+
+
+def test_names_do_not_shadow_modules():
+    """``torchact.efe`` is the module (the function is ``torchact.expected_free_energy``), and no torchact
+    module is named after one of the standard library's (``logging`` was; it is ``torchact.monitor``)."""
+    import importlib.util
+    import types
+
+    import torchact
+    import torchact.efe
+
+    assert isinstance(torchact.efe, types.ModuleType)
+    assert torchact.expected_free_energy is torchact.efe.efe
+    assert importlib.util.find_spec("torchact.logging") is None
+    import torchact.monitor  # noqa: F401

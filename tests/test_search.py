@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import problems
-from torchact import SearchConfig, efe, is_terminal, propagate, search
+from torchact import SearchConfig, is_terminal, propagate, search
+from torchact.efe import efe
 from torchact.search import _gumbel, exploration_log_prior, max_depth
 from torchact.tree import UNVISITED
 

@@ -5,7 +5,8 @@ Layers (data flows one way): ``problems`` (environments and model builders) → 
 :mod:`torchact.search` (AcT) → :mod:`torchact.agent` (perceive-plan-act) → :mod:`torchact.run` (CLI).
 """
 from .agent import EpisodeRecord, run_episode
-from .efe import efe, efe_terms, is_terminal, perceive, propagate
+from .efe import efe as expected_free_energy  # the function; ``torchact.efe`` stays the module
+from .efe import efe_terms, is_terminal, perceive, propagate
 from .evaluators import ExactEFE, make_evaluator, register_evaluator
 from .model import Belief, Factor, GenerativeModel, Modality, ModelError, Transition
 from .search import ActPlanner, SearchConfig, SearchResult, max_depth, search
@@ -17,6 +18,6 @@ __version__ = "0.1.0"
 __all__ = [
     "ActPlanner", "Belief", "Environment", "EpisodeRecord", "Evaluator", "ExactEFE", "Factor", "GenerativeModel",
     "HeuristicPrior", "Modality", "ModelError", "Planner", "SearchConfig", "SearchResult", "StepResult",
-    "Transition", "Tree", "efe", "efe_terms", "is_terminal", "make_evaluator", "max_depth", "perceive",
+    "Transition", "Tree", "efe_terms", "expected_free_energy", "is_terminal", "make_evaluator", "max_depth", "perceive",
     "propagate", "register_evaluator", "run_episode", "search", "__version__",
 ]

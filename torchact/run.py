@@ -3,7 +3,7 @@
 With no arguments it runs a T-maze demo (4 episodes) and prints what the agent did and a summary.
 ``--out FILE.jsonl`` writes one JSON object per episode (flushed after each), and the resolved config of
 the run to the sidecar ``FILE.jsonl.config.json`` (see :mod:`torchact.config`); the run ends with the
-summary on stdout. Logging and progress live here (and in :mod:`torchact.logging`), never inside the search.
+summary on stdout. Logging and progress live here (and in :mod:`torchact.monitor`), never inside the search.
 
 Structure (where to add things):
 
@@ -381,14 +381,14 @@ def run_one(args: argparse.Namespace, built: Built, episode: int, *,
             hooks: Sequence[Callable] = ()) -> dict:
     """Run episode ``episode`` (seed ``args.seed + episode``) and return its JSONL record.
 
-    ``stats(d)`` receives :func:`torchact.logging.decision_stats` of every decision (with pictures when
+    ``stats(d)`` receives :func:`torchact.monitor.decision_stats` of every decision (with pictures when
     ``--log-images`` asks for them); ``progress(n)`` the simulations done, where the planner takes it.
     """
     seed = args.seed + episode
     images = bool(args.log_images) and episode % args.log_images == 0
     calls = list(hooks) + list(decision_hooks(args, built, episode))
     if stats is not None:
-        from .logging import belief_image, decision_stats, tree_image
+        from .monitor import belief_image, decision_stats, tree_image
 
         def log_decision(t, res, belief):
             pics = None
@@ -576,7 +576,7 @@ class Runner:
             self.parser.error(str(e))
 
     def _open_logger(self, resolved: dict, resumed: bool) -> None:
-        from .logging import RunLogger, run_name
+        from .monitor import RunLogger, run_name
 
         a = self.args
         name = resolved.get("run_name") or run_name(a.problem, resolved["tag"], a.seed)
@@ -606,7 +606,7 @@ class Runner:
 
     # -- the loop ---------------------------------------------------------------------------------
     def run(self) -> int:
-        from .logging import SimulationBar, bars_enabled, episode_bar
+        from .monitor import SimulationBar, bars_enabled, episode_bar
 
         a, built = self.args, self.built
         resolved = resolved_config(a, built, self.argv)

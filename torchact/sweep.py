@@ -391,7 +391,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> int:
-    from .logging import RunLogger, bars_enabled, episode_bar, run_name
+    from .monitor import RunLogger, bars_enabled, episode_bar, run_name
 
     keys = [k for k, _ in grid]
     out_dir = os.path.dirname(points[0].out) or "."
