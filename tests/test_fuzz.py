@@ -20,7 +20,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from torchact.model import ModelError  # noqa: E402
-from torchact.pomdp_file import PomdpError, build_model, parse_pomdp  # noqa: E402
+from problems.pomdp import build_model  # noqa: E402
+from torchact.pomdp_file import PomdpError, parse_pomdp  # noqa: E402
 from torchact.run import main  # noqa: E402
 
 def fuzz(n: int):

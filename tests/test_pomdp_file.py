@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from torchact.efe import efe, propagate
 from torchact.model import ModelError
-from torchact.pomdp_file import (PomdpEnv, PomdpError, PomdpParseError, build_model, load_pomdp, parse_pomdp,
-                                 reward_distribution)
+from problems.pomdp import PomdpEnv, build_model, reward_distribution
+from torchact.pomdp_file import PomdpError, PomdpParseError, load_pomdp, parse_pomdp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIGER = os.path.join(ROOT, "examples", "tiger.pomdp")
