@@ -21,7 +21,8 @@ class Problem:
     env: the environment (``reset(seed)``, ``step(action)``, ``info()``, ``discount``).
     model: the agent's :class:`~torchact.model.GenerativeModel`.
     defaults: search settings for this problem (e.g. ``{"delta": 0.9, "simulations": 100}``) that the
-        runner uses where the user gives none.
+        runner uses where the user gives none: :class:`~torchact.search.SearchConfig` fields, checked when the
+        problem is made (an unknown key or a bad value is an error, never dropped).
     max_steps: episode length cap.
     prior: optional heuristic log-prior over actions (``HeuristicPrior``).
     params: the options the problem was built with (recorded with results).
@@ -34,6 +35,15 @@ class Problem:
     max_steps: int = 100
     prior: Optional[Callable] = None
     params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        from torchact.search import SearchConfig
+
+        bad = sorted(set(self.defaults) - set(SearchConfig.__dataclass_fields__))
+        if bad:
+            raise TypeError(f"problem {self.name!r}: defaults {bad} are not search settings (SearchConfig fields: "
+                            f"{', '.join(SearchConfig.__dataclass_fields__)})")
+        SearchConfig(**self.defaults)  # a bad value is this problem's error, named by SearchConfig
 
 
 @dataclass(frozen=True)

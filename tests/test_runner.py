@@ -229,3 +229,71 @@ def test_names_do_not_shadow_modules():
     assert torchact.expected_free_energy is torchact.efe.efe
     assert importlib.util.find_spec("torchact.logging") is None
     import torchact.monitor  # noqa: F401
+
+
+# ---------------------------------------------------------------------------------------------------
+# the typed run configuration
+# ---------------------------------------------------------------------------------------------------
+def test_run_config_from_flags_and_from_toml_agree(tmp_path):
+    import dataclasses
+
+    from torchact.config import RunConfig, SearchOptions
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('problem = "tmaze"\nsims = 12\nepisodes = 2\ngreedy = false\n[tmaze]\nreward_prob = 0.8\n')
+    a = RunConfig.from_flags(["tmaze", "--sims", "12", "--episodes", "2", "--no-greedy", "--reward-prob", "0.8"])
+    b = RunConfig.from_toml(str(cfg))
+    assert dataclasses.replace(b, config=None) == a
+    assert a.search == SearchOptions(simulations=12, greedy=False)
+    assert a.problem_options["reward_prob"] == 0.8 and a.problem_options["context"] == "random"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.seed = 3  # type: ignore[misc]
+    assert a.with_values(sims=5, reward_prob=0.7, seed=3).search.simulations == 5
+    assert RunConfig().threads == RunConfig.from_flags(["tmaze"]).threads == 1  # one default, CLI and API
+
+
+def test_unknown_problem_options_and_defaults_are_errors():
+    import problems
+    from torchact.config import RunConfig
+
+    with pytest.raises(ValueError, match=r"problem 'tmaze' has no option\(s\) \['reward_prb'\]"):
+        RunConfig(problem="tmaze", problem_options={"reward_prb": 0.8}).check()
+    with pytest.raises(TypeError, match=r"defaults \['simulation'\] are not search settings"):
+        problems.Problem(name="x", env=None, model=None, defaults={"simulation": 10})
+    with pytest.raises(ValueError):
+        problems.Problem(name="x", env=None, model=None, defaults={"search": "nonsense"})
+
+
+def test_switches_come_in_pairs(tmp_path):
+    from torchact.config import RunConfig
+
+    assert RunConfig.from_flags(["rocksample", "--no-greedy"]).search.greedy is False
+    assert RunConfig.from_flags(["rocksample", "--greedy"]).search.greedy is True
+    assert RunConfig.from_flags(["rocksample"]).search.greedy is None  # the problem's default (greedy)
+    assert RunConfig.from_flags(["tmaze", "--quiet", "--no-quiet"]).quiet is False
+
+
+def test_progress_is_declared_not_inspected():
+    from torchact.planners import reports_progress
+
+    class Declared:
+        reports_progress = False
+
+        def plan(self, belief, *, generator=None, progress=None):
+            raise AssertionError
+
+    assert reports_progress("act") and reports_progress("uct")
+    assert not reports_progress("act", Declared())  # the planner's own declaration wins
+    assert not reports_progress("no-such-planner")
+
+
+def test_python_api_runs_a_config(tmp_path, capsys):
+    from torchact.config import RunConfig
+    from torchact.run import run
+
+    out = tmp_path / "r.jsonl"
+    cfg = RunConfig.from_flags([*FAST, "--episodes", "2", "--quiet"]).with_values(out=str(out))
+    assert run(cfg) == 0
+    assert main([*FAST, "--episodes", "2", "--quiet", "--out", str(tmp_path / "m.jsonl")]) == 0
+    strip = lambda rs: [{k: v for k, v in r.items() if "second" not in k} for r in rs]  # noqa: E731
+    assert strip(_lines(out)) == strip(_lines(tmp_path / "m.jsonl"))

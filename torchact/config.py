@@ -1,4 +1,12 @@
-"""Run configuration: ``--config run.toml`` files and the resolved config recorded next to the results.
+"""Run configuration: the typed :class:`RunConfig`, ``--config run.toml`` files and the resolved config
+recorded next to the results.
+
+**RunConfig** (frozen): the problem and its options, the search settings the user gave
+(:class:`SearchOptions`; the problem's defaults and then :class:`~torchact.search.SearchConfig`'s fill the
+rest) and the run's own options (episodes, seed, output, workers, ...). Every command-line flag is declared
+once, on the field it fills (:func:`flag`: its name, parser, help and group; the field's default is the
+flag's default); :mod:`torchact.flags` builds the parser from these declarations, config files and sweep
+grids check their keys against them (:func:`config_keys`), and workers and sweeps get the RunConfig itself.
 
 A config file is a flat TOML table whose keys are the runner's flags (``sims = 200``, ``root-action =
 "visits"``, ``reward_prob = 0.8``; dashes or underscores; ``problem = "tmaze"`` for the positional). Every
@@ -14,15 +22,20 @@ records only. ``--resume`` reads the sidecar back and refuses to continue a run 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import difflib
 import json
+import math
 import os
 import platform
 import sys
 import time
-from typing import Any, Optional
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Optional, Sequence
 
-__all__ = ["ConfigError", "load_config_file", "config_defaults", "sidecar_path", "write_sidecar",
+__all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_keys", "file_values",
+           "positive_int", "nonneg_int", "float_in", "DEFAULT_THREADS", "DEFAULT_PROBLEM", "MAX_SEED",
+           "MAX_PRECISION", "MAX_PARALLEL", "ConfigError", "load_config_file", "sidecar_path", "write_sidecar",
            "read_sidecar", "resume_mismatch", "RESUME_KEYS", "search_memory", "check_search_budget",
            "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES"]
 
@@ -73,55 +86,407 @@ def load_config_file(path: str) -> dict[str, Any]:
     return flat
 
 
-def _flag_actions(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
-    """Config key (flag name with underscores) -> the parser action that owns it."""
-    out: dict[str, argparse.Action] = {}
-    for a in parser._actions:
-        if a.dest in _NOT_IN_FILE:
-            continue
-        if not a.option_strings:  # a positional: its dest is the key
-            out[a.dest] = a
-            continue
-        for s in a.option_strings:
-            if s.startswith("--") and not (isinstance(a, argparse.BooleanOptionalAction) and s.startswith("--no-")):
-                out[s[2:].replace("-", "_")] = a
+# ---------------------------------------------------------------------------------------------------
+# value parsers: one per kind of flag, shared by the command line, config files and sweep grids
+# ---------------------------------------------------------------------------------------------------
+def _int_at_least(name: str, lo: int, what: str) -> Callable[[str], int]:
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {v}")
+        return v
+    return parse
+
+
+def positive_int(name: str) -> Callable[[str], int]:
+    """The parser of an integer flag ``>= 1`` (errors name the flag)."""
+    return _int_at_least(name, 1, "a positive integer")
+
+
+def nonneg_int(name: str) -> Callable[[str], int]:
+    """The parser of an integer flag ``>= 0`` (errors name the flag)."""
+    return _int_at_least(name, 0, "an integer >= 0")
+
+
+def float_in(name: str, lo: float, hi: float, lo_open: bool = True, hi_open: bool = True) -> Callable[[str], float]:
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
+        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi) and math.isfinite(v)
+        if not ok:
+            l, r = "(" if lo_open else "[", ")" if hi_open else "]"
+            raise argparse.ArgumentTypeError(f"{name} must be in {l}{lo}, {hi}{r}, got {v}")
+        return v
+    return parse
+
+
+# ---------------------------------------------------------------------------------------------------
+# the run configuration: every flag declared once, on the field it fills
+# ---------------------------------------------------------------------------------------------------
+DEFAULT_PROBLEM = "tmaze"
+#: torch intra-op threads of a run, for the CLI (``--threads``) and the Python API (:meth:`RunConfig`'s
+#: default) alike: the search's tensors are small, and on a loaded 2-core machine 2 threads made small ops
+#: ~300x slower; raise it for large models
+DEFAULT_THREADS = 1
+#: largest seed torch's generator takes (every episode's seed, ``seed + episode``, must fit)
+MAX_SEED = 2**64 - 1
+#: bound on --gamma and --kappa: they multiply G (and ln E); beyond this, -gamma G overflows to -inf
+MAX_PRECISION = 1e6
+#: bound on --workers and --threads: every worker is a process that imports torch (~0.3 GB), every thread a
+#: torch pool thread (--threads 100000 could not start its threads)
+MAX_PARALLEL = max(8, 4 * (os.cpu_count() or 1))
+#: argument-group titles of the command line, in order
+GROUPS = {"episodes": "episodes", "search": "search (defaults: the problem's, else the library's)",
+          "logging": "logging"}
+
+
+@dataclass(frozen=True)
+class Flag:
+    """How a config field is offered as a flag (and as a config-file / grid key: the flag's name with
+    underscores). ``type`` parses a string (None: kept as a string); ``switch``: a ``--x/--no-x`` pair."""
+
+    flag: Optional[str]  # None: the positional problem name
+    help: str
+    type: Optional[Callable[[str], Any]] = None
+    choices: Optional[tuple] = None
+    metavar: Optional[str] = None
+    group: str = "episodes"
+    switch: bool = False
+
+    @property
+    def key(self) -> str:
+        return self.flag[2:].replace("-", "_") if self.flag else "problem"
+
+
+def flag(default: Any, name: Optional[str], help: str, **kw) -> Any:
+    """A dataclass field whose default is ``default``, offered on the command line as ``name`` (:class:`Flag`).
+
+    Adding a run-level option is one such line on :class:`RunConfig`; the parser, config files, the sidecar
+    and sweeps pick it up."""
+    return field(default=default, metadata={"flag": Flag(name, help, **kw)})
+
+
+def _search(name: str, help: str, **kw) -> Any:
+    return flag(None, name, help, group="search", **kw)
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """The :class:`~torchact.search.SearchConfig` fields a run sets; ``None`` leaves a field to the problem's
+    defaults, then the library's (:meth:`resolve`)."""
+
+    search: Optional[str] = _search("--search", "AcT search: 'paper' (Algorithm 1, the reproduction) or 'sophisticated' "
+                                    "(AND-OR tree that branches on outcomes and backs up EFE exactly; "
+                                    "docs/sophisticated.md)", choices=("paper", "sophisticated"))
+    simulations: Optional[int] = _search("--sims", "simulations per decision", type=positive_int("--sims"))
+    seconds: Optional[float] = _search("--seconds", "wall-clock budget per decision (with or instead of --sims)",
+                                       type=float_in("--seconds", 0, math.inf))
+    batch: Optional[int] = _search("--batch", "K: leaves selected and evaluated together per iteration",
+                                   type=positive_int("--batch"))
+    expand: Optional[str] = _search("--expand", "children created per expansion", choices=("one", "all"))
+    kappa: Optional[float] = _search("--kappa", "kappa_p, weight of the exploration prior E (0 = FE)",
+                                     type=float_in("--kappa", 0, MAX_PRECISION, lo_open=False, hi_open=False))
+    gamma: Optional[float] = _search("--gamma", "precision gamma",
+                                     type=float_in("--gamma", 0, MAX_PRECISION, lo_open=False, hi_open=False))
+    delta: Optional[float] = _search("--delta", "discount delta", type=float_in("--delta", 0, 1))
+    epsilon: Optional[float] = _search("--epsilon", "discount horizon eps (d_max = ceil(ln eps / ln delta))",
+                                       type=float_in("--epsilon", 0, 1))
+    root_action: Optional[str] = _search("--root-action", "root rule: softmax(-gamma G) of the root's children, or "
+                                         "their visit counts", choices=("efe", "visits"))
+    greedy: Optional[bool] = _search("--greedy", "take the most probable root action (--no-greedy: sample it)",
+                                     switch=True)
+    backup: Optional[str] = _search("--backup", "path integration rule", choices=("mean", "sum"))
+    absorbing: Optional[str] = _search("--absorbing", "whether nodes on absorbing states are terminal "
+                                       "(sophisticated: value 0) or go on (sophisticated: their cheapest G1 "
+                                       "repeated to the horizon; its default)", choices=("terminal", "continue"))
+    outcome_threshold: Optional[float] = _search("--outcome-threshold", "sophisticated: drop outcomes with "
+                                                 "P(o | b, a) below this and renormalise (default 1e-3)",
+                                                 type=float_in("--outcome-threshold", 0, 1))
+    value: Optional[str] = _search("--value", "sophisticated: V(b) = min_a Q (default) or sum_a softmax(-gamma Q) Q",
+                                   choices=("min", "expected"))
+    leaf: Optional[str] = _search("--leaf", "sophisticated: value of an unexpanded leaf: 0, or the root's cheapest "
+                                  "G1 per remaining step (default horizon)", choices=("zero", "horizon"))
+    widen: Optional[float] = _search("--widen", "sophisticated: progressive widening, at most 1 + W sqrt(N) edges "
+                                     "per node in the heuristic's order (default 0: every allowed action first)",
+                                     type=float_in("--widen", 0, math.inf, lo_open=False))
+
+    def given(self) -> dict[str, Any]:
+        """The fields set (not None)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    def resolve(self, defaults: Optional[Mapping[str, Any]] = None) -> Any:
+        """The :class:`~torchact.search.SearchConfig`: these options, then ``defaults`` (the problem's), then
+        the library's. ``seconds`` without ``simulations`` drops the simulation budget (a time budget only)."""
+        from .search import SearchConfig
+
+        kw = dict(defaults or {})
+        bad = sorted(set(kw) - set(SearchConfig.__dataclass_fields__))
+        if bad:
+            raise TypeError(f"search defaults {bad} are not SearchConfig fields")
+        kw.update(self.given())
+        if self.seconds is not None and self.simulations is None:
+            kw["simulations"] = None
+        return SearchConfig(**kw)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: the problem and its options, the search options and the run's options (module docstring).
+
+    ``problem_options`` holds the problem's options by name (as :func:`problems.make` takes them); built
+    from flags or a config file it holds every option, defaults filled in. Build one with
+    :meth:`from_flags` (argv and ``--config FILE``), :meth:`from_toml`, or directly; :meth:`check` validates
+    what a single value cannot (``--resume`` needs ``--out``, seeds in range, the problem and its options).
+    """
+
+    problem: str = flag(DEFAULT_PROBLEM, None, f"problem name (default {DEFAULT_PROBLEM})")
+    problem_options: Mapping[str, Any] = field(default_factory=dict)
+    episodes: int = flag(1, "--episodes", "number of episodes (default 4 for the demo, else 1)",
+                         type=positive_int("--episodes"))
+    seed: int = flag(0, "--seed", f"base seed; episode i uses seed + i (at most {MAX_SEED})",
+                     type=nonneg_int("--seed"))
+    max_steps: Optional[int] = flag(None, "--max-steps", "episode length cap (default: the problem's)",
+                                    type=positive_int("--max-steps"))
+    out: Optional[str] = flag(None, "--out", "write one JSON object per episode", metavar="FILE.jsonl")
+    quiet: bool = flag(False, "--quiet", "print only the summary", switch=True)
+    plot_tree: Optional[str] = flag(None, "--plot-tree", "save a picture of the search tree after each decision "
+                                    "(the last one stays; needs matplotlib)", metavar="FILE.png")
+    planner: str = flag("act", "--planner", "planner: {planners} (default act)", group="search")
+    search: SearchOptions = field(default_factory=SearchOptions)
+    evaluator: str = flag("exact", "--evaluator", "leaf evaluator: exact, or NAME:ARG (default exact)",
+                          group="search")
+    threads: int = flag(DEFAULT_THREADS, "--threads", f"torch intra-op threads (default {DEFAULT_THREADS}: the "
+                        "search's tensors are small, and on a loaded 2-core machine 2 threads made small ops ~300x "
+                        "slower; raise it for large models)", type=positive_int("--threads"), group="search")
+    resume: bool = flag(False, "--resume", "continue --out FILE: skip the episodes already in it (same seeds, "
+                        "same results)", switch=True)
+    overwrite: bool = flag(False, "--overwrite", "replace an existing --out FILE and its sidecar (without it, or "
+                           "--resume, the run refuses)", switch=True)
+    config: Optional[str] = flag(None, "--config", "read flags from a TOML file (keys are flag names; "
+                                 "command-line flags override it)", metavar="FILE.toml")
+    workers: int = flag(1, "--workers", "run episodes in N processes (same per-episode results as 1; default 1)",
+                        type=positive_int("--workers"))
+    logdir: Optional[str] = flag(None, "--logdir", "write TensorBoard events to DIR/{problem}__{tag}__{seed}__{time}",
+                                 metavar="DIR", group="logging")
+    tag: Optional[str] = flag(None, "--tag", "run tag in the TensorBoard folder name (default: the planner)",
+                              group="logging")
+    log_images: int = flag(0, "--log-images", "with --logdir: log pictures of the root belief and the tree every N "
+                           "episodes (0 = off)", type=nonneg_int("--log-images"), metavar="N", group="logging")
+    #: no arguments at all: the T-maze demo (a greedy agent, 4 episodes)
+    demo: bool = False
+
+    # -- building ---------------------------------------------------------------------------------
+    @classmethod
+    def from_flags(cls, argv: Sequence[str], *, raise_errors: bool = False,
+                   demo: Optional[bool] = None) -> "RunConfig":
+        """The config of ``python -m torchact.run ARGV`` (``--config FILE`` read first; flags override it).
+        Bad flags exit with status 2 (``raise_errors=True``: raise :class:`torchact.flags.UsageError`).
+        ``demo``: whether no arguments mean the demo (default yes; a sweep's base flags say no)."""
+        from .flags import parse_args
+
+        return parse_args(argv, raise_errors=raise_errors, demo=demo)[1]
+
+    @classmethod
+    def from_toml(cls, path: str, **changes: Any) -> "RunConfig":
+        """The config a TOML file describes (the keys of :func:`config_keys`), then ``changes`` by key."""
+        flat = load_config_file(path)
+        problem = str(flat.get("problem", DEFAULT_PROBLEM))
+        values = file_values(flat, path, problem)
+        return cls.from_values({**values, "config": path}).with_values(**changes)
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> "RunConfig":
+        """A config from ``{key: value}`` (keys of :func:`config_keys`: flags without dashes, problem
+        options by name); the problem's options that are not given take their defaults."""
+        problem = values.get("problem", DEFAULT_PROBLEM)
+        return cls(problem=problem, problem_options=problem_defaults(problem)).with_values(
+            **{k: v for k, v in values.items() if k != "problem"})
+
+    def with_values(self, **values: Any) -> "RunConfig":
+        """A copy with ``values`` set by key (run options, search options such as ``sims``, problem options)."""
+        keys = config_keys(self.problem)
+        run, search, popts = {}, {}, dict(self.problem_options)
+        for k, v in values.items():
+            ck = keys.get(k.replace("-", "_"))
+            if ck is None:
+                raise ConfigError(f"unknown key {k!r}; known keys: {', '.join(sorted(keys))}")
+            {"run": run, "search": search, "problem": popts}[ck.where][ck.field] = v
+        return dataclasses.replace(self, **run, problem_options=popts,
+                                   search=dataclasses.replace(self.search, **search))
+
+    # -- checking ---------------------------------------------------------------------------------
+    def check(self) -> None:
+        """Raise ``ValueError`` (the message names the flags) for settings no single flag can reject."""
+        import problems as problem_registry
+
+        from .results import check_out_path
+
+        try:
+            spec = problem_registry.spec(self.problem)
+        except problem_registry.UnknownProblem as e:
+            raise ValueError(str(e)) from None
+        bad = sorted(set(self.problem_options) - {o.name for o in spec.options})
+        if bad:
+            raise ValueError(f"problem {self.problem!r} has no option(s) {bad}; its options are "
+                             f"{sorted(o.name for o in spec.options)}")
+        if self.resume and not self.out:
+            raise ValueError("--resume needs --out FILE.jsonl (the file to continue)")
+        if self.overwrite and not self.out:
+            raise ValueError("--overwrite needs --out FILE.jsonl (the file to replace)")
+        for name, v in (("--workers", self.workers), ("--threads", self.threads)):
+            if v is not None and v > MAX_PARALLEL:
+                why = ("each worker is a process importing torch, ~0.3 GB" if name == "--workers" else
+                       "torch starts a pool thread for each")
+                raise ValueError(f"{name} {v}: at most {MAX_PARALLEL} (4 x the {os.cpu_count()} cores, at least 8; "
+                                 f"{why})")
+        if self.seed + self.episodes - 1 > MAX_SEED:
+            raise ValueError(f"--seed {self.seed} with {self.episodes} episodes: the last episode's seed "
+                             f"{self.seed + self.episodes - 1} is above {MAX_SEED}, the largest torch takes")
+        if self.out:
+            check_out_path(self.out, resume=self.resume, overwrite=self.overwrite)  # ResultsError: a ValueError
+        if self.log_images and not self.logdir:
+            raise ValueError("--log-images needs --logdir DIR")
+
+    # -- reading ----------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def flags(self) -> dict[str, Any]:
+        """Every flag's value by its key, problem options as ``p_NAME`` (the sidecar's ``flags``, as written
+        since the first results files; ``torchact.reproduce.rocksample`` reads it)."""
+        out: dict[str, Any] = {}
+        for ck in config_keys(self.problem).values():
+            src = {"run": self, "search": self.search}.get(ck.where)
+            out[ck.dest] = self.problem_options.get(ck.field) if src is None else getattr(src, ck.field)
+        for k, v in self.problem_options.items():
+            out.setdefault(f"p_{k}", v)
+        out["demo"] = self.demo
+        return out
+
+
+@dataclass(frozen=True)
+class ConfigKey:
+    """One key of a run's configuration: a flag of :class:`RunConfig` or :class:`SearchOptions`, or a
+    problem option. ``where``: ``"run"``, ``"search"`` or ``"problem"``; ``field``: the name it fills."""
+
+    key: str
+    where: str
+    field: str
+    flag: Flag
+    default: Any = None
+
+    @property
+    def dest(self) -> str:
+        """The argparse destination (the key; ``p_NAME`` for a problem option)."""
+        return f"p_{self.field}" if self.where == "problem" else self.key
+
+    def parse(self, text: str) -> Any:
+        """``text`` as this key's value, checked as the flag checks it (``ValueError`` /
+        ``argparse.ArgumentTypeError`` with argparse's wording)."""
+        f = self.flag
+        if f.switch:
+            v = text.strip().lower()
+            if v not in ("true", "false"):
+                raise ValueError(f"{self.key} is a switch: its values must be true or false, got {text!r}")
+            return v == "true"
+        if f.type is None:
+            v = text
+        else:
+            try:
+                v = f.type(text)
+            except argparse.ArgumentTypeError:
+                raise
+            except (ValueError, TypeError):
+                raise argparse.ArgumentTypeError(f"invalid {getattr(f.type, '__name__', 'value')} value: "
+                                                 f"{text!r}") from None
+        if f.choices is not None and v not in f.choices:
+            raise argparse.ArgumentTypeError(f"invalid choice: {v!r} (choose from "
+                                             f"{', '.join(repr(c) for c in f.choices)})")
+        return v
+
+
+def _dataclass_keys(cls, where: str) -> list[ConfigKey]:
+    out = []
+    for f in dataclasses.fields(cls):
+        fl = f.metadata.get("flag")
+        if fl is not None:
+            out.append(ConfigKey(fl.key, where, f.name, fl, f.default))
     return out
 
 
-def config_defaults(parser: argparse.ArgumentParser, cfg: dict[str, Any], source: str) -> dict[str, Any]:
-    """Check ``cfg`` against ``parser`` and return ``{dest: value}`` to pass to ``parser.set_defaults``.
+def problem_defaults(problem: str) -> dict[str, Any]:
+    """The options of ``problem`` with their declared defaults (``{}`` for an unknown problem)."""
+    import problems as problem_registry
 
-    Raises :class:`ConfigError` naming the file, the key and the fault (unknown keys get suggestions).
-    """
-    actions = _flag_actions(parser)
+    try:
+        return {o.name: o.default for o in problem_registry.spec(problem).options}
+    except problem_registry.UnknownProblem:
+        return {}
+
+
+def config_keys(problem: Optional[str] = None) -> dict[str, ConfigKey]:
+    """Every key of a run's configuration, in command-line order: the run flags, the search flags (at
+    ``search``'s place) and then ``problem``'s options (none when ``problem`` is None or unknown)."""
+    out: dict[str, ConfigKey] = {}
+    for f in dataclasses.fields(RunConfig):
+        if f.name == "search":
+            out.update((k.key, k) for k in _dataclass_keys(SearchOptions, "search"))
+        fl = f.metadata.get("flag")
+        if fl is not None:
+            out[fl.key] = ConfigKey(fl.key, "run", f.name, fl, f.default)
+    if problem is not None:
+        import problems as problem_registry
+
+        try:
+            spec = problem_registry.spec(problem)
+        except problem_registry.UnknownProblem:
+            spec = None
+        for o in spec.options if spec is not None else ():
+            fl = Flag("--" + o.name.replace("_", "-"), o.help, type=None if o.type is bool else o.type,
+                      choices=o.choices, group="problem", switch=o.type is bool,
+                      metavar=None if o.choices else o.name.upper())
+            out[o.name] = ConfigKey(o.name, "problem", o.name, fl, o.default)
+    return out
+
+
+def file_values(cfg: Mapping[str, Any], source: str, problem: Optional[str]) -> dict[str, Any]:
+    """Check a config file's ``{key: value}`` against :func:`config_keys` and return ``{key: value}`` typed
+    as the flags type them. Raises :class:`ConfigError` naming the file, the key and the fault (unknown keys
+    get suggestions)."""
+    keys = {k: ck for k, ck in config_keys(problem).items() if k not in _NOT_IN_FILE}
     out: dict[str, Any] = {}
     for key, value in cfg.items():
         k = key.replace("-", "_")
-        if k not in actions:
-            close = difflib.get_close_matches(k, list(actions), n=3)
+        if k not in keys:
+            close = difflib.get_close_matches(k, list(keys), n=3)
             hint = f" (did you mean {', '.join(close)}?)" if close else ""
-            raise ConfigError(f"{source}: unknown key {key!r}{hint}; known keys: {', '.join(sorted(actions))}")
-        a = actions[k]
-        if a.nargs == 0:  # a switch: store_true / BooleanOptionalAction
+            raise ConfigError(f"{source}: unknown key {key!r}{hint}; known keys: {', '.join(sorted(keys))}")
+        fl = keys[k].flag
+        if fl.switch:
             if not isinstance(value, bool):
                 raise ConfigError(f"{source}: {key} = {value!r}: must be true or false")
-            out[a.dest] = value
+            out[k] = value
             continue
         if isinstance(value, (list, dict)):
             raise ConfigError(f"{source}: {key} = {value!r}: must be a single value")
-        if isinstance(value, bool) and a.type is not None:
+        if isinstance(value, bool) and fl.type is not None:
             raise ConfigError(f"{source}: {key} = {value!r}: must not be a boolean")
         v = value
-        if a.type is not None:
+        if fl.type is not None:
             try:
-                v = a.type(str(value))
+                v = fl.type(str(value))
             except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
                 raise ConfigError(f"{source}: {key} = {value!r}: {e}") from None
         elif not isinstance(value, str):
             v = str(value)
-        if a.choices is not None and v not in a.choices:
-            raise ConfigError(f"{source}: {key} = {value!r}: must be one of {', '.join(map(str, a.choices))}")
-        out[a.dest] = v
+        if fl.choices is not None and v not in fl.choices:
+            raise ConfigError(f"{source}: {key} = {value!r}: must be one of {', '.join(map(str, fl.choices))}")
+        out[k] = v
     return out
 
 

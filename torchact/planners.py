@@ -2,27 +2,64 @@
 
 A builder takes ``(problem, config, evaluator)`` and returns an object with ``plan(belief, generator=...)``.
 Planners defined in other modules are imported lazily through ``_LAZY`` (name -> module).
+
+**Progress.** A planner whose ``plan`` also takes ``progress=callback`` (called with the number of new
+simulations as the search goes; the runner's progress bar) declares it, at registration
+(``@register_planner(NAME, progress=True)``) or as a class attribute ``reports_progress = True``
+(:class:`ProgressPlanner`); the runner passes ``progress`` to those only (:func:`reports_progress`).
 """
 from __future__ import annotations
 
 import dataclasses
 import importlib
-from typing import Callable
+from typing import Any, Callable, ClassVar, Optional, Protocol, runtime_checkable
 
 from .search import ActPlanner, SearchConfig
 
-__all__ = ["register_planner", "make_planner", "planner_names"]
+__all__ = ["register_planner", "make_planner", "planner_names", "reports_progress", "ProgressPlanner"]
 
 _REGISTRY: dict[str, Callable] = {}
+#: planners registered with ``progress=True``
+_PROGRESS: set[str] = set()
 #: planners that live in their own module, imported on first use
 _LAZY: dict[str, str] = {"uct": "torchact.uct", "uct-discounted": "torchact.uct"}
 
 
-def register_planner(name: str):
+@runtime_checkable
+class ProgressPlanner(Protocol):
+    """A planner that reports progress: ``plan(belief, *, generator=None, progress=None)`` calls
+    ``progress(n)`` with the simulations done since the last call."""
+
+    reports_progress: ClassVar[bool]
+
+    def plan(self, belief: Any, *, generator: Any = None, progress: Optional[Callable[[int], None]] = None) -> Any:
+        ...
+
+
+def register_planner(name: str, *, progress: bool = False):
+    """Decorator: register ``builder(problem, config, evaluator) -> planner`` under ``name``; ``progress``:
+    the planner's ``plan`` takes ``progress=`` (module docstring)."""
     def deco(builder: Callable) -> Callable:
         _REGISTRY[name] = builder
+        (_PROGRESS.add if progress else _PROGRESS.discard)(name)
         return builder
     return deco
+
+
+def reports_progress(name: str, planner: Any = None) -> bool:
+    """Whether planner ``name`` (built: ``planner``) takes ``progress=``: its class attribute
+    ``reports_progress`` where it has one, else what it was registered with."""
+    declared = getattr(type(planner), "reports_progress", None) if planner is not None else None
+    if declared is not None:
+        return bool(declared)
+    _import(name)
+    return name in _PROGRESS
+
+
+def _import(name: str) -> None:
+    """Import the module of a lazily registered planner (its registration runs then)."""
+    if name not in _REGISTRY and name in _LAZY:
+        importlib.import_module(_LAZY[name])
 
 
 def planner_names() -> list[str]:
@@ -31,20 +68,19 @@ def planner_names() -> list[str]:
 
 def make_planner(name: str, problem, config: SearchConfig, evaluator=None):
     """Build planner ``name`` for ``problem`` (raises ``ValueError`` naming the known planners)."""
-    if name not in _REGISTRY and name in _LAZY:
-        importlib.import_module(_LAZY[name])
+    _import(name)
     if name not in _REGISTRY:
         raise ValueError(f"unknown planner {name!r}; known planners: {', '.join(planner_names())}")
     return _REGISTRY[name](problem, config, evaluator)
 
 
-@register_planner("act")
+@register_planner("act", progress=True)
 def _act(problem, config: SearchConfig, evaluator=None):
     """Active Inference Tree Search (Algorithm 1), with the problem's heuristic prior if it has one."""
     return ActPlanner(problem.model, config, evaluator=evaluator, prior=problem.prior)
 
 
-@register_planner("fe")
+@register_planner("fe", progress=True)
 def _fe(problem, config: SearchConfig, evaluator=None):
     """The paper's "FE" variant: AcT without the exploration prior E (kappa_p = 0)."""
     return ActPlanner(problem.model, dataclasses.replace(config, kappa=0.0), evaluator=evaluator,

@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator, Optional, Sequence
 
 from . import run as runner
-from .config import ConfigError
+from . import workers as workers_
+from .config import ConfigError, RunConfig, config_keys, positive_int
+from .flags import UsageError
 from .results import ResultsError, ResultsSink, check_out_path
 
 __all__ = ["main", "parse_grid", "GridError", "SweepError", "Point", "check_ray_address"]
@@ -75,26 +77,27 @@ def _problem_names() -> list[str]:
     return problems.names()
 
 
-def _grid_tokens(parser: argparse.ArgumentParser, key: str, value: str) -> list[str]:
-    """The run flags for one grid value, after checking the key is a run flag."""
+def _grid_key(keys: dict, key: str) -> Any:
+    """The config key (:func:`torchact.config.config_keys`) a grid entry sweeps, after checking it can be swept."""
     if key in _RESERVED:
         raise GridError(f"grid key {key!r} is set by the sweep itself and cannot be swept")
     if key == "problem":
         raise GridError("the problem cannot be a grid key: run one sweep per problem")
-    flag = "--" + key.replace("_", "-")
-    a = parser._option_string_actions.get(flag)
-    if a is None:
-        known = sorted(s[2:].replace("-", "_") for s in parser._option_string_actions
-                       if s.startswith("--") and not s.startswith("--no-") and s[2:].replace("-", "_") not in _RESERVED)
+    if key not in keys:
+        known = sorted(k for k in keys if k not in _RESERVED and k != "problem")
         raise GridError(f"grid key {key!r} is not a flag of the runner; known keys: {', '.join(known)}")
-    if a.nargs == 0:  # a switch
-        v = value.lower()
-        if v not in ("true", "false"):
-            raise GridError(f"grid key {key!r} is a switch: its values must be true or false, got {value!r}")
-        if v == "true":
-            return [flag]
-        return ["--no-" + flag[2:]] if isinstance(a, argparse.BooleanOptionalAction) else []
-    return [flag, value]
+    return keys[key]
+
+
+def _grid_value(keys: dict, key: str, value: str) -> Any:
+    """One grid value, parsed and checked as its flag parses it (``GridError`` naming the point's fault)."""
+    ck = _grid_key(keys, key)
+    try:
+        return ck.parse(value)
+    except (argparse.ArgumentTypeError, ValueError) as e:
+        if ck.flag.switch:
+            raise GridError(f"grid key {key!r} is a switch: its values must be true or false, got {value!r}") from None
+        raise GridError(f"grid point {key}={value}: argument {ck.flag.flag}: {e}") from None
 
 
 def _safe(s: str) -> str:
@@ -103,11 +106,11 @@ def _safe(s: str) -> str:
 
 @dataclass
 class Point:
-    """One grid point: its values, its run namespace and its results file."""
+    """One grid point: its values (as given), its run config and its results file."""
 
     index: int
     values: dict[str, str]
-    args: argparse.Namespace
+    config: RunConfig
     out: str
     resolved: dict
     sink: Any = None  # its ResultsSink (torchact.results): resume, sidecar, writes in episode order
@@ -158,11 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grid entries: a run flag and its values (e.g. epsilon=0.4,0.5 kappa=1,5,10)")
     p.add_argument("--out-dir", default=None, help="results folder (default sweeps/{problem}__{time})")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="where episodes run (default local)")
-    p.add_argument("--workers", type=runner._positive_int("--workers"), default=1,
+    p.add_argument("--workers", type=positive_int("--workers"), default=1,
                    help="local backend: processes (default 1: in this process)")
     p.add_argument("--ray-address", default=None,
                    help="ray backend: cluster address (HOST:PORT, ray://HOST:PORT, auto); default: a local instance")
-    p.add_argument("--ray-cpus", type=runner._positive_int("--ray-cpus"), default=2,
+    p.add_argument("--ray-cpus", type=positive_int("--ray-cpus"), default=2,
                    help="ray backend: CPUs of the local instance (default 2)")
     p.add_argument("--resume", action="store_true", help="skip the episodes already in OUT_DIR")
     p.add_argument("--overwrite", action="store_true", help="replace results files already in OUT_DIR")
@@ -177,15 +180,15 @@ def build_parser() -> argparse.ArgumentParser:
 # ---------------------------------------------------------------------------------------------------
 def _local(tasks: Iterator[tuple], n_tasks: int, workers: int, threads: int) -> Iterator[tuple]:
     if workers == 1 or n_tasks <= 1:
-        for argsd, ep, collect, pi in tasks:  # in this process, with --threads if given
-            yield runner.episode_task(argsd, ep, collect, argsd.get("threads"), pi)
+        for config, ep, collect, pi in tasks:  # in this process, with --threads if given
+            yield workers_.episode_task(config, ep, collect, config.threads, pi)
         return
     workers = min(workers, n_tasks)
-    pool = runner.process_pool(workers, threads)
+    pool = workers_.process_pool(workers, threads)
     try:
-        yield from runner.bounded_imap(pool, _star_task, ((argsd, ep, collect, None, pi)
-                                                          for argsd, ep, collect, pi in tasks),
-                                       4 * workers, ordered=False)  # lazily: --episodes 10**9 is no list
+        yield from workers_.bounded_imap(pool, _star_task, ((config, ep, collect, None, pi)
+                                                            for config, ep, collect, pi in tasks),
+                                         4 * workers, ordered=False)  # lazily: --episodes 10**9 is no list
         pool.close()
     except BaseException:
         pool.terminate()
@@ -195,7 +198,7 @@ def _local(tasks: Iterator[tuple], n_tasks: int, workers: int, threads: int) -> 
 
 
 def _star_task(t: tuple) -> tuple:
-    return runner.episode_task(*t)
+    return workers_.episode_task(*t)
 
 
 def start_ray(address: Optional[str], cpus: int):
@@ -222,7 +225,7 @@ def start_ray(address: Optional[str], cpus: int):
 
 def _ray(tasks: Iterator[tuple], ray, cpus: int, threads: int) -> Iterator[tuple]:
     """Each episode a Ray task (at most a few per CPU in flight); results as they finish."""
-    remote = ray.remote(num_cpus=1)(runner.episode_task)
+    remote = ray.remote(num_cpus=1)(workers_.episode_task)
     window = max(4, 2 * int(ray.cluster_resources().get("CPU", cpus)))
     queue = iter(tasks)  # generated lazily
     pending: list = []
@@ -233,8 +236,8 @@ def _ray(tasks: Iterator[tuple], ray, cpus: int, threads: int) -> Iterator[tuple
             if t is None:
                 more = False
                 break
-            argsd, ep, collect, pi = t
-            pending.append(remote.remote(argsd, ep, collect, threads, pi))
+            config, ep, collect, pi = t
+            pending.append(remote.remote(config, ep, collect, threads, pi))
         if not pending:
             break
         ready, pending = ray.wait(pending, num_returns=1)
@@ -328,37 +331,36 @@ def write_summary(points: Sequence[Point], keys: Sequence[str], out_dir: str, pr
 # main
 # ---------------------------------------------------------------------------------------------------
 def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[str]]]) -> list[Point]:
-    _, base_args = runner.parse_args(base, raise_errors=True)
     bad = [a for a in base if a.split("=")[0] in ("--out", "--resume", "--workers", "--logdir", "--log-images",
                                                       "--tag")]
     if bad:
         raise SweepError(f"{bad[0]} is not a base flag of a sweep (the sweep sets it; see --out-dir, --logdir, "
                          f"--workers, --resume)")
-    parser, _ = runner.parse_args(base, raise_errors=True)
-    keys = [k for k, _ in grid]
-    for k, vals in grid:
-        for v in vals:
-            _grid_tokens(parser, k, v)
-    problem = base_args.problem
+    base_config = RunConfig.from_flags(base, raise_errors=True, demo=False)
+    problem = base_config.problem
+    keys = config_keys(problem)
+    parsed = [(k, [_grid_value(keys, k, v) for v in vals]) for k, vals in grid]  # every value, before any point
+    names = [k for k, _ in grid]
     out_dir = sw.out_dir or os.path.join("sweeps", f"{problem}__{int(time.time())}")
     points = []
-    for i, combo in enumerate(itertools.product(*[vals for _, vals in grid])):
-        values = dict(zip(keys, combo))
-        tokens = [t for k, v in values.items() for t in _grid_tokens(parser, k, v)]
-        argv = base + tokens
-        try:
-            _, args = runner.parse_args(argv, raise_errors=True)
-        except runner.UsageError as e:
-            raise GridError(f"grid point {', '.join(f'{k}={v}' for k, v in values.items())}: {e}") from None
+    for i, (combo, typed) in enumerate(zip(itertools.product(*[vals for _, vals in grid]),
+                                           itertools.product(*[vals for _, vals in parsed]))):
+        values = dict(zip(names, combo))
         name = "__".join(f"{k}={v}" for k, v in values.items())
-        args.out = os.path.join(out_dir, _safe(f"{problem}__{name}") + ".jsonl")
+        out = os.path.join(out_dir, _safe(f"{problem}__{name}") + ".jsonl")
+        config = base_config.with_values(**dict(zip(names, typed)))
         try:
-            built = runner.build(args)
+            config.check()  # its results file is checked by main, for the whole sweep
+        except ValueError as e:
+            raise GridError(f"grid point {', '.join(f'{k}={v}' for k, v in values.items())}: {e}") from None
+        config = config.with_values(out=out, resume=sw.resume, overwrite=sw.overwrite)
+        try:
+            built = workers_.build(config)
         except (ValueError, TypeError) as e:
             raise GridError(f"grid point {name}: {e}") from None
-        resolved = runner.resolved_config(args, built, argv)
+        resolved = runner.resolved_config(config, built, base)
         resolved["sweep"] = {"grid": dict(grid), "point": values, "backend": sw.backend}
-        points.append(Point(i, values, args, args.out, resolved))
+        points.append(Point(i, values, config, out, resolved))
         del built
     return points
 
@@ -381,7 +383,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             except ResultsError as e:
                 raise SweepError(f"{e} (or --resume / --overwrite for the whole sweep)") from None
         ray = start_ray(sw.ray_address, sw.ray_cpus) if sw.backend == "ray" else None  # before any file is touched
-    except (GridError, SweepError, ConfigError, runner.UsageError) as e:
+    except (GridError, SweepError, ConfigError, UsageError) as e:
         p.error(str(e))
     try:
         return _run(sw, grid, points, ray)
@@ -401,7 +403,7 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
         print(f"error: --out-dir {out_dir}: cannot create it ({e.strerror or e})", file=sys.stderr)
         return 2
     for pt in points:
-        a = pt.args
+        a = pt.config
         pt.sink = ResultsSink(pt.out, pt.resolved, episodes=a.episodes, resume=sw.resume, overwrite=sw.overwrite,
                               problem=a.problem, seed=a.seed, logdir=sw.logdir)
         try:
@@ -420,16 +422,16 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
             pt.logger = RunLogger(sw.logdir, name, runner.hparams(pt.resolved), log_hparams=not pt.done)
             pt.sink.write_sidecar()
     collect = sw.logdir is not None
-    tasks = ((vars(pt.args), ep, collect, pt.index) for pt in points for ep in pt.sink.todo())  # lazily
+    tasks = ((pt.config, ep, collect, pt.index) for pt in points for ep in pt.sink.todo())  # lazily
     n_tasks = sum(pt.sink.remaining for pt in points)
-    total = sum(pt.args.episodes for pt in points)
+    total = sum(pt.config.episodes for pt in points)
     bars = bars_enabled(sw.quiet)
     bar = episode_bar(total, total - n_tasks, bars)
     if not sw.quiet:
         print(f"sweep: {len(points)} points x episodes -> {out_dir} ({n_tasks} episodes to run, backend "
               f"{sw.backend})")
-    threads = points[0].args.threads or (1 if sw.backend == "ray" else runner.threads_per_worker(points[0].args,
-                                                                                                    sw.workers))
+    threads = points[0].config.threads or (1 if sw.backend == "ray" else
+                                           workers_.threads_per_worker(points[0].config, sw.workers))
     interrupted = False
     restore = lambda: None  # noqa: E731
     failed = None
@@ -468,7 +470,7 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
             if pt.logger is not None:
                 pt.logger.summary(pt.step, runner.summarise(pt.done))
                 pt.logger.close()
-    table = write_summary(points, keys, out_dir, points[0].args.problem, plot=not sw.no_plot)
+    table = write_summary(points, keys, out_dir, points[0].config.problem, plot=not sw.no_plot)
     if failed:
         print(f"error: {failed}", file=sys.stderr)
     if interrupted:

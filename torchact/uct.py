@@ -314,13 +314,13 @@ class UCTPlanner:
         return f"UCTPlanner({self.config})"
 
 
-@register_planner("uct")
+@register_planner("uct", progress=True)
 def _uct(problem, config: SearchConfig, evaluator=None):
     """UCT on undiscounted returns (the deceptive tree's objective), ``c = kappa``."""
     return UCTPlanner.for_problem(problem, UCTConfig.from_search_config(config, discounted=False))
 
 
-@register_planner("uct-discounted")
+@register_planner("uct-discounted", progress=True)
 def _uct_discounted(problem, config: SearchConfig, evaluator=None):
     """UCT on returns discounted by ``delta``."""
     return UCTPlanner.for_problem(problem, UCTConfig.from_search_config(config, discounted=True))
