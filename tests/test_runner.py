@@ -297,3 +297,24 @@ def test_python_api_runs_a_config(tmp_path, capsys):
     assert main([*FAST, "--episodes", "2", "--quiet", "--out", str(tmp_path / "m.jsonl")]) == 0
     strip = lambda rs: [{k: v for k, v in r.items() if "second" not in k} for r in rs]  # noqa: E731
     assert strip(_lines(out)) == strip(_lines(tmp_path / "m.jsonl"))
+
+
+def test_other_tools_reuse_the_flag_declarations():
+    """train/ and benchmarks/ add the runner's own search and problem flags to their parsers."""
+    import argparse
+
+    import problems
+    from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_config
+
+    p = argparse.ArgumentParser()
+    add_search_flags(p, ("sims", "delta", "root_action"))
+    add_problem_flags(p, "tmaze")
+    args = p.parse_args(["--sims", "7", "--reward-prob", "0.8"])
+    prob = problems.make("tmaze", **problem_options(args))
+    cfg = search_config(args, prob.defaults)
+    assert cfg.simulations == 7 and cfg.delta == 0.9 and cfg.search == "sophisticated"  # flag, then the problem's
+    assert prob.params["reward_prob"] == 0.8
+    with pytest.raises(SystemExit):
+        p.parse_args(["--sims", "0"])
+    with pytest.raises(ValueError, match="not search flags"):
+        add_search_flags(argparse.ArgumentParser(), ("simz",))

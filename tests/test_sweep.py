@@ -134,3 +134,17 @@ def test_sweep_logdir_gives_one_tensorboard_run_per_point(tmp_path):
         assert [e.value for e in ea.Scalars("episode/discounted_return")] == pytest.approx(
             [x["discounted_return"] for x in recs])
     assert not (tmp_path / "s" / "summary.png").exists()
+
+
+def test_grid_values_are_set_on_the_config_switches_both_ways(tmp_path):
+    """A grid value goes through its flag's declaration onto the base run's RunConfig: ``greedy=false`` on
+    a problem whose default is greedy samples (``--no-greedy``), and problem options are typed."""
+    d = tmp_path / "g"
+    assert main(["binary_tree", "--depth", "3", "--sims", "8", "--episodes", "1", "--grid", "greedy=true,false",
+                 "scale=1,2", "--out-dir", str(d), "--quiet", "--no-plot"]) == 0
+    sides = {p.name: json.loads(p.read_text()) for p in d.glob("*.config.json")}
+    assert len(sides) == 4
+    for name, side in sides.items():
+        assert side["search"]["greedy"] is ("greedy=true" in name)
+        assert side["problem_options"]["scale"] == (1.0 if "scale=1" in name else 2.0)
+        assert side["search"]["simulations"] == 8 and side["problem_options"]["depth"] == 3

@@ -167,11 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ray backend: cluster address (HOST:PORT, ray://HOST:PORT, auto); default: a local instance")
     p.add_argument("--ray-cpus", type=positive_int("--ray-cpus"), default=2,
                    help="ray backend: CPUs of the local instance (default 2)")
-    p.add_argument("--resume", action="store_true", help="skip the episodes already in OUT_DIR")
-    p.add_argument("--overwrite", action="store_true", help="replace results files already in OUT_DIR")
+    on_off = argparse.BooleanOptionalAction  # switches come in pairs, as the runner's do
+    p.add_argument("--resume", action=on_off, default=False, help="skip the episodes already in OUT_DIR")
+    p.add_argument("--overwrite", action=on_off, default=False, help="replace results files already in OUT_DIR")
     p.add_argument("--logdir", default=None, help="TensorBoard: one run per grid point under DIR")
-    p.add_argument("--quiet", action="store_true", help="print only the summary table")
-    p.add_argument("--no-plot", action="store_true", help="do not draw summary.png")
+    p.add_argument("--quiet", action=on_off, default=False, help="print only the summary table")
+    p.add_argument("--plot", action=on_off, default=True, help="draw summary.png (with matplotlib)")
     return p
 
 
@@ -470,7 +471,7 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
             if pt.logger is not None:
                 pt.logger.summary(pt.step, runner.summarise(pt.done))
                 pt.logger.close()
-    table = write_summary(points, keys, out_dir, points[0].config.problem, plot=not sw.no_plot)
+    table = write_summary(points, keys, out_dir, points[0].config.problem, plot=sw.plot)
     if failed:
         print(f"error: {failed}", file=sys.stderr)
     if interrupted:
