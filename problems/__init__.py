@@ -111,6 +111,18 @@ def spec(name: str) -> ProblemSpec:
     return _REGISTRY[name]
 
 
+def _check_type(problem: str, o: Option, v: Any) -> None:
+    """An option's value must be of its declared type (an int where a float is declared is fine; ``None``
+    where the default is ``None``): ``TypeError`` naming the option, never a deep traceback later."""
+    if v is None and o.default is None or o.type not in (int, float, bool, str):
+        return
+    ok = isinstance(v, o.type) and not (o.type is int and isinstance(v, bool))
+    if o.type is float and isinstance(v, int) and not isinstance(v, bool):
+        ok = True
+    if not ok:
+        raise TypeError(f"problem {problem!r}: option {o.name} must be of type {o.type.__name__}, got {v!r}")
+
+
 def make(name: str, **kw) -> Problem:
     """Build problem ``name`` with options ``kw`` (unknown options are an error naming the known ones)."""
     s = spec(name)
@@ -120,6 +132,8 @@ def make(name: str, **kw) -> Problem:
         raise TypeError(f"problem {name!r} has no option(s) {bad}; its options are {sorted(known)}")
     args = {o.name: o.default for o in s.options}
     args.update(kw)
+    for o in s.options:
+        _check_type(name, o, args[o.name])
     prob = s.factory(**args)
     prob.params = {**args, **prob.params}
     return prob

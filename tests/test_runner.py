@@ -318,3 +318,13 @@ def test_other_tools_reuse_the_flag_declarations():
         p.parse_args(["--sims", "0"])
     with pytest.raises(ValueError, match="not search flags"):
         add_search_flags(argparse.ArgumentParser(), ("simz",))
+
+
+def test_problem_options_are_typed():
+    import problems
+
+    with pytest.raises(TypeError, match="option reward_prob must be of type float, got '0.8'"):
+        problems.make("tmaze", reward_prob="0.8")
+    with pytest.raises(TypeError, match="option n must be of type int, got 7.5"):
+        problems.make("rocksample", n=7.5)
+    assert problems.make("tmaze", utility=3).params["utility"] == 3  # an int where a float is declared

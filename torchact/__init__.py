@@ -2,9 +2,12 @@
 
 Layers (data flows one way): ``problems`` (environments and model builders) → :mod:`torchact.model`
 (the generative model) → :mod:`torchact.efe` (expected free energy, perception) → :mod:`torchact.tree` /
-:mod:`torchact.search` (AcT) → :mod:`torchact.agent` (perceive-plan-act) → :mod:`torchact.run` (CLI).
+:mod:`torchact.search` (AcT) → :mod:`torchact.agent` (perceive-plan-act) → the run layer:
+:mod:`torchact.config` (:class:`RunConfig`), :mod:`torchact.flags`, :mod:`torchact.workers`,
+:mod:`torchact.results`, :mod:`torchact.run` (CLI). docs/architecture.md has the map.
 """
 from .agent import EpisodeRecord, run_episode
+from .config import RunConfig, SearchOptions
 from .efe import efe as expected_free_energy  # the function; ``torchact.efe`` stays the module
 from .efe import efe_terms, is_terminal, perceive, propagate
 from .evaluators import ExactEFE, make_evaluator, register_evaluator
@@ -17,7 +20,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ActPlanner", "Belief", "Environment", "EpisodeRecord", "Evaluator", "ExactEFE", "Factor", "GenerativeModel",
-    "HeuristicPrior", "Modality", "ModelError", "Planner", "SearchConfig", "SearchResult", "StepResult",
-    "Transition", "Tree", "efe_terms", "expected_free_energy", "is_terminal", "make_evaluator", "max_depth", "perceive",
-    "propagate", "register_evaluator", "run_episode", "search", "__version__",
+    "HeuristicPrior", "Modality", "ModelError", "Planner", "RunConfig", "SearchConfig", "SearchOptions",
+    "SearchResult", "StepResult", "Transition", "Tree", "efe_terms", "expected_free_energy", "is_terminal",
+    "make_evaluator", "max_depth", "perceive", "propagate", "register_evaluator", "run_episode", "search",
+    "__version__",
 ]

@@ -362,7 +362,7 @@ class RunConfig:
         out: dict[str, Any] = {}
         for ck in config_keys(self.problem).values():
             src = {"run": self, "search": self.search}.get(ck.where)
-            out[ck.dest] = self.problem_options.get(ck.field) if src is None else getattr(src, ck.field)
+            out[ck.dest] = self.problem_options.get(ck.field, ck.default) if src is None else getattr(src, ck.field)
         for k, v in self.problem_options.items():
             out.setdefault(f"p_{k}", v)
         out["demo"] = self.demo
