@@ -14,6 +14,7 @@ The parser is generated from the declarations on :class:`~torchact.config.RunCon
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import problems as problem_registry
@@ -132,8 +133,6 @@ def config_from_args(args: argparse.Namespace, *, demo: bool = False) -> RunConf
     run = {ck.field: getattr(args, ck.dest) for ck in config_keys(None).values() if ck.where == "run"}
     search = search_options(args)
     if demo:  # the embedded default: a greedy T-maze agent, so the epistemic detour is visible
-        import dataclasses
-
         search = dataclasses.replace(search, greedy=True)
         run["episodes"] = 4
     return RunConfig(**run, problem_options=problem_options(args), search=search, demo=demo)
