@@ -7,11 +7,23 @@ offers them as ``--name`` flags (see :class:`Option`).
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
+import importlib.util
+import os
 import pkgutil
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
-__all__ = ["Problem", "Option", "register", "make", "names", "spec", "ProblemSpec", "UnknownProblem"]
+__all__ = ["Problem", "Option", "register", "make", "names", "spec", "ProblemSpec", "UnknownProblem",
+           "load_problem_module", "load_entry_points", "ENTRY_POINT_GROUP", "MODULES_ENV"]
+
+#: Installed distributions add problems through entry points of this group (the value names a module
+#: whose ``@register`` calls run when it is imported, e.g. ``mybandit = "mypkg.mybandit"``).
+ENTRY_POINT_GROUP = "torchact.problems"
+#: Files loaded by :func:`load_problem_module`, ``os.pathsep``-separated; worker processes (``--workers``)
+#: inherit it and load the same files, so their registries hold the same problems.
+MODULES_ENV = "TORCHACT_PROBLEM_MODULES"
 
 
 @dataclass
@@ -85,6 +97,78 @@ def _load() -> None:
     for mod in pkgutil.iter_modules(__path__):
         if not mod.name.startswith("_"):
             importlib.import_module(f"{__name__}.{mod.name}")
+    _load_plugins()
+
+
+def _load_plugins() -> None:
+    """The problems from outside the package: entry points, then the files named in :data:`MODULES_ENV`."""
+    load_entry_points()
+    for path in filter(None, os.environ.get(MODULES_ENV, "").split(os.pathsep)):
+        load_problem_module(path)
+
+
+def load_entry_points(group: str = ENTRY_POINT_GROUP) -> list[str]:
+    """Import every installed entry point of ``group`` (their ``@register`` calls add problems).
+
+    Returns the entry points' names. A distribution declares one in its ``pyproject.toml``::
+
+        [project.entry-points."torchact.problems"]
+        mybandit = "mybandit"
+
+    An entry point that fails to import raises ``ImportError`` naming it and its distribution.
+    """
+    done = []
+    for ep in importlib.metadata.entry_points(group=group):
+        try:
+            ep.load()
+        except Exception as e:
+            dist = getattr(getattr(ep, "dist", None), "name", "?")
+            raise ImportError(f"problem plugin {ep.name!r} = {ep.value!r} (entry point group {group!r}, "
+                              f"distribution {dist!r}) failed to import: {type(e).__name__}: {e}") from e
+        done.append(ep.name)
+    return done
+
+
+def load_problem_module(path: str) -> Any:
+    """Import the Python file ``path``; its ``@register`` calls add problems (``--problem-module FILE.py``).
+
+    Loading the same file again does nothing (the module is kept in ``sys.modules`` under the file's stem,
+    so ``import stem`` elsewhere gives the same module). The file is added to :data:`MODULES_ENV`, which
+    worker processes inherit. Raises ``FileNotFoundError`` / ``ImportError`` with the path, and
+    ``ValueError`` when the file registers no problem.
+    """
+    full = os.path.realpath(os.fspath(path))
+    if not os.path.isfile(full):
+        raise FileNotFoundError(f"problem module {path!r}: no such file")
+    if not full.endswith(".py"):
+        raise ImportError(f"problem module {path!r}: expected a Python file (FILE.py)")
+    for mod in list(sys.modules.values()):
+        f = getattr(mod, "__file__", None)
+        if f and os.path.realpath(f) == full:
+            _remember(full)
+            return mod
+    stem = os.path.splitext(os.path.basename(full))[0]
+    name = stem if stem.isidentifier() and stem not in sys.modules else f"_torchact_problem_{abs(hash(full))}"
+    before = set(_REGISTRY)
+    spec_ = importlib.util.spec_from_file_location(name, full)
+    mod = importlib.util.module_from_spec(spec_)
+    sys.modules[name] = mod
+    try:
+        spec_.loader.exec_module(mod)
+    except Exception as e:
+        del sys.modules[name]
+        raise ImportError(f"problem module {path!r} failed to import: {type(e).__name__}: {e}") from e
+    if not set(_REGISTRY) - before:
+        raise ValueError(f"problem module {path!r} registers no problem: decorate a factory with "
+                         f"@problems.register(NAME) (see docs/tutorial.md)")
+    _remember(full)
+    return mod
+
+
+def _remember(full: str) -> None:
+    have = [p for p in os.environ.get(MODULES_ENV, "").split(os.pathsep) if p]
+    if full not in have:
+        os.environ[MODULES_ENV] = os.pathsep.join(have + [full])
 
 
 def names() -> list[str]:

@@ -140,7 +140,9 @@ def from_pymdp(A, B, C=None, D=None, A_dependencies: Optional[Sequence[Sequence[
 
 
 def to_pymdp(model: GenerativeModel, control_sizes: Optional[Sequence[int]] = None) -> dict:
-    """The model as pymdp-layout arrays: ``{"A", "B", "C", "D", "A_dependencies", "B_dependencies"}``.
+    """The model as pymdp-layout arrays: ``{"A", "B", "C", "D", "A_dependencies", "B_dependencies"}``, and
+    the names ``"factor_names"``, ``"modality_names"`` and ``"control_names"`` (per factor, its ``U_f``
+    control states' names), so ``from_pymdp(**to_pymdp(m))`` keeps the action names.
 
     ``C[m]`` is exported as ``ln C`` (``log_softmax`` of the utilities: pymdp softmaxes it again, which
     leaves it unchanged). The joint action set is split into per-factor control states by
@@ -198,4 +200,30 @@ def to_pymdp(model: GenerativeModel, control_sizes: Optional[Sequence[int]] = No
         C.append(model.lnC[m].numpy().copy())
         Adeps.append(list(cond.parents))
     D = [d.numpy().copy() for d in model.D]
-    return {"A": A, "B": B, "C": C, "D": D, "A_dependencies": Adeps, "B_dependencies": Bdeps}
+    return {"A": A, "B": B, "C": C, "D": D, "A_dependencies": Adeps, "B_dependencies": Bdeps,
+            "factor_names": [f.name for f in model.factors], "modality_names": [m.name for m in model.modalities],
+            "control_names": _control_names(model, control_sizes, controlled, joint)}
+
+
+def _control_names(model: GenerativeModel, control_sizes: Sequence[int], controlled: Sequence[int],
+                   joint: Sequence[tuple]) -> list[list[str]]:
+    """Per factor, the names of its control states, read back from the joint action names: what
+    :func:`from_pymdp` recorded; the action names themselves for a single controlled factor; for several,
+    the ``label`` of each ``"name_f=label"`` part (as :func:`from_pymdp` writes them), else ``0, 1, ...``."""
+    rec = getattr(model, "pymdp_control", None)
+    if rec is not None and list(rec["U_f"]) == list(control_sizes):
+        return [list(c) for c in rec["control_names"]]
+    names = [[str(k) for k in range(n)] for n in control_sizes]
+    if len(controlled) == 1:
+        names[controlled[0]] = list(model.actions)
+    elif controlled:
+        parts = [a.split(",") for a in model.actions]
+        if all(len(p) == len(controlled) and all("=" in x for x in p) for p in parts):
+            found = [dict() for _ in controlled]
+            for ju, p in zip(joint, parts):
+                for j, x in enumerate(p):
+                    found[j].setdefault(ju[j], set()).add(x.split("=", 1)[1])
+            if all(len(v) == 1 for d in found for v in d.values()):
+                for j, f in enumerate(controlled):
+                    names[f] = [next(iter(found[j][k])) for k in range(control_sizes[f])]
+    return names

@@ -178,6 +178,8 @@ def build_parser(problem: Optional[str] = DEFAULT_PROBLEM) -> RunParser:
                    help="continue --out FILE: skip the episodes already in it (same seeds, same results)")
     g.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out FILE and its sidecar (without it, or --resume, the run refuses)")
+    g.add_argument("--problem-module", metavar="FILE.py", action="append", default=None,
+                   help="import FILE.py first: its @problems.register problems can be run (docs/tutorial.md)")
     g.add_argument("--config", metavar="FILE.toml", default=None,
                    help="read flags from a TOML file (keys are flag names; command-line flags override it)")
     g.add_argument("--workers", type=_positive_int("--workers"), default=1,
@@ -272,12 +274,27 @@ def _pomdp_shorthand(argv: list[str]) -> list[str]:
     return argv
 
 
+def _load_problem_modules(argv: Sequence[str], raise_errors: bool) -> None:
+    """``--problem-module FILE.py`` (repeatable): import the file before the problem name is resolved, so its
+    ``@register`` problems are known here, in ``NAME --help`` and in worker processes (problems.MODULES_ENV)."""
+    for k, a in enumerate(argv):
+        if a == "--problem-module" or a.startswith("--problem-module="):
+            path = a.split("=", 1)[1] if "=" in a else (argv[k + 1] if k + 1 < len(argv) else "")
+            try:
+                problem_registry.load_problem_module(path)
+            except (OSError, ImportError, ValueError) as e:
+                parser = build_parser(None)
+                parser.raise_errors = raise_errors
+                parser.error(f"--problem-module: {e}")
+
+
 def parse_args(argv: Sequence[str], *, raise_errors: bool = False) -> tuple[RunParser, argparse.Namespace]:
     """Parse ``argv`` (with ``--config FILE`` read first; the command line overrides it).
 
     The namespace gets ``demo`` (no arguments at all) and a resolved ``episodes``.
     """
     argv = _pomdp_shorthand(list(argv))
+    _load_problem_modules(argv, raise_errors)
     known = _pre_parse(argv)
     cfg, source = {}, None
     if known.config:
