@@ -12,18 +12,24 @@ from typing import Any, Callable, Optional
 import torch
 
 from .efe import is_terminal, perceive
-from .model import Belief, GenerativeModel
+from .model import Belief, GenerativeModel, ModelError
 from .types import Environment, Planner
 
-__all__ = ["EpisodeRecord", "run_episode"]
+__all__ = ["EpisodeRecord", "run_episode", "check_initial_belief"]
 
 
 @dataclass
 class EpisodeRecord:
-    """One episode: what the agent did and what it cost (the JSONL record of the runner)."""
+    """One episode: what the agent did, saw and what it cost (the JSONL record of the runner).
+
+    observations: one entry per observation, the first from ``env.reset`` and then one after every action
+    (``steps + 1`` entries when the episode was not cut short): each a list with one outcome index per
+    modality of the agent's model, ``None`` where a modality was not observed.
+    """
 
     seed: int
     actions: list[str] = field(default_factory=list)
+    observations: list[list] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
     simulations: list[int] = field(default_factory=list)
     evaluations: list[int] = field(default_factory=list)
@@ -57,9 +63,40 @@ class EpisodeRecord:
             "seconds_per_decision": float(sum(self.seconds) / max(1, self.steps)),
             "actions": list(self.actions),
             "rewards": list(self.rewards),
+            "observations": [list(o) for o in self.observations],
             "done": self.done,
             **self.info,
         }
+
+
+def _plain(obs) -> list:
+    return [None if o is None else int(o) for o in obs]
+
+
+def check_initial_belief(model: GenerativeModel, belief: Belief) -> None:
+    """Raise :class:`ModelError` when the episode's first belief is already terminal (nothing would be planned).
+
+    The message names each factor whose belief lies entirely on its absorbing states, those states, and
+    how to change it (instead of an episode of zero steps).
+    """
+    if not bool(is_terminal(model, belief)[0]):
+        return
+    dense = belief.dense(model.sizes)
+    parts = []
+    for f, mask in enumerate(model.absorbing):
+        if mask is None:
+            continue
+        if float((dense[f][0] * mask.to(dense[f].dtype)).sum()) >= 1 - 1e-9:
+            labels = model.factors[f].labels
+            states = [labels[s] if labels else str(s) for s in mask.nonzero().flatten().tolist()]
+            parts.append(f"factor {model.factors[f].name!r} lies on its absorbing states {states} (states "
+                         f"that every action keeps where they are, derived from B, or declared with absorbing=)")
+    raise ModelError(
+        "the initial belief (D, after the first observation) is already terminal, so the episode would end "
+        f"before any plan: {'; '.join(parts)}. Start D off those states, or, if they are not meant to end the "
+        "episode, pass GenerativeModel(..., absorbing=[mask or None per factor]) with a False mask for that "
+        "factor (from_pymdp takes the same absorbing=; in a .pomdp file, let some action leave those states); a factor whose B is the identity for every action is "
+        "never absorbing")
 
 
 def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, seed: int, max_steps: int,
@@ -73,7 +110,9 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
     gen = torch.Generator().manual_seed(int(seed))
     obs = env.reset(int(seed))
     belief = perceive(model, model.initial_belief(), None, obs)  # eq. (5), t = 1: sigma(ln A.o + ln D)
+    check_initial_belief(model, belief)
     rec = EpisodeRecord(seed=int(seed), discount=float(getattr(env, "discount", 1.0)))
+    rec.observations.append(_plain(obs))
     for t in range(max_steps):
         if bool(is_terminal(model, belief)[0]):
             break
@@ -89,6 +128,7 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
         rec.simulations.append(int(res.stats.get("simulations", 0)))
         rec.evaluations.append(int(res.stats.get("evaluations", 0)))
         rec.seconds.append(dt)
+        rec.observations.append(_plain(step.observation))
         if step.done:
             rec.done = True
             break

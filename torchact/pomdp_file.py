@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -786,6 +787,11 @@ def build_model(spec: PomdpSpec, *, reward_scale: float = 1.0, dtype: torch.dtyp
     else:
         Atab = _coo((U, Ob, S), (oa, oo, os2), op, dtype)             # [U, O, S']
     values, (ra, rk, rs, rp) = reward_distribution(spec)
+    if spec.reward_depends_on()[1] and len(values) > 1:  # R(s, a, s', o) reads o: one outcome, two modalities
+        warnings.warn(f"{spec.filename}: R depends on the observation, so the reward is an outcome of both the "
+                      f"'observation' and the 'reward' modality and the EFE counts its information gain and "
+                      f"ambiguity twice (docs/tutorial.md, 'the .pomdp encoding'); to count it once, let R "
+                      f"depend on the states (e.g. win / loss states) and O say nothing there", stacklevel=2)
     K = len(values)
     det = len(ra) == U * S and bool(np.all(np.abs(rp - 1) < 1e-12))
     if det:  # R(s, a) deterministic: an index map [U, S] (a gather, DESIGN §7)

@@ -1,0 +1,163 @@
+"""Why an action is preferred: each action's one-step G split into risk and ambiguity per modality, next to
+the root values of a search from the same belief.
+
+``python -m torchact.explain PROBLEM [problem options] [search flags]`` takes the runner's flags (see
+``python -m torchact.run PROBLEM --help``; ``--pomdp FILE`` and ``--problem-module FILE.py`` included),
+builds the problem, takes the belief the agent plans its first decision from (``D`` updated with the
+environment's first observation for ``--seed``) and prints the table. :func:`explain` does the same for
+any model and belief.
+
+The split is eq. (8) read per modality ``m`` (the planner's ``G`` is the sum over ``m``, as in
+:func:`torchact.efe.efe_terms`):
+
+    risk_m      = o_m . (ln o_m - ln C_m),   o_m = A_m x            (eq. 8, first term; eq. 9: o = A x)
+    ambiguity_m = x . H_m,                   H_m = -diag(A_m . ln A_m)  (eq. 8, second term; eq. 9)
+
+with ``x = B(u) b`` the predicted belief after action ``u`` (or ``b`` itself for a pre-action modality such
+as a ``.pomdp`` file's reward).
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence
+
+import torch
+
+from .efe import EPS, joint, propagate
+from .model import Belief, GenerativeModel
+
+__all__ = ["Explanation", "explain", "one_step_terms", "main"]
+
+
+def one_step_terms(model: GenerativeModel, belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
+    """Risk and ambiguity of every action one step ahead of ``belief`` (a batch of one), per modality:
+    two ``[U, M]`` tensors (nats). Their sum over ``M`` is :func:`torchact.efe.efe_terms` of each child."""
+    if belief.batch != 1:
+        raise ValueError(f"one_step_terms takes one belief, got a batch of {belief.batch}")
+    model.check_belief(belief, what="belief")
+    U, M = model.num_actions, len(model.modalities)
+    risk = torch.zeros(U, M, dtype=model.dtype)
+    amb = torch.zeros(U, M, dtype=model.dtype)
+    for u in range(U):
+        child = propagate(model, belief, torch.tensor([u]))          # x = B(u) b  (eq. 9, first line)
+        for m, cond in enumerate(model.A):
+            x = belief if model.modalities[m].pre_action else child
+            jidx, jval = joint(x, cond.parents, cond.sizes)          # [1, J]
+            tab = cond.table
+            uu = u if tab.action_dependent else 0
+            rows = jidx[0]
+            oi, op = tab.index[uu].index_select(0, rows), tab.prob[uu].index_select(0, rows)   # [J, R]
+            o = torch.zeros(tab.child_size, dtype=model.dtype)
+            o.scatter_add_(0, oi.reshape(-1), (jval[0].unsqueeze(-1) * op).reshape(-1))        # o_m = A_m x
+            risk[u, m] = (o * (torch.log(o.clamp_min(EPS)) - model.lnC[m])).sum()              # eq. (8) risk
+            H = model.H[m][uu if model.H[m].shape[0] > 1 else 0].index_select(0, rows)         # eq. (9) H_m
+            amb[u, m] = (jval[0] * H).sum()                                                    # eq. (8) x.H
+    return risk, amb
+
+
+@dataclass
+class Explanation:
+    """The table :func:`explain` returns; ``str()`` of it prints it.
+
+    risk, ambiguity: ``[U, M]`` one-step terms per action and modality; G: ``[U]`` their sum.
+    q, policy: the search's root values (``SearchResult.q``, NaN for an unexpanded action) and root
+    distribution; ``None`` without a search. settings: what the search ran with.
+    """
+
+    actions: list[str]
+    modalities: list[str]
+    risk: torch.Tensor
+    ambiguity: torch.Tensor
+    q: Optional[torch.Tensor] = None
+    policy: Optional[torch.Tensor] = None
+    settings: dict = field(default_factory=dict)
+    title: str = ""
+
+    @property
+    def G(self) -> torch.Tensor:
+        return (self.risk + self.ambiguity).sum(1)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One dict per action (JSON-ready)."""
+        out = []
+        for u, a in enumerate(self.actions):
+            r = {"action": a, "G": float(self.G[u])}
+            for m, name in enumerate(self.modalities):
+                r[f"risk[{name}]"] = float(self.risk[u, m])
+                r[f"ambiguity[{name}]"] = float(self.ambiguity[u, m])
+            if self.q is not None:
+                r["search_q"] = None if math.isnan(float(self.q[u])) else float(self.q[u])
+            if self.policy is not None:
+                r["search_policy"] = float(self.policy[u])
+            out.append(r)
+        return out
+
+    def __str__(self) -> str:
+        rows = self.rows()
+        heads = list(rows[0])
+        cells = [[f"{v:.4f}" if isinstance(v, float) else ("-" if v is None else str(v)) for v in r.values()]
+                 for r in rows]
+        width = [max(len(h), *(len(c[k]) for c in cells)) for k, h in enumerate(heads)]
+        line = lambda vals: "  ".join(v.ljust(w) if k == 0 else v.rjust(w)  # noqa: E731
+                                      for k, (v, w) in enumerate(zip(vals, width)))
+        text = [self.title] if self.title else []
+        text += ["one-step G = sum over modalities of risk + ambiguity (eq. 8-9), nats, lower is better"]
+        if self.settings:
+            text.append("search: " + ", ".join(f"{k}={v}" for k, v in self.settings.items()))
+        text += [line(heads), line(["-" * w for w in width])] + [line(c) for c in cells]
+        return "\n".join(text)
+
+
+def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner: Any = None, config: Any = None,
+            seed: int = 0, title: str = "") -> Explanation:
+    """Each action's one-step ``G`` split into risk and ambiguity per modality, with the root values of one
+    search from ``belief`` (default: ``D``) by ``planner`` (or an :class:`~torchact.search.ActPlanner` with
+    ``config``; neither: no search)."""
+    belief = model.initial_belief() if belief is None else belief
+    risk, amb = one_step_terms(model, belief)
+    q = policy = None
+    settings: dict = {}
+    if planner is None and config is not None:
+        from .search import ActPlanner
+        planner = ActPlanner(model, config)
+    if planner is not None:
+        res = planner.plan(belief, generator=torch.Generator().manual_seed(int(seed)))
+        q = None if getattr(res, "q", None) is None else res.q.detach().to(torch.float64)
+        policy = res.policy.detach().to(torch.float64)
+        cfg = getattr(planner, "config", config)
+        if cfg is not None:
+            from .search import max_depth
+            settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
+                        "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}
+    return Explanation(list(model.actions), [m.name for m in model.modalities], risk, amb, q, policy, settings,
+                       title)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    from .agent import check_initial_belief
+    from .efe import perceive
+    from .run import build, parse_args
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, args = parse_args(argv)
+    parser.prog = "python -m torchact.explain"
+    try:
+        built = build(args)
+        prob = built.problem
+        obs = prob.env.reset(int(args.seed))
+        belief = perceive(prob.model, prob.model.initial_belief(), None, obs)  # the agent's first belief
+        check_initial_belief(prob.model, belief)
+        ex = explain(prob.model, belief, planner=built.planner, seed=args.seed,
+                     title=f"{args.problem} ({prob.model.describe()}), first decision of seed {args.seed}")
+        if not ex.settings:
+            ex.settings = {"search": built.config.search, "simulations": built.config.simulations}
+    except (ValueError, TypeError, ImportError, OSError) as e:
+        parser.error(str(e) or type(e).__name__)
+    print(ex)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
