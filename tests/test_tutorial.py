@@ -119,14 +119,22 @@ def test_the_entry_point_of_the_tutorial_registers_the_template(tmp_path, monkey
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mybandits\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text(f"[{group}]\n{name} = {module}\n")
     (tmp_path / f"{module}.py").write_text(open(os.path.join(ROOT, "examples", "problem_template.py")).read())
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.delitem(sys.modules, module, raising=False)
     problems.names()  # the built-ins first; then forget a "my-problem" an earlier test loaded from examples/
     monkeypatch.delitem(problems._REGISTRY, name, raising=False)
+    monkeypatch.delitem(sys.modules, module, raising=False)
+    monkeypatch.syspath_prepend(str(tmp_path))
     found = problems.load_entry_points()
     assert name in found and name in problems.names()
     assert problems.spec(name).factory.__module__ == module  # registered by the distribution's module
     assert problems.make(name).model.actions == ["look", "wait"]
+    # a fresh interpreter finds it with no flag: NAME --help lists its options as for a built-in problem
+    import subprocess
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), ROOT])}
+    env.pop(problems.MODULES_ENV, None)
+    h = subprocess.run([sys.executable, "-m", "torchact.run", name, "--help"], capture_output=True, text=True,
+                       env=env, cwd=tmp_path, timeout=300)
+    assert h.returncode == 0, h.stderr
+    assert f"{name} options" in h.stdout and "--accuracy ACCURACY" in h.stdout
     # a broken plugin: the error names the entry point and its distribution
     (dist / "entry_points.txt").write_text(f"[{group}]\nbroken = no_such_module_xyz\n")
     with pytest.raises(ImportError, match=r"'broken'.*mybandits"):
