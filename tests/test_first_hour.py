@@ -304,3 +304,12 @@ def test_the_pomdp_builder_warns_only_when_the_reward_reads_the_observation():
         warnings.simplefilter("error")
         for f in ("tiger.pomdp", "cheese.pomdp", "hint_bandit_once.pomdp"):
             build_pomdp(load_pomdp(os.path.join(EX, f)))
+
+
+def test_counted_once_differs_from_native_only_after_the_arm(hb, pomdp_models):
+    """The tutorial's depth-2 explanation: the same Q for the hint, a costlier arm (its won/lost states pay
+    nothing afterwards, where the native arm goes on producing wins and losses)."""
+    cfg = SearchConfig(search="sophisticated", delta=0.9, epsilon=0.85, simulations=50)
+    native, once = explain(hb.build_model(), config=cfg), explain(pomdp_models[1], config=cfg)
+    assert float(once.q[0]) == pytest.approx(float(native.q[0]), abs=1e-9)
+    assert float(native.q[1]) == pytest.approx(5.8524, abs=1e-4) and float(once.q[1]) == pytest.approx(5.9662, abs=1e-4)
