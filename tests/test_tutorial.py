@@ -139,3 +139,24 @@ def test_the_entry_point_of_the_tutorial_registers_the_template(tmp_path, monkey
     (dist / "entry_points.txt").write_text(f"[{group}]\nbroken = no_such_module_xyz\n")
     with pytest.raises(ImportError, match=r"'broken'.*mybandits"):
         problems.load_entry_points()
+
+
+def test_the_comparison_reproduces_its_committed_records(tmp_path, monkeypatch, capsys):
+    """examples/compare_encodings.py, rerun for 20 episodes of two settings, writes the first 20 records of
+    docs/results/tutorial again (every field but the wall times)."""
+    monkeypatch.chdir(ROOT)
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "examples"))
+    import warnings
+    import compare_encodings
+    settings = ["sophisticated-d1-greedy", "paper-d2"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        assert compare_encodings.main([str(tmp_path), "--episodes", "20", "--settings", *settings]) == 0
+    untimed = lambda r: {k: v for k, v in r.items() if "second" not in k}  # noqa: E731
+    for enc in compare_encodings.ENCODINGS:
+        for s in settings:
+            new = [untimed(json.loads(x)) for x in open(tmp_path / f"{enc}__{s}.jsonl")]
+            old = [untimed(json.loads(x)) for x in open(os.path.join(ROOT, "docs", "results", "tutorial",
+                                                                      f"{enc}__{s}.jsonl"))][:20]
+            assert new == old, (enc, s)
+    assert "hint first" in capsys.readouterr().out
