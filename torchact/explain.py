@@ -141,6 +141,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from .run import build, parse_args
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "-h" in argv or "--help" in argv:
+        print("python -m torchact.explain PROBLEM [flags]: each action's one-step G split into risk and ambiguity "
+              "per modality, next to the root values of one search from the first decision's belief. It takes "
+              "the flags of python -m torchact.run (--seed picks the episode; the other episode and output flags are ignored):\n")
     parser, args = parse_args(argv)
     parser.prog = "python -m torchact.explain"
     try:
