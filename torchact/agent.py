@@ -23,8 +23,8 @@ class EpisodeRecord:
     """One episode: what the agent did, saw and what it cost (the JSONL record of the runner).
 
     observations: one entry per observation, the first from ``env.reset`` and then one after every action
-    (``steps + 1`` entries when the episode was not cut short): each a list with one outcome index per
-    modality of the agent's model, ``None`` where a modality was not observed.
+    (``steps + 1`` entries): each a list with one outcome index per modality of the agent's model, ``None``
+    where a modality was not observed.
     """
 
     seed: int
