@@ -267,6 +267,8 @@ class RunConfig:
                         "same results)", switch=True)
     overwrite: bool = flag(False, "--overwrite", "replace an existing --out FILE and its sidecar (without it, or "
                            "--resume, the run refuses)", switch=True)
+    problem_module: Optional[str] = flag(None, "--problem-module", "import FILE.py first: its @problems.register "
+                                         "problems can be run (docs/tutorial.md)", metavar="FILE.py")
     config: Optional[str] = flag(None, "--config", "read flags from a TOML file (keys are flag names; "
                                  "command-line flags override it)", metavar="FILE.toml")
     workers: int = flag(1, "--workers", "run episodes in N processes (same per-episode results as 1; default 1)",

@@ -164,12 +164,27 @@ def _pomdp_shorthand(argv: list[str]) -> list[str]:
     return argv
 
 
+def _load_problem_modules(argv: Sequence[str], raise_errors: bool) -> None:
+    """``--problem-module FILE.py``: import the file before the problem name is resolved, so its ``@register``
+    problems are known here and in ``NAME --help`` (worker processes: ``workers.build``)."""
+    for k, a in enumerate(argv):
+        if a == "--problem-module" or a.startswith("--problem-module="):
+            path = a.split("=", 1)[1] if "=" in a else (argv[k + 1] if k + 1 < len(argv) else "")
+            try:
+                problem_registry.load_problem_module(path)
+            except (OSError, ImportError, ValueError) as e:
+                parser = build_parser(None)
+                parser.raise_errors = raise_errors
+                parser.error(f"--problem-module: {e}")
+
+
 def parse_args(argv: Sequence[str], *, raise_errors: bool = False,
                demo: Optional[bool] = None) -> tuple[RunParser, RunConfig]:
     """Parse ``argv`` (with ``--config FILE`` read first; the command line overrides it) into a checked
     :class:`RunConfig`; returns the parser too (for errors found later). A config file that cannot be used
     raises :class:`~torchact.config.ConfigError`. ``demo``: whether this is the demo (default: no arguments)."""
     argv = _pomdp_shorthand(list(argv))
+    _load_problem_modules(argv, raise_errors)
     known = _pre_parse(argv)
     cfg, source = {}, None
     if known.config:

@@ -27,7 +27,7 @@ from typing import Callable, Iterator, Optional, Sequence
 
 import torch
 
-from .agent import EpisodeRecord
+from .agent import EpisodeRecord, first_belief
 from .config import MAX_PARALLEL, ConfigError, RunConfig, environment_info, now_iso  # noqa: F401
 from .flags import UsageError, build_parser, parse_args, search_config  # noqa: F401
 from .results import ResultsError, ResultsSink, no_sigint, read_records
@@ -321,6 +321,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             _check_writable(config.plot_tree, "--plot-tree")
             if built.config.search != "paper":
                 raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
+        first_belief(built.problem.env, built.problem.model, config.seed)  # a terminal start: an error, not 0 steps
     except (ValueError, TypeError, ImportError, OSError) as e:  # ModelError, ConfigError, CheckpointError too
         parser.error(str(e) or type(e).__name__)
     except MemoryError:

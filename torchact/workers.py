@@ -53,6 +53,8 @@ def build(config: RunConfig) -> Built:
     Raises ValueError / TypeError with a readable message on bad settings. Called in the main process
     and in every worker process / Ray task (so it must depend on ``config`` only).
     """
+    if config.problem_module:  # a spawned worker has not seen the parent's --problem-module import
+        problem_registry.load_problem_module(config.problem_module)
     problem = problem_registry.make(config.problem, **config.problem_options)
     search = config.search.resolve(problem.defaults)
     check_search_budget(problem.model, search)  # depth from delta/eps, batch, nodes: before any allocation
