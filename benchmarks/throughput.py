@@ -1,29 +1,35 @@
-"""Search throughput: simulations and EFE evaluations per second, ``K = 1, expand=one`` vs the batched default.
+"""Search throughput: simulations per second of one decision, both searches, 1 vs 2 threads, and a regression
+guard against another git revision.
 
-``python -m benchmarks.throughput [--problems tmaze,rs78u,rs78f,rs1111u,rs1111f] [--sims N] [--repeat R]``
+``python -m benchmarks.throughput [--problems tmaze,rs78u,rs78f,rs1111u] [--searches paper,sophisticated]
+[--threads 1,2] [--batch 1,16] [--sims N] [--repeat R] [--compare REV] [--out FILE.json]``
 
-For each problem, one decision from the first belief of an episode (seed 0) is planned twice in the same
-process: with Algorithm 1's ``K = 1, expand="one"`` and with the batched default (``K`` = the problem's,
-16 for RockSample). The ratio of simulations per second (batched / K=1) is printed with
-``torch.get_num_threads()``. ``--rss`` also measures the peak resident memory of one RS(11,11) decision
-at the paper's budget (3,200 simulations, unfactorised), in a fresh subprocess.
-Results go to stdout and, with ``--out FILE.json``, to a JSON file.
+Every measurement is one decision from the first belief of an episode (seed 0, the same generator seed in
+every arm), ``expand="one"``. The arms (thread counts, batch sizes ``K``; with ``--compare`` also the two
+revisions) are run **interleaved**, round by round, in alternating order, so that a noisy machine slows
+them alike; each arm reports the median simulations/s over ``--repeat`` rounds and the ratios are taken
+between medians. ``--batch`` defaults to ``1`` and the problem's own ``K`` (16 for RockSample).
+
+``--compare REV`` times the current tree against git revision ``REV`` (checked out with ``git worktree add``
+into a temporary directory, removed afterwards): two worker processes, one importing each tree, take the
+same decisions in turn and the ratio current / REV is printed per row. Both workers also return the root's
+``q`` and the action, so the table says whether the two revisions made the same decision bit for bit.
+
+``--rss`` also measures the peak resident memory of one RS(11,11) decision at the paper's budget (3,200
+simulations, unfactorised), in a fresh subprocess. Results go to stdout and, with ``--out``, to JSON.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
+import os
 import resource
+import shutil
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
-
-import torch
-
-import problems
-from torchact.efe import perceive
-from torchact.search import SearchConfig, search
 
 PROBLEMS = {
     "tmaze": ("tmaze", {}),  # its own default budget (16) is too small to time: 200
@@ -32,88 +38,221 @@ PROBLEMS = {
     "rs1111u": ("rocksample", {"n": 11, "k": 11, "model": "unfactorised"}),
     "rs1111f": ("rocksample", {"n": 11, "k": 11, "model": "factorised"}),
 }
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def one_decision(problem, config: SearchConfig, seed: int = 0) -> dict:
-    obs = problem.env.reset(seed)
-    b = perceive(problem.model, problem.model.initial_belief(), None, obs)
-    g = torch.Generator().manual_seed(seed)
-    t0 = time.perf_counter()
-    r = search(problem.model, b, config=config, generator=g, prior=problem.prior)
-    dt = time.perf_counter() - t0
-    return {"seconds": dt, "simulations": r.stats["simulations"], "evaluations": r.stats["evaluations"],
-            "sims_per_s": r.stats["simulations"] / dt, "evals_per_s": r.stats["evaluations"] / dt,
-            "tree_nodes": r.stats["tree_nodes"], "max_depth": r.stats["max_depth"]}
+# ------------------------------------------------------------------------------------------------------
+# one decision (runs in whichever tree is first on sys.path: the APIs used exist since the first release)
+# ------------------------------------------------------------------------------------------------------
+class Bench:
+    """Builds each problem once and times decisions on it."""
+
+    def __init__(self):
+        self.cache: dict = {}
+
+    def problem(self, name: str):
+        if name not in self.cache:
+            import problems
+            from torchact.efe import perceive
+            pname, opts = PROBLEMS[name]
+            t0 = time.perf_counter()
+            p = problems.make(pname, **opts)
+            build = time.perf_counter() - t0
+            obs = p.env.reset(0)
+            root = perceive(p.model, p.model.initial_belief(), None, obs)
+            self.cache[name] = (p, root, build)
+        return self.cache[name]
+
+    def config(self, name: str, search_kind: str, batch: int | None, sims: int | None):
+        from torchact.search import SearchConfig
+        p, _, _ = self.problem(name)
+        kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
+        default = 200 if PROBLEMS[name][0] == "tmaze" else kw.get("simulations", 200)
+        if search_kind != "paper":
+            kw.pop("absorbing", None)  # each search's own default
+        kw.update(simulations=sims or default, search=search_kind, expand="one")
+        if batch is not None:
+            kw["batch"] = batch
+        return SearchConfig(**kw)
+
+    def decision(self, name: str, search_kind: str, batch: int | None, sims: int | None, threads: int) -> dict:
+        import torch
+        from torchact.search import search
+        torch.set_num_threads(threads)
+        p, root, build = self.problem(name)
+        cfg = self.config(name, search_kind, batch, sims)
+        g = torch.Generator().manual_seed(0)
+        t0 = time.perf_counter()
+        r = search(p.model, root, config=cfg, generator=g, prior=p.prior)
+        dt = time.perf_counter() - t0
+        return {"seconds": dt, "simulations": r.stats["simulations"], "evaluations": r.stats["evaluations"],
+                "iterations": r.stats["iterations"], "sims_per_s": r.stats["simulations"] / dt,
+                "batch": cfg.batch, "threads": torch.get_num_threads(), "action": int(r.action),
+                "q": [float(x) for x in r.q], "build_s": build}
+
+
+def _worker(root: str) -> None:
+    """Serve decisions over stdin/stdout (one JSON request per line) from the tree at ``root``."""
+    sys.path.insert(0, root)
+    b = Bench()
+    for line in sys.stdin:
+        req = json.loads(line)
+        print(json.dumps(b.decision(**req)), flush=True)
+
+
+class Worker:
+    def __init__(self, root: str):
+        env = {**os.environ, "PYTHONPATH": root}
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--_worker", root],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=root)
+
+    def __call__(self, **req) -> dict:
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"benchmark worker died on {req}")
+        return json.loads(line)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
 def bench(name: str, sims: int | None, repeat: int, search_kind: str = "paper") -> dict:
-    pname, opts = PROBLEMS[name]
-    t0 = time.perf_counter()
-    p = problems.make(pname, **opts)
-    build = time.perf_counter() - t0
-    kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
-    default = 200 if pname == "tmaze" else kw.get("simulations", 200)
-    if search_kind != "paper":
-        kw.pop("absorbing", None)  # each search's own default
-    base = SearchConfig(**{**kw, "simulations": sims or default, "search": search_kind})
-    batched = base if base.batch > 1 else dataclasses.replace(base, batch=16)
-    single = dataclasses.replace(base, batch=1, expand="one")
-    out = {"problem": name, "search": search_kind, "build_s": build, "simulations": base.simulations,
-           "batch": batched.batch}
-    for label, cfg in (("k1", single), ("batched", batched)):
-        runs = [one_decision(p, cfg) for _ in range(repeat)]
-        best = max(runs, key=lambda r: r["sims_per_s"])
-        out[label] = best
-    out["ratio_sims_per_s"] = out["batched"]["sims_per_s"] / out["k1"]["sims_per_s"]
-    out["threads"] = torch.get_num_threads()
+    """In this process, with the current thread count: ``K = 1`` against the problem's ``K``, interleaved."""
+    import torch
+    b = Bench()
+    res = run_arms({"k1": lambda **r: b.decision(**r, batch=1),
+                    "batched": lambda **r: b.decision(**r, batch=None)},
+                   {"name": name, "search_kind": search_kind, "sims": sims, "threads": torch.get_num_threads()},
+                   repeat)
+    return {"problem": name, "search": search_kind, "simulations": res["batched"]["simulations"],
+            "batch": res["batched"]["batch"], **res,
+            "ratio_sims_per_s": res["batched"]["sims_per_s"] / res["k1"]["sims_per_s"],
+            "threads": torch.get_num_threads()}
+
+
+# ------------------------------------------------------------------------------------------------------
+def run_arms(arms: dict, request: dict, repeat: int) -> dict:
+    """Interleave ``arms`` (label -> callable(**request)) for ``repeat`` rounds, alternating the order."""
+    labels = list(arms)
+    runs: dict = {lab: [] for lab in labels}
+    for r in range(repeat):
+        for lab in (labels if r % 2 == 0 else labels[::-1]):
+            runs[lab].append(arms[lab](**request))
+    out = {}
+    for lab in labels:
+        rs = runs[lab]
+        out[lab] = {**rs[0], "sims_per_s": statistics.median(x["sims_per_s"] for x in rs),
+                    "seconds": statistics.median(x["seconds"] for x in rs),
+                    "sims_per_s_all": [x["sims_per_s"] for x in rs]}
     return out
 
 
-def _rss_child() -> None:
-    torch.set_num_threads(int(sys.argv[sys.argv.index("--threads") + 1]) if "--threads" in sys.argv else 1)
+def _rss_child(threads: int) -> None:
+    import torch
+
+    import problems
+    from torchact.search import SearchConfig
+    torch.set_num_threads(threads)
     p = problems.make("rocksample", n=11, k=11, model="unfactorised", heuristic=True)
     after_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    b = Bench()
+    b.cache["rs1111u"] = (p, p.model.initial_belief(), 0.0)
     kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
-    r = one_decision(p, SearchConfig(**kw))
+    r = b.decision("rs1111u", "paper", kw["batch"], kw["simulations"], threads)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(json.dumps({"rss_after_build_GiB": after_build, "rss_peak_GiB": peak, **r}))
+
+
+def _ints(s: str) -> list:
+    return [int(x) for x in s.split(",") if x]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.throughput", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--problems", default="tmaze,rs78u,rs78f,rs1111u,rs1111f")
+    ap.add_argument("--problems", default="tmaze,rs78u,rs78f,rs1111u")
+    ap.add_argument("--searches", default="paper,sophisticated", help="comma-separated searches (default both)")
+    ap.add_argument("--threads", default="1,2", help="comma-separated thread counts, interleaved (default 1,2)")
+    ap.add_argument("--batch", default=None, help="comma-separated K (default: 1 and the problem's)")
     ap.add_argument("--sims", type=int, default=None, help="simulations per decision (default: the problem's)")
-    ap.add_argument("--repeat", type=int, default=1)
-    ap.add_argument("--searches", default="paper,sophisticated",
-                    help="comma-separated searches to time, in the same run (default both)")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3, help="rounds per arm (median reported)")
+    ap.add_argument("--compare", default=None, metavar="REV", help="also time git revision REV, interleaved")
     ap.add_argument("--rss", action="store_true", help="also measure the peak RSS of one RS(11,11) decision")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--_rss_child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_rss_child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    if args._rss_child:
-        _rss_child()
+    if args._worker:
+        _worker(args._worker)
         return 0
-    results = []
-    for name, kind in [(n, k) for n in args.problems.split(",") for k in args.searches.split(",")]:
-        r = bench(name, args.sims, args.repeat, kind)
-        results.append(r)
-        print(f"{name:8s} {kind:13s} threads {r['threads']} sims {r['simulations']}: K=1 {r['k1']['sims_per_s']:8.1f} sims/s "
-              f"{r['k1']['evals_per_s']:8.1f} evals/s | K={r['batch']} {r['batched']['sims_per_s']:8.1f} sims/s "
-              f"{r['batched']['evals_per_s']:8.1f} evals/s | ratio {r['ratio_sims_per_s']:.2f}x "
-              f"(build {r['build_s']:.1f} s)", flush=True)
+    if args._rss_child is not None:
+        _rss_child(args._rss_child)
+        return 0
+    threads = _ints(args.threads)
+    for name in args.problems.split(","):
+        if name not in PROBLEMS:
+            ap.error(f"unknown problem {name!r}; known: {', '.join(PROBLEMS)}")
+    tmp = None
+    workers: dict = {}
+    try:
+        workers["current"] = Worker(HERE)
+        if args.compare:
+            tmp = tempfile.mkdtemp(prefix="torchact-compare-")
+            rev_dir = os.path.join(tmp, "rev")
+            subprocess.run(["git", "-C", HERE, "worktree", "add", "--detach", rev_dir, args.compare], check=True,
+                           capture_output=True)
+            workers[args.compare] = Worker(rev_dir)
+        results = []
+        for name in args.problems.split(","):
+            for kind in args.searches.split(","):
+                batches = _ints(args.batch) if args.batch else [1, None]
+                for K in batches:
+                    arms = {(w, t): (lambda wk=workers[w], t=t, **req: wk(**req, threads=t))
+                            for w in workers for t in threads}
+                    req = {"name": name, "search_kind": kind, "batch": K, "sims": args.sims}
+                    res = run_arms(arms, req, args.repeat)
+                    row = {"problem": name, "search": kind, "batch": res[next(iter(res))]["batch"],
+                           "simulations": res[next(iter(res))]["simulations"],
+                           "arms": {f"{w}@{t}": v for (w, t), v in res.items()}}
+                    cur = {t: res[("current", t)]["sims_per_s"] for t in threads}
+                    line = (f"{name:8s} {kind:13s} K={row['batch']:<3d} sims {row['simulations']:5d}: "
+                            + " ".join(f"{t} thr {cur[t]:8.0f}/s" for t in threads))
+                    if len(threads) > 1:
+                        row["thread_ratio"] = cur[threads[-1]] / cur[threads[0]]
+                        line += f" | {threads[-1]}/{threads[0]} thr {row['thread_ratio']:.2f}x"
+                    if args.compare:
+                        old = {t: res[(args.compare, t)]["sims_per_s"] for t in threads}
+                        row["compare"] = {str(t): cur[t] / old[t] for t in threads}
+                        same = all(res[("current", t)]["q"] == res[(args.compare, t)]["q"]
+                                   and res[("current", t)]["action"] == res[(args.compare, t)]["action"]
+                                   for t in threads)
+                        row["same_decision_as_rev"] = same
+                        line += (f" | {args.compare}: " + " ".join(f"{old[t]:8.0f}/s" for t in threads)
+                                 + " | current/rev " + " ".join(f"{cur[t] / old[t]:.2f}x" for t in threads)
+                                 + (" (same q)" if same else " (q differs)"))
+                    print(line, flush=True)
+                    results.append(row)
+    finally:
+        for w in workers.values():
+            w.close()
+        if tmp is not None:
+            subprocess.run(["git", "-C", HERE, "worktree", "remove", "--force", os.path.join(tmp, "rev")],
+                           capture_output=True)
+            shutil.rmtree(tmp, ignore_errors=True)
     rss = None
     if args.rss:
-        cp = subprocess.run([sys.executable, "-m", "benchmarks.throughput", "--_rss_child", "--threads",
-                             str(args.threads)], capture_output=True, text=True, check=True)
+        cp = subprocess.run([sys.executable, "-m", "benchmarks.throughput", "--_rss_child", str(threads[0])],
+                            capture_output=True, text=True, check=True, cwd=HERE)
         rss = json.loads(cp.stdout.strip().splitlines()[-1])
         print(f"RS(11,11) unfactorised, one decision at {rss['simulations']} simulations: {rss['seconds']:.2f} s, "
               f"peak RSS {rss['rss_peak_GiB']:.2f} GiB (after building the model {rss['rss_after_build_GiB']:.2f} GiB)")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"results": results, "rss": rss, "threads": torch.get_num_threads()}, f, indent=1)
+            json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_before": os.getloadavg(),
+                       "results": results, "rss": rss}, f, indent=1)
     return 0
 
 

@@ -34,8 +34,23 @@ def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple
         p, s = parents[0], sizes[0]
         v, i = belief.val[p], belief.idx[p]
         return (_arange(s).expand(v.shape[0], s) if i is None else i), v
-    _, strides, v, li = _joint_entries(belief, parents, sizes)
-    return (li * strides.view(1, -1, 1)).sum(1), v.prod(1)
+    # A chain of broadcast outer products, parent by parent (last parent fastest, C order): the value
+    # product is taken in the same order as a product over the gathered entries, so it is bit-identical
+    # to it, in n - 1 multiplications of growing size instead of a [B, n, J] gather and a reduction.
+    B = belief.val[parents[0]].shape[0]
+    stride = 1
+    terms = []
+    for p, s in zip(reversed(parents), reversed(sizes)):
+        i = belief.idx[p]
+        terms.append(_arange_times(s, stride) if i is None else i * stride)   # state * C-order stride
+        stride *= int(s)
+    terms.reverse()
+    val, idx = belief.val[parents[0]], terms[0]
+    for p, t in zip(parents[1:], terms[1:]):
+        v = belief.val[p]
+        val = (val.unsqueeze(2) * v.unsqueeze(1)).flatten(1)
+        idx = (idx.unsqueeze(2) + t.unsqueeze(1)).flatten(1)
+    return (idx if idx.shape[0] == B else idx.expand(B, -1)), val
 
 
 def _joint_entries(belief: Belief, parents: Sequence[int], sizes: Sequence[int]
@@ -66,6 +81,17 @@ def _arange(s: int) -> torch.Tensor:
     t = _ARANGE.get(s)
     if t is None:
         t = _ARANGE[s] = torch.arange(s)
+    return t
+
+
+_ARANGE_TIMES: dict[tuple[int, int], torch.Tensor] = {}
+
+
+def _arange_times(s: int, stride: int) -> torch.Tensor:
+    """``arange(s) * stride`` as a ``[1, s]`` row (a dense parent's contribution to the joint index)."""
+    t = _ARANGE_TIMES.get((s, stride))
+    if t is None:
+        t = _ARANGE_TIMES[(s, stride)] = (torch.arange(s) * stride).view(1, s)
     return t
 
 

@@ -285,20 +285,22 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
     tree.ensure_capacity(n0 + M)
     tree.num_nodes = n0 + M
     new_ids = np.arange(n0, n0 + M)
-    parents, acts, ids = torch.from_numpy(parents_np), torch.from_numpy(acts_np), torch.from_numpy(new_ids)
-    depth = tree.depth[parents] + 1
-    tree.parent[ids] = parents
-    tree.action[ids] = acts
-    tree.depth[ids] = depth
-    tree.children[parents, acts] = ids
-    tree.n_children.index_add_(0, parents, torch.ones_like(parents))
-    pb = tree.read_beliefs(parents)
+    ids = slice(n0, n0 + M)  # the new nodes are contiguous: slice writes, no index tensors
+    # the tree's bookkeeping goes through zero-copy numpy views (a torch index_put costs ~5 us per call)
+    depth_np = tree.depth.numpy()[parents_np] + 1
+    tree.parent.numpy()[ids] = parents_np
+    tree.action.numpy()[ids] = acts_np
+    tree.depth.numpy()[ids] = depth_np
+    tree.children.numpy()[parents_np, acts_np] = new_ids
+    np.add.at(tree.n_children.numpy(), parents_np, 1)
+    acts, depth = torch.from_numpy(acts_np), torch.from_numpy(depth_np)
+    pb = tree.read_beliefs(torch.from_numpy(parents_np))
     cb = propagate(model, pb, acts)                                      # x' = B(u') x
     tree.write_beliefs(ids, cb)
-    term = depth >= config.max_depth
+    term = depth_np >= config.max_depth
     if config.absorbing == "terminal":
-        term |= is_terminal(model, cb)
-    tree.terminal[ids] = term
+        term |= is_terminal(model, cb).numpy()
+    tree.terminal.numpy()[ids] = term
     if prior is not None:
         lp = _checked_prior(prior, model, cb)
         tree.prior[ids] = lp

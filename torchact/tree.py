@@ -62,8 +62,9 @@ def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.T
     return out
 
 
-def write_beliefs(bval: list, bidx: list, nodes: torch.Tensor, belief: Belief) -> None:
-    """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes``, widening a sparse store when needed."""
+def write_beliefs(bval: list, bidx: list, nodes, belief: Belief) -> None:
+    """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes`` (an index tensor or, cheaper, a slice of
+    contiguous rows), widening a sparse store when needed."""
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
         if i is None:
             bval[f][nodes] = v
