@@ -21,6 +21,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .model import LN_FLOOR, safe_log
+
 __all__ = ["exploration_log_prior", "selection_logits", "root_policy", "choose", "ln_action_prior"]
 
 
@@ -100,6 +102,4 @@ def ln_action_prior(model) -> Optional[np.ndarray]:
     """``ln E`` of the model's prior over actions ``[U]`` as a numpy array (``None`` when the model has none)."""
     if model.E is None:
         return None
-    e = model.E.to(torch.float64).numpy()
-    with np.errstate(divide="ignore"):
-        return np.where(e > 0, np.log(np.maximum(e, 1e-300)), -math.inf)
+    return safe_log(model.E.to(torch.float64).numpy(), LN_FLOOR, -math.inf)

@@ -13,13 +13,13 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from .model import Belief, GenerativeModel, ModelError, _Cond
+from .model import LN_FLOOR, LN_FLOOR_OUTCOME, LN_IMPOSSIBLE, Belief, Cond, GenerativeModel, ModelError, safe_log
 
 __all__ = ["efe", "efe_terms", "propagate", "perceive", "is_terminal", "joint", "observed_modalities",
            "outcome_branches", "OutcomeBranches"]
 
-#: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3).
-EPS = 1e-16
+#: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3); the model's :data:`~torchact.model.LN_FLOOR_OUTCOME`.
+EPS = LN_FLOOR_OUTCOME
 
 
 def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,7 +109,7 @@ def _combinations(widths: tuple[int, ...], sizes: tuple[int, ...]) -> tuple[torc
     return hit
 
 
-def _gather(cond: _Cond, u: torch.Tensor, jidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Child indices and probabilities ``[B, J, R]`` for joint parent values ``jidx [B, J]`` under ``u [B]``."""
     tab = cond.table
     Up, P, R = tab.index.shape
@@ -156,7 +156,8 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
     B = belief.batch
     vals: list = [None] * len(model.B)
     idxs: list = [None] * len(model.B)
-    for members, index, prob in _transition_groups(model):
+    for group in model.transition_groups:
+        members, index, prob = group.members, group.index, group.prob
         f0 = members[0]
         cond = model.B[f0]
         G = len(members)
@@ -188,7 +189,7 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
         elif cond.table.index.shape[-1] == 1 and cond.parents == (f,):
             # a deterministic map: rows whose action is injective keep their entries distinct as they are;
             # only the others (e.g. RockSample's "sample", which merges good and bad) need coalescing
-            inj = _injective_actions(model, f)
+            inj = model.injective[f]
             ok = inj[u] if inj.numel() > 1 else inj.expand(B)
             if bool(ok.all()):
                 vals[f], idxs[f] = w, ci
@@ -208,43 +209,6 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
     return Belief(vals, idxs)
 
 
-def _transition_groups(model: GenerativeModel) -> list:
-    """Factors whose transitions can be propagated as one stacked batch (cached on the model):
-    dense factors of the same size with parents of the same sizes and storage and tables of the same
-    shape. Returns ``(members, stacked index [G*U', P, R], stacked prob)`` per group."""
-    cache = model.__dict__.get("_transition_groups_cache")
-    if cache is not None:
-        return cache
-    groups: dict = {}
-    for f, cond in enumerate(model.B):
-        if model.dense[f]:
-            key = (model.sizes[f], cond.sizes, tuple(model.dense[p] for p in cond.parents),
-                   tuple(cond.table.index.shape))
-        else:
-            key = ("alone", f)
-        groups.setdefault(key, []).append(f)
-    out = []
-    for members in groups.values():
-        if len(members) == 1:
-            out.append((members, None, None))
-        else:
-            index = torch.cat([model.B[f].table.index for f in members], 0)
-            prob = torch.cat([model.B[f].table.prob for f in members], 0)
-            out.append((members, index, prob))
-    model.__dict__["_transition_groups_cache"] = out
-    return out
-
-
-def _injective_actions(model: GenerativeModel, f: int) -> torch.Tensor:
-    """``[U']`` bool: under which actions factor ``f``'s deterministic map sends distinct states to
-    distinct states (cached on the model)."""
-    cache = model.__dict__.setdefault("_injective_cache", {})
-    if f not in cache:
-        ix = model.B[f].table.index[..., 0]
-        cache[f] = torch.tensor([torch.unique(row).numel() == row.numel() for row in ix])
-    return cache[f]
-
-
 def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """Risk and ambiguity of each child node, summed over modalities: two ``[B]`` tensors.
@@ -262,7 +226,7 @@ def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Be
         o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
         o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
         lnC = model.lnC[m]
-        risk += (o * (torch.log(o.clamp_min(EPS)) - lnC)).sum(1)               # eq. (8), risk
+        risk += (o * (safe_log(o, EPS) - lnC)).sum(1)               # eq. (8), risk
         H = model.H[m]                                                          # [U', P]
         Hx = H.view(-1).index_select(0, _flat_rows(u, jidx, H.shape[0], H.shape[1])).view_as(jval)
         amb += (jval * Hx).sum(1)                                                # eq. (8), x . H
@@ -316,10 +280,10 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
         if not 0 <= o < mod.size:
             raise ModelError(f"observation for modality {mod.name!r}: outcome {o} outside [0, {mod.size})")
         lik = cond.table.likelihood(0 if u is None else int(u), o).view(cond.sizes)
-        # ln A . o_t; an impossible outcome gets -1e30 (exp gives exactly 0, and 0 * -1e30 stays finite)
-        loglik.append((m, torch.where(lik > 0, torch.log(lik.clamp_min(1e-300)), torch.full_like(lik, -1e30)), lik))
+        # ln A . o_t; an impossible outcome gets LN_IMPOSSIBLE (exp gives exactly 0, 0 * it stays finite)
+        loglik.append((m, safe_log(lik, LN_FLOOR, LN_IMPOSSIBLE), lik))
     q = [p.clone() for p in prior]
-    lnprior = [torch.where(p > 0, torch.log(p.clamp_min(1e-300)), torch.full_like(p, -1e30)) for p in prior]
+    lnprior = [safe_log(p, LN_FLOOR, LN_IMPOSSIBLE) for p in prior]
     n_iter = 1 if len(model.sizes) == 1 else iterations
     for _ in range(n_iter):
         for f in range(len(q)):

@@ -33,6 +33,12 @@ __all__ = [
     "Transition",
     "GenerativeModel",
     "ModelError",
+    "Cond",
+    "TransitionGroup",
+    "safe_log",
+    "LN_FLOOR",
+    "LN_FLOOR_OUTCOME",
+    "LN_IMPOSSIBLE",
     "DENSE_FACTOR_LIMIT",
     "MAX_ABS_C",
 ]
@@ -50,6 +56,29 @@ TensorLike = Union[torch.Tensor, np.ndarray, Sequence]
 
 class ModelError(ValueError):
     """A generative model (or a belief) is malformed; the message names the tensor, index and fault."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Logarithms of probabilities: the one place where ln 0 is floored
+# --------------------------------------------------------------------------------------------------
+#: Floor inside ``ln o`` of the EFE's risk term, so that ``0 ln 0 = 0`` (DESIGN §3; eq. 8).
+LN_FLOOR_OUTCOME = 1e-16
+#: Floor of ``ln p`` where ``p`` is a probability that may underflow (perception, priors, uniform draws).
+LN_FLOOR = 1e-300
+#: ``ln`` of an impossible event in perception: ``exp`` gives exactly 0 and ``0 * LN_IMPOSSIBLE`` stays finite.
+LN_IMPOSSIBLE = -1e30
+
+
+def safe_log(x, floor: float, impossible: Optional[float] = None):
+    """``ln max(x, floor)`` for a torch tensor or a numpy array; with ``impossible``, entries ``x <= 0`` get
+    ``impossible`` instead (e.g. :data:`LN_IMPOSSIBLE`, or ``-inf``). Every floored logarithm of the model
+    and the searches goes through here (the floors that the seeded records depend on are unchanged)."""
+    if isinstance(x, torch.Tensor):
+        ln = torch.log(x.clamp_min(floor))
+        return ln if impossible is None else torch.where(x > 0, ln, torch.full_like(x, impossible))
+    with np.errstate(divide="ignore"):
+        ln = np.log(np.maximum(x, floor))
+    return ln if impossible is None else np.where(x > 0, ln, impossible)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -277,10 +306,33 @@ class Modality:
 
 
 @dataclass
-class _Cond:
+class Cond:
+    """One conditional of a built model, as the planners read it: ``model.B[f]`` (a factor's transition)
+    and ``model.A[m]`` (a modality's likelihood) are ``Cond`` objects.
+
+    parents: the parent factors, in the order of the table's joint parent index (C order, last fastest);
+    sizes: their sizes; table: the :class:`ELLTable` ``P(child | parents, u)``.
+    """
+
     parents: tuple[int, ...]
     sizes: tuple[int, ...]
     table: ELLTable
+
+
+#: the former private name of :class:`Cond` (kept so that existing imports keep working)
+_Cond = Cond
+
+
+@dataclass
+class TransitionGroup:
+    """Factors whose transitions are propagated as one stacked batch (see
+    :attr:`GenerativeModel.transition_groups`): ``members`` (factor ids), and for a group of more than one
+    factor the members' tables stacked along the action axis, ``index``/``prob`` ``[G * U', P, R]``
+    (``None`` for a factor alone)."""
+
+    members: list
+    index: Optional[torch.Tensor] = None
+    prob: Optional[torch.Tensor] = None
 
 
 class GenerativeModel:
@@ -334,7 +386,7 @@ class GenerativeModel:
         missing = [self.factors[f].name for f in range(F) if f not in by_factor]
         if missing:
             raise ModelError(f"no transition (B) given for factor(s) {missing}")
-        self.B: list[_Cond] = []
+        self.B: list[Cond] = []
         for f in range(F):
             t = by_factor[f]
             parents = tuple(t.parents) if t.parents is not None else (f,)
@@ -342,12 +394,12 @@ class GenerativeModel:
             sizes = tuple(self.sizes[p] for p in parents)
             tab = build_table(f"B[{self.factors[f].name}]", t.table, self.sizes[f], sizes, U, dtype,
                               deterministic=t.deterministic)
-            self.B.append(_Cond(parents, sizes, tab))
+            self.B.append(Cond(parents, sizes, tab))
 
         # A, C ------------------------------------------------------------------------------------
         if not self.modalities:
             raise ModelError("a model needs at least one observation modality")
-        self.A: list[_Cond] = []
+        self.A: list[Cond] = []
         self.lnC: list[torch.Tensor] = []
         self.H: list[torch.Tensor] = []
         for m in self.modalities:
@@ -355,7 +407,7 @@ class GenerativeModel:
             self._check_parents(f"A[{m.name}]", parents)
             sizes = tuple(self.sizes[p] for p in parents)
             tab = build_table(f"A[{m.name}]", m.table, int(m.size), sizes, U, dtype, deterministic=m.deterministic)
-            self.A.append(_Cond(parents, sizes, tab))
+            self.A.append(Cond(parents, sizes, tab))
             self.H.append(tab.entropy())  # eq. (9): H = -diag(A . ln A), [U', P]
             if m.C is None:
                 c = torch.zeros(int(m.size), dtype=dtype)
@@ -402,6 +454,43 @@ class GenerativeModel:
             else:
                 mask = None
             self.absorbing.append(mask if mask is not None and bool(mask.any()) else None)
+        self.derive_tables()
+
+    # ------------------------------------------------------------------------------------------
+    def derive_tables(self) -> None:
+        """Build the tables the planners derive from A and B, once (called by the constructor; call it again
+        after editing ``A``/``B`` in place):
+
+        * ``transition_groups``: a list of :class:`TransitionGroup`. Dense factors of the same size whose
+          transitions have parents of the same sizes and storage and tables of the same shape (e.g.
+          RockSample's k rocks) are propagated together as one stacked batch (``torchact.efe.propagate``).
+        * ``injective``: per factor, ``None``, or for a factor whose transition is a deterministic map of
+          itself, a ``[U']`` bool tensor: under which actions the map sends distinct states to distinct
+          states (a sparse belief then needs no coalescing after ``x' = B(u) x``).
+        """
+        groups: dict = {}
+        for f, cond in enumerate(self.B):
+            if self.dense[f]:
+                key = (self.sizes[f], cond.sizes, tuple(self.dense[p] for p in cond.parents),
+                       tuple(cond.table.index.shape))
+            else:
+                key = ("alone", f)
+            groups.setdefault(key, []).append(f)
+        self.transition_groups: list[TransitionGroup] = []
+        for members in groups.values():
+            if len(members) == 1:
+                self.transition_groups.append(TransitionGroup(members))
+            else:
+                self.transition_groups.append(TransitionGroup(
+                    members, torch.cat([self.B[f].table.index for f in members], 0),
+                    torch.cat([self.B[f].table.prob for f in members], 0)))
+        self.injective: list[Optional[torch.Tensor]] = []
+        for f, cond in enumerate(self.B):
+            if self.dense[f] or cond.table.index.shape[-1] != 1 or cond.parents != (f,):
+                self.injective.append(None)
+                continue
+            ix = cond.table.index[..., 0]
+            self.injective.append(torch.tensor([torch.unique(row).numel() == row.numel() for row in ix]))
 
     # ------------------------------------------------------------------------------------------
     def _check_parents(self, what: str, parents: tuple[int, ...]) -> None:

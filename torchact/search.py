@@ -39,7 +39,7 @@ import torch
 from .action_selection import choose, exploration_log_prior, ln_action_prior, root_policy, selection_logits
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
-from .model import Belief, GenerativeModel
+from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
 from .tree import ROOT, UNVISITED, Tree, root_values
 from .types import Evaluator, HeuristicPrior
 
@@ -201,7 +201,7 @@ def _checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tens
 
 
 def _gumbel(shape, generator: torch.Generator) -> torch.Tensor:
-    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(1e-300, 1 - 1e-16)
+    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(LN_FLOOR, 1 - LN_FLOOR_OUTCOME)
     return -torch.log(-torch.log(u))
 
 

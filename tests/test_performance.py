@@ -1,0 +1,94 @@
+"""The speed-ups of issue 13 change no number: fast paths against their reference forms, bit for bit, and the
+model's derived tables (issue 16)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import problems
+import importlib
+from torchact.model import (LN_FLOOR, LN_FLOOR_OUTCOME, LN_IMPOSSIBLE, Belief, Cond, GenerativeModel, _Cond,
+                            safe_log)
+
+efe = importlib.import_module("torchact.efe")  # the module (torchact.efe is also a function's name)
+
+
+def _reference_joint(belief, parents, sizes):
+    """The mean-field joint as the product of the gathered entries (the form before issue 13)."""
+    _, strides, v, li = efe._joint_entries(belief, parents, sizes)
+    return (li * strides.view(1, -1, 1)).sum(1), v.prod(1)
+
+
+@pytest.mark.parametrize("dense_mask", [(True, True, True), (False, True, True), (True, False, True),
+                                        (False, False, True), (True, True, False)])
+def test_joint_chain_is_bit_identical_to_the_gathered_product(dense_mask):
+    g = torch.Generator().manual_seed(3)
+    B, sizes = 11, (5, 2, 3)
+    vals, idxs = [], []
+    for s, dense in zip(sizes, dense_mask):
+        if dense:
+            v = torch.rand(B, s, generator=g, dtype=torch.float64)
+            vals.append(v / v.sum(1, keepdim=True))
+            idxs.append(None)
+        else:
+            K = 2
+            v = torch.rand(B, K, generator=g, dtype=torch.float64)
+            vals.append(v / v.sum(1, keepdim=True))
+            idxs.append(torch.stack([torch.randperm(s, generator=g)[:K] for _ in range(B)]))
+    b = Belief(vals, idxs)
+    parents = (0, 1, 2)
+    i, v = efe.joint(b, parents, sizes)
+    ri, rv = _reference_joint(b, parents, sizes)
+    assert i.shape == ri.shape == (B, v.shape[1])
+    assert torch.equal(i, ri) and torch.equal(v, rv)
+
+
+def test_joint_chain_on_rocksample_factorised_beliefs():
+    p = problems.make("rocksample", model="factorised")
+    m = p.model
+    obs = p.env.reset(0)
+    root = efe.perceive(m, m.initial_belief(), None, obs)
+    kids = efe.propagate(m, Belief([v.expand(m.num_actions, -1) for v in root.val],
+                                   [None if i is None else i.expand(m.num_actions, -1) for i in root.idx]),
+                         torch.arange(m.num_actions))
+    cond = m.A[1]
+    i, v = efe.joint(kids, cond.parents, cond.sizes)
+    ri, rv = _reference_joint(kids, cond.parents, cond.sizes)
+    assert torch.equal(i, ri) and torch.equal(v, rv)
+
+
+def test_cond_is_public_and_the_old_name_still_works():
+    assert _Cond is Cond
+    m = problems.make("tmaze").model
+    assert all(isinstance(c, Cond) for c in m.A + m.B)
+
+
+def test_safe_log_floors_and_impossible_values():
+    x = torch.tensor([0.0, 1e-320, 0.5, 1.0], dtype=torch.float64)
+    assert torch.equal(safe_log(x, LN_FLOOR_OUTCOME), torch.log(x.clamp_min(1e-16)))
+    y = safe_log(x, LN_FLOOR, LN_IMPOSSIBLE)
+    assert y[0] == -1e30 and y[1] == np.log(1e-300) and y[2] == np.log(0.5) and y[3] == 0
+    n = safe_log(x.numpy(), LN_FLOOR, -np.inf)
+    assert n[0] == -np.inf and n[1] == np.log(1e-300) and n[2] == np.log(0.5)
+
+
+def test_model_owns_its_derived_tables():
+    m = problems.make("rocksample", model="factorised").model
+    groups = [g.members for g in m.transition_groups]
+    assert sorted(f for g in groups for f in g) == list(range(len(m.sizes)))
+    rocks = [g for g in m.transition_groups if len(g.members) > 1]
+    assert len(rocks) == 1 and rocks[0].members == list(range(1, 9))
+    assert rocks[0].index.shape[0] == 8 * m.B[1].table.index.shape[0]
+    assert m.injective[1] is None                              # a dense factor: never coalesced
+    inj = m.injective[0]                                       # the sparse position: a deterministic map
+    assert inj is not None and inj.shape == (m.num_actions,)
+    u = problems.make("rocksample").model
+    # "sample" merges a good rock with a bad one at the rock's cell; checks are the identity
+    assert not bool(u.injective[0][4]) and bool(u.injective[0][5:].all())
+    assert "_transition_groups_cache" not in vars(m) and "_injective_cache" not in vars(m)
+
+
+def test_derive_tables_is_called_by_the_constructor():
+    m = GenerativeModel.from_dense(A=[np.eye(2)], B=np.stack([np.eye(2), np.eye(2)[::-1]]), D=[0.5, 0.5])
+    assert [g.members for g in m.transition_groups] == [[0]]
