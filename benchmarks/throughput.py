@@ -138,6 +138,8 @@ def run_arms(arms: dict, request: dict, repeat: int) -> dict:
     """Interleave ``arms`` (label -> callable(**request)) for ``repeat`` rounds, alternating the order."""
     labels = list(arms)
     runs: dict = {lab: [] for lab in labels}
+    for lab in labels:  # warm-up: first-call costs (imports, cached index tables) are not throughput
+        arms[lab](**request)
     for r in range(repeat):
         for lab in (labels if r % 2 == 0 else labels[::-1]):
             runs[lab].append(arms[lab](**request))

@@ -92,3 +92,24 @@ def test_model_owns_its_derived_tables():
 def test_derive_tables_is_called_by_the_constructor():
     m = GenerativeModel.from_dense(A=[np.eye(2)], B=np.stack([np.eye(2), np.eye(2)[::-1]]), D=[0.5, 0.5])
     assert [g.members for g in m.transition_groups] == [[0]]
+
+
+def test_search_stats_is_typed_and_reads_as_the_former_dict():
+    from torchact.search import SearchConfig, SearchStats, search
+    p = problems.make("tmaze")
+    root = p.model.initial_belief()
+    for kind in ("paper", "sophisticated"):
+        res = search(p.model, root, config=SearchConfig(simulations=30, batch=4, search=kind),
+                     generator=torch.Generator().manual_seed(0))
+        st = res.stats
+        assert isinstance(st, SearchStats) and st.simulations == st["simulations"] == 30
+        assert st.get("evaluations") == st.evaluations and dict(st) == st.as_dict()
+        assert ("solved" in st) == (kind == "sophisticated") and ("tree_edges" in st) == (kind == "sophisticated")
+        with pytest.raises(KeyError):
+            st["nothing"]
+        s = res.tree.summary()
+        U = p.model.num_actions
+        assert len(s["visits"]) == len(s["value"]) == len(s["policy"]) == U
+        assert abs(sum(s["policy"]) - 1) < 1e-12 and s["nodes"] == st.tree_nodes
+        assert s["policy"] == res.policy.tolist()        # the search's own root rule (efe, gamma 1)
+        assert [v is None for v in s["value"]] == [bool(x) for x in torch.isnan(res.q).tolist()]

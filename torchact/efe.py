@@ -430,13 +430,17 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
     wn = wk[ok].to(torch.float64) / P_o[kept][ch]
     out_val: list = [None] * F
     out_idx: list = [None] * F
+    # every observed factor's marginals side by side in one [n_kept, sum of widths] table, filled by one
+    # accumulating scatter (each cell receives the same entries in the same order as factor by factor)
+    width = int(sum(widths))
+    flat_cell = (ch.unsqueeze(1) * width + offs.view(1, -1) + slot[e_ok]).reshape(-1)
+    qall = torch.zeros(n_kept * width, dtype=torch.float64)
+    qall.index_put_((flat_cell,), wn.unsqueeze(1).expand(-1, len(fo)).reshape(-1), accumulate=True)
+    qall = qall.view(n_kept, width)
     for f in range(F):
         if f in fo:
             k = fo.index(f)
-            width = predicted.val[f].shape[1]
-            q = torch.zeros(n_kept, width, dtype=torch.float64)
-            q.index_put_((ch, slot[e_ok, k]), wn, accumulate=True)
-            out_val[f] = q.to(predicted.val[f].dtype)
+            out_val[f] = qall[:, int(offs[k]):int(offs[k]) + widths[k]].to(predicted.val[f].dtype).contiguous()
         else:
             out_val[f] = predicted.val[f][row]
         out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row]

@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable, Literal, Optional
 
 import numpy as np
@@ -43,7 +44,7 @@ from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
 from .tree import ROOT, UNVISITED, Tree, root_values
 from .types import Evaluator, HeuristicPrior
 
-__all__ = ["SearchConfig", "SearchResult", "search", "ActPlanner", "max_depth", "exploration_log_prior",
+__all__ = ["SearchConfig", "SearchResult", "SearchStats", "search", "default_threads", "ActPlanner", "max_depth", "exploration_log_prior",
            "root_policy", "SEARCHES"]
 
 #: the searches :func:`search` dispatches to (``SearchConfig.search``)
@@ -154,6 +155,52 @@ class SearchConfig:
 
 
 @dataclass
+class SearchStats(Mapping):
+    """What a decision measured (both searches), typed; it also reads as a mapping (``stats["simulations"]``,
+    ``stats.get(...)``, ``"solved" in stats``), where the fields that a search does not fill (``None``) are
+    absent, so that code written for the former ``dict`` keeps working. :meth:`as_dict` gives a plain dict.
+
+    simulations: simulations run (paper: evaluated new nodes and terminal visits; sophisticated: expanded
+    edges); evaluations: nodes (edges) the evaluator scored; iterations: batched iterations; seconds: wall
+    time; tree_nodes; max_depth: the deepest node; root_G: the root's path-integrated ``G`` (paper) or
+    ``V(b0)`` (sophisticated); threads: torch intra-op threads. Sophisticated only: tree_edges, root_q
+    (``Q(b0, a)``, ``None`` where unexpanded), outcomes_per_edge, dropped_mass (the largest outcome mass
+    dropped by the threshold), solved (the root's value is exact).
+    """
+
+    simulations: int
+    evaluations: int
+    iterations: int
+    seconds: float
+    tree_nodes: int
+    max_depth: int
+    root_G: float
+    threads: int
+    tree_edges: Optional[int] = None
+    root_q: Optional[list] = None
+    outcomes_per_edge: Optional[float] = None
+    dropped_mass: Optional[float] = None
+    solved: Optional[bool] = None
+
+    def _keys(self) -> list:
+        return [f.name for f in fields(self) if getattr(self, f.name) is not None]
+
+    def __getitem__(self, key: str):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self) -> int:
+        return len(self._keys())
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self._keys()}
+
+
+@dataclass
 class SearchResult:
     """What one decision returns: the action, the root's distribution over actions, the tree and stats.
 
@@ -165,7 +212,7 @@ class SearchResult:
     action: int
     policy: torch.Tensor  # [U]
     tree: Any
-    stats: dict = field(default_factory=dict)
+    stats: Mapping = field(default_factory=dict)  # a SearchStats from both searches
     q: Optional[torch.Tensor] = None  # [U]
 
 
@@ -412,16 +459,9 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     action = choose(policy, q, config.greedy, generator)
     n = tree.num_nodes
     seconds = time.perf_counter() - t0
-    stats = {
-        "simulations": sims,
-        "evaluations": evals,
-        "iterations": iters,
-        "seconds": seconds,
-        "tree_nodes": n,
-        "max_depth": int(tree.depth[:n].max()),
-        "root_G": float(tree.G[ROOT]),
-        "threads": torch.get_num_threads(),
-    }
+    stats = SearchStats(simulations=sims, evaluations=evals, iterations=iters, seconds=seconds, tree_nodes=n,
+                        max_depth=int(tree.depth[:n].max()), root_G=float(tree.G[ROOT]),
+                        threads=torch.get_num_threads())
     return SearchResult(action=action, policy=policy, tree=tree, stats=stats, q=q)
 
 

@@ -49,8 +49,8 @@ from .action_selection import choose, ln_action_prior, root_policy, selection_lo
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search import (SearchConfig, SearchResult, _checked_prior, check_root, _checked_values, _gumbel, _walker_ranks,
-                     expansion_actions)
+from .search import (SearchConfig, SearchResult, SearchStats, _checked_prior, _checked_values, _gumbel,
+                     _walker_ranks, check_root, expansion_actions)
 from .tree import ROOT, UNVISITED, AndOrTree
 from .types import Evaluator, HeuristicPrior
 
@@ -315,21 +315,12 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     action = choose(policy, q, config.greedy, generator, tol=1e-12)
     n, m = t.num_nodes, t.num_edges
     nc = t.n_child[:m].to(torch.float64)
-    stats = {
-        "simulations": sims,
-        "evaluations": s.evaluations,
-        "iterations": iters,
-        "seconds": time.perf_counter() - t0,
-        "tree_nodes": n,
-        "tree_edges": m,
-        "max_depth": int(t.depth[:n].max()),
-        "root_G": float(t.V[ROOT]),
-        "root_q": [None if math.isnan(x) else x for x in q.tolist()],
-        "outcomes_per_edge": float(nc.mean()) if m else 0.0,
-        "dropped_mass": float(t.dropped[:m].max()) if m else 0.0,
-        "solved": bool(t.solved[ROOT]),
-        "threads": torch.get_num_threads(),
-    }
+    stats = SearchStats(simulations=sims, evaluations=s.evaluations, iterations=iters,
+                        seconds=time.perf_counter() - t0, tree_nodes=n, max_depth=int(t.depth[:n].max()),
+                        root_G=float(t.V[ROOT]), threads=torch.get_num_threads(), tree_edges=m,
+                        root_q=[None if math.isnan(x) else x for x in q.tolist()],
+                        outcomes_per_edge=float(nc.mean()) if m else 0.0,
+                        dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]))
     return SearchResult(action=action, policy=policy, tree=t, stats=stats, q=q)
 
 

@@ -12,6 +12,7 @@ from typing import Optional
 
 import torch
 
+from .action_selection import root_policy
 from .model import Belief, GenerativeModel
 
 __all__ = ["Tree", "AndOrTree", "ROOT", "UNVISITED", "NO_PARENT"]
@@ -167,6 +168,15 @@ class Tree:
         ch = self.children[ROOT]
         return root_values(ch, self.G_sum, math.nan) / root_values(ch, self.visits, math.nan)
 
+    def summary(self, rule: str = "efe", gamma: float = 1.0) -> dict:
+        """The root at a glance, per action ``[U]``: ``visits`` (0 where not expanded), ``value`` (the
+        children's path-integrated ``G``, ``None`` where not expanded) and ``policy`` (the root rule of the
+        search, ``"efe"``: ``softmax(-gamma G)``, or ``"visits"``), with the tree's size."""
+        ch = self.children[ROOT]
+        policy = root_policy(root_values(ch, self.G_sum, math.nan), self.visits[ch.clamp_min(0)], rule=rule,
+                             gamma=gamma, per_visit=rule == "efe")
+        return _summary(self.root_visits(), self.root_q(), policy, nodes=self.num_nodes)
+
     def path(self, node: int) -> list[int]:
         """Node ids from the root to ``node``."""
         out = [node]
@@ -187,6 +197,11 @@ class Tree:
             "G_node": [round(g, 10) for g in self.G_node[:n].tolist()],
             "terminal": self.terminal[:n].tolist(),
         }
+
+
+def _summary(visits: torch.Tensor, value: torch.Tensor, policy: torch.Tensor, nodes: int) -> dict:
+    return {"visits": visits.tolist(), "value": [None if math.isnan(v) else v for v in value.tolist()],
+            "policy": policy.tolist(), "nodes": nodes}
 
 
 def _grow_fields(obj, names: tuple, new: int, fills: dict) -> None:
@@ -294,6 +309,14 @@ class AndOrTree:
     def root_q(self) -> torch.Tensor:
         """``[U]`` ``Q(b0, a)`` of the root's edges (NaN where not expanded)."""
         return root_values(self.edge[ROOT], self.Q, math.nan)
+
+    def summary(self, rule: str = "efe", gamma: float = 1.0) -> dict:
+        """The root at a glance, per action ``[U]``: ``visits`` of the root's edges, ``value`` ``Q(b0, a)``
+        (``None`` where not expanded) and ``policy`` (``"efe"``: ``softmax(-gamma Q)``, or ``"visits"``),
+        with the tree's size."""
+        q = self.root_q()
+        policy = root_policy(q, self.root_visits(), rule=rule, gamma=gamma)
+        return {**_summary(self.root_visits(), q, policy, nodes=self.num_nodes), "edges": self.num_edges}
 
     def to_dict(self) -> dict:
         """A JSON-able snapshot of the structure and values (for tests and pictures)."""
