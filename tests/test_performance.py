@@ -113,3 +113,33 @@ def test_search_stats_is_typed_and_reads_as_the_former_dict():
         assert abs(sum(s["policy"]) - 1) < 1e-12 and s["nodes"] == st.tree_nodes
         assert s["policy"] == res.policy.tolist()        # the search's own root rule (efe, gamma 1)
         assert [v is None for v in s["value"]] == [bool(x) for x in torch.isnan(res.q).tolist()]
+
+
+def _reference_coalesce(rows, cols, vals, B, size):
+    """The global-unique form of efe._coalesce (before issue 13), the oracle of its row-sorted form."""
+    keep = vals > 0
+    rows, cols, vals = rows[keep], cols[keep], vals[keep]
+    uniq, inv = torch.unique(rows * size + cols, sorted=True, return_inverse=True)
+    summed = torch.zeros(uniq.numel(), dtype=vals.dtype).index_add_(0, inv, vals)
+    r = uniq // size
+    counts = torch.bincount(r, minlength=B)
+    K = max(int(counts.max()) if counts.numel() else 1, 1)
+    slot = torch.arange(uniq.numel()) - (torch.cumsum(counts, 0) - counts)[r]
+    out_i, out_v = torch.zeros(B, K, dtype=torch.long), torch.zeros(B, K, dtype=vals.dtype)
+    out_i[r, slot] = uniq % size
+    out_v[r, slot] = summed
+    return out_i, out_v
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_row_coalesce_is_bit_identical_to_the_global_unique(seed):
+    g = torch.Generator().manual_seed(seed)
+    n, W, size = 7, 23, [5, 40, 1000][seed % 3]
+    ci = torch.randint(0, size, (n, W), generator=g)
+    w = torch.rand(n, W, generator=g, dtype=torch.float64)
+    w[torch.rand(n, W, generator=g) < 0.3] = 0                       # padding / impossible entries
+    w[seed % n] = 0                                                   # a row with nothing left
+    r = torch.arange(n).unsqueeze(1).expand(-1, W)
+    ri, rv = _reference_coalesce(r.reshape(-1), ci.reshape(-1), w.reshape(-1), n, size)
+    i, v = efe._coalesce(ci, w, size)
+    assert torch.equal(i, ri) and torch.equal(v, rv)

@@ -126,24 +126,25 @@ def _flat_rows(u: torch.Tensor, jidx: torch.Tensor, Up: int, P: int) -> torch.Te
     return (u.unsqueeze(1) * P + jidx).reshape(-1)
 
 
-def _coalesce(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, B: int, size: int
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sum duplicate ``(row, col)`` entries and pad per row: ``(index [B, K], value [B, K])``."""
-    keep = vals > 0
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
-    key = rows * size + cols
-    uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
-    summed = torch.zeros(uniq.numel(), dtype=vals.dtype).index_add_(0, inv, vals)
-    r = uniq // size
-    counts = torch.bincount(r, minlength=B)
-    K = max(int(counts.max()) if counts.numel() else 1, 1)
-    start = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(uniq.numel()) - start[r]
-    out_i = torch.zeros(B, K, dtype=torch.long)
-    out_v = torch.zeros(B, K, dtype=vals.dtype)
-    out_i[r, slot] = uniq % size
-    out_v[r, slot] = summed
-    return out_i, out_v
+def _coalesce(ci: torch.Tensor, w: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sum duplicate state entries row by row and drop zeros: ``(index [n, K], value [n, K])`` from
+    ``ci, w [n, W]``, each row's states in increasing order, padded with (0, 0) to the largest row's count.
+
+    One stable sort per row: duplicates become adjacent in their original order, so each sum is taken in
+    the same order as accumulating the entries one by one (bit-identical to a global ``unique``).
+    """
+    n, W = ci.shape
+    pos = w > 0
+    sk, perm = torch.sort(torch.where(pos, ci, size), dim=1, stable=True)   # dropped entries sort last
+    sv = torch.gather(w, 1, perm)
+    valid = sk < size
+    new = torch.ones_like(valid)
+    new[:, 1:] = sk[:, 1:] != sk[:, :-1]
+    slot = torch.where(valid, new.cumsum(1) - 1, W)                          # column W: the dropped ones
+    K = max(int((new & valid).sum(1).max()) if n else 1, 1)
+    out_v = torch.zeros(n, W + 1, dtype=w.dtype).scatter_add_(1, slot, torch.where(valid, sv, 0))
+    out_i = torch.zeros(n, W + 1, dtype=ci.dtype).scatter_(1, slot, torch.where(valid, sk, 0))
+    return out_i[:, :K], out_v[:, :K]
 
 
 def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief:
@@ -195,17 +196,14 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
                 vals[f], idxs[f] = w, ci
             else:
                 bad = (~ok).nonzero().flatten()
-                r = torch.arange(bad.numel()).unsqueeze(1).expand(-1, ci.shape[1])
-                i2, v2 = _coalesce(r.reshape(-1), ci[bad].reshape(-1), w[bad].reshape(-1), bad.numel(),
-                                   model.sizes[f])
+                i2, v2 = _coalesce(ci[bad], w[bad], model.sizes[f])
                 K = max(ci.shape[1], i2.shape[1])
                 pad = lambda t: torch.nn.functional.pad(t, (0, K - t.shape[1]))  # noqa: E731
                 out_i, out_v = pad(ci), pad(w)
                 out_i[bad], out_v[bad] = pad(i2), pad(v2)
                 vals[f], idxs[f] = out_v, out_i
         else:
-            r = torch.arange(B).unsqueeze(1).expand_as(ci)
-            idxs[f], vals[f] = _coalesce(r.reshape(-1), ci.reshape(-1), w.reshape(-1), B, model.sizes[f])
+            idxs[f], vals[f] = _coalesce(ci, w, model.sizes[f])
     return Belief(vals, idxs)
 
 
