@@ -109,11 +109,14 @@ def _combinations(widths: tuple[int, ...], sizes: tuple[int, ...]) -> tuple[torc
     return hit
 
 
-def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Child indices and probabilities ``[B, J, R]`` for joint parent values ``jidx [B, J]`` under ``u [B]``."""
+def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor, flat: Optional[torch.Tensor] = None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Child indices and probabilities ``[B, J, R]`` for joint parent values ``jidx [B, J]`` under ``u [B]``
+    (``flat``: the rows' :func:`_flat_rows`, when the caller has them)."""
     tab = cond.table
     Up, P, R = tab.index.shape
-    flat = _flat_rows(u, jidx, Up, P)
+    if flat is None:
+        flat = _flat_rows(u, jidx, Up, P)
     B, J = jidx.shape
     return (tab.index.view(-1, R).index_select(0, flat).view(B, J, R),
             tab.prob.view(-1, R).index_select(0, flat).view(B, J, R))
@@ -220,13 +223,15 @@ def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Be
     for m, cond in enumerate(model.A):
         x = parent if model.modalities[m].pre_action else child
         jidx, jval = joint(x, cond.parents, cond.sizes)
-        oi, op = _gather(cond, u, jidx)                                         # [B, J, R]
+        flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
+        oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
         o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
         o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
         lnC = model.lnC[m]
-        risk += (o * (safe_log(o, EPS) - lnC)).sum(1)               # eq. (8), risk
-        H = model.H[m]                                                          # [U', P]
-        Hx = H.view(-1).index_select(0, _flat_rows(u, jidx, H.shape[0], H.shape[1])).view_as(jval)
+        risk += (o * (safe_log(o, EPS) - lnC)).sum(1)                           # eq. (8), risk
+        if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
+            continue
+        Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
         amb += (jval * Hx).sum(1)                                                # eq. (8), x . H
     return risk, amb
 

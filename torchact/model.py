@@ -464,6 +464,8 @@ class GenerativeModel:
         * ``transition_groups``: a list of :class:`TransitionGroup`. Dense factors of the same size whose
           transitions have parents of the same sizes and storage and tables of the same shape (e.g.
           RockSample's k rocks) are propagated together as one stacked batch (``torchact.efe.propagate``).
+        * ``unambiguous``: per modality, whether ``H_m = 0`` everywhere (a deterministic ``A_m``, e.g. a
+          position readout), so that its ambiguity term ``x . H_m`` of eq. (8) is exactly 0 and is skipped.
         * ``injective``: per factor, ``None``, or for a factor whose transition is a deterministic map of
           itself, a ``[U']`` bool tensor: under which actions the map sends distinct states to distinct
           states (a sparse belief then needs no coalescing after ``x' = B(u) x``).
@@ -484,6 +486,7 @@ class GenerativeModel:
                 self.transition_groups.append(TransitionGroup(
                     members, torch.cat([self.B[f].table.index for f in members], 0),
                     torch.cat([self.B[f].table.prob for f in members], 0)))
+        self.unambiguous: list[bool] = [bool((H == 0).all()) for H in self.H]
         self.injective: list[Optional[torch.Tensor]] = []
         for f, cond in enumerate(self.B):
             if self.dense[f] or cond.table.index.shape[-1] != 1 or cond.parents != (f,):
