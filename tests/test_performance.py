@@ -134,7 +134,7 @@ def _reference_coalesce(rows, cols, vals, B, size):
 @pytest.mark.parametrize("seed", range(6))
 def test_row_coalesce_is_bit_identical_to_the_global_unique(seed):
     g = torch.Generator().manual_seed(seed)
-    n, W, size = 7, 23, [5, 40, 1000][seed % 3]
+    n, W, size = 7, [23, 1][seed % 2], [5, 40, 1000][seed % 3]
     ci = torch.randint(0, size, (n, W), generator=g)
     w = torch.rand(n, W, generator=g, dtype=torch.float64)
     w[torch.rand(n, W, generator=g) < 0.3] = 0                       # padding / impossible entries

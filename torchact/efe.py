@@ -138,6 +138,8 @@ def _coalesce(ci: torch.Tensor, w: torch.Tensor, size: int) -> tuple[torch.Tenso
     """
     n, W = ci.shape
     pos = w > 0
+    if W == 1:  # one entry per row (e.g. a known position): nothing to merge
+        return torch.where(pos, ci, 0), torch.where(pos, w, 0)
     sk, perm = torch.sort(torch.where(pos, ci, size), dim=1, stable=True)   # dropped entries sort last
     sv = torch.gather(w, 1, perm)
     valid = sk < size
