@@ -143,3 +143,26 @@ def test_row_coalesce_is_bit_identical_to_the_global_unique(seed):
     ri, rv = _reference_coalesce(r.reshape(-1), ci.reshape(-1), w.reshape(-1), n, size)
     i, v = efe._coalesce(ci, w, size)
     assert torch.equal(i, ri) and torch.equal(v, rv)
+
+
+def test_default_threads_follows_the_measured_crossover(monkeypatch):
+    S = importlib.import_module("torchact.search")
+    m = problems.make("tmaze").model
+    monkeypatch.setattr(S, "TWO_THREADS_FROM_BATCH", None)
+    assert S.default_threads(m, 16) == 1 and S.default_threads(m, 4096) == 1
+    monkeypatch.setattr(S, "TWO_THREADS_FROM_BATCH", 64)
+    monkeypatch.setattr(S.os, "cpu_count", lambda: 2)
+    assert S.default_threads(m, 16) == 1 and S.default_threads(m, 64) == 2
+    monkeypatch.setattr(S.os, "cpu_count", lambda: 1)
+    assert S.default_threads(m, 64) == 1
+
+
+def test_joint_entries_of_one_parent_are_its_entries():
+    g = torch.Generator().manual_seed(1)
+    v = torch.rand(4, 3, generator=g, dtype=torch.float64)
+    i = torch.randint(0, 9, (4, 3), generator=g)
+    for b in (Belief([v], [i]), Belief([v], [None])):
+        cols, strides, jv, js = efe._joint_entries(b, (0,), (9 if b.idx[0] is not None else 3,))
+        assert jv.shape == js.shape == (4, 1, 3) and torch.equal(jv[:, 0], v)
+        assert torch.equal(js[:, 0], i if b.idx[0] is not None else torch.arange(3).expand(4, 3))
+        assert torch.equal(cols, torch.arange(3).view(1, 3))

@@ -67,6 +67,8 @@ def _joint_entries(belief: Belief, parents: Sequence[int], sizes: Sequence[int]
     cols, strides = _combinations(tuple(widths), tuple(int(s) for s in sizes))
     n, J = len(widths), cols.shape[1]
     B = vals[0].shape[0]
+    if n == 1:  # one parent: its entries are the joint (no gather)
+        return cols, strides, vals[0].unsqueeze(1), locs[0].unsqueeze(1)
     c = cols.view(1, -1).expand(B, -1)  # torch.gather: ~4x faster than advanced indexing along dim 1
     v = torch.gather(torch.cat(vals, 1), 1, c).view(B, n, J)                  # [B, n, J]
     li = torch.gather(torch.cat(locs, 1), 1, c).view(B, n, J)

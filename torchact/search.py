@@ -29,6 +29,7 @@ built from the same stages (selection logits and the root policy in :mod:`torcha
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
@@ -227,6 +228,24 @@ def _checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief
     if (lp == -math.inf).all(1).any():
         raise ValueError(f"heuristic prior {prior!r} forbids every action at some node")
     return lp
+
+
+#: The smallest batch ``K`` at which two torch threads were measured faster than one
+#: (``python -m benchmarks.throughput --threads 1,2 --batch 16,256``, docs/performance.md §3); ``None``: no
+#: batch size measured so far (K <= 256 on RS(7,8) and RS(11,11), both searches) was faster with 2 threads.
+TWO_THREADS_FROM_BATCH: Optional[int] = None
+
+
+def default_threads(model: GenerativeModel, batch: int) -> int:
+    """The torch intra-op threads a decision of ``model`` with ``K = batch`` should use by default (the runner's
+    ``--threads`` default): 2 from :data:`TWO_THREADS_FROM_BATCH` on (and only with at least 2 cores), else 1.
+
+    Every op of the search works on a batch of at most ``K`` beliefs, so the batch decides whether an op is
+    large enough to split; the measurement found no such size (docs/performance.md §3), so this is 1.
+    """
+    if TWO_THREADS_FROM_BATCH is not None and batch >= TWO_THREADS_FROM_BATCH and (os.cpu_count() or 1) >= 2:
+        return 2
+    return 1
 
 
 def check_root(model: GenerativeModel, root: Belief) -> None:

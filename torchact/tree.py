@@ -75,7 +75,8 @@ def write_beliefs(bval: list, bidx: list, nodes, belief: Belief) -> None:
             pad = K - bval[f].shape[1]
             bval[f] = torch.nn.functional.pad(bval[f], (0, pad))
             bidx[f] = torch.nn.functional.pad(bidx[f], (0, pad))
-        bval[f][nodes] = 0
+        if K < bval[f].shape[1]:  # clear the padding of a narrower belief
+            bval[f][nodes] = 0
         bval[f][nodes, :K] = v
         bidx[f][nodes, :K] = i
 
