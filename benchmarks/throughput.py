@@ -194,6 +194,7 @@ def main(argv=None) -> int:
         _rss_child(args._rss_child)
         return 0
     threads = _ints(args.threads)
+    load_at_start = os.getloadavg()
     for name in args.problems.split(","):
         if name not in PROBLEMS:
             ap.error(f"unknown problem {name!r}; known: {', '.join(PROBLEMS)}")
@@ -253,7 +254,8 @@ def main(argv=None) -> int:
               f"peak RSS {rss['rss_peak_GiB']:.2f} GiB (after building the model {rss['rss_after_build_GiB']:.2f} GiB)")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_before": os.getloadavg(),
+            json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load_at_start,
+                       "load_at_end": os.getloadavg(),
                        "results": results, "rss": rss}, f, indent=1)
     return 0
 

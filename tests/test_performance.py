@@ -166,3 +166,21 @@ def test_joint_entries_of_one_parent_are_its_entries():
         assert jv.shape == js.shape == (4, 1, 3) and torch.equal(jv[:, 0], v)
         assert torch.equal(js[:, 0], i if b.idx[0] is not None else torch.arange(3).expand(4, 3))
         assert torch.equal(cols, torch.arange(3).view(1, 3))
+
+
+def test_benchmark_arms_alternate_and_report_medians():
+    from benchmarks.throughput import run_arms
+    calls = []
+
+    def arm(label, rates):
+        it = iter(rates)
+
+        def f(**req):
+            calls.append(label)
+            return {"sims_per_s": next(it), "seconds": 1.0, "req": req}
+        return f
+
+    out = run_arms({"a": arm("a", [0, 1, 5, 3, 9]), "b": arm("b", [0, 2, 2, 7, 8])}, {"x": 1}, repeat=4)
+    assert calls == ["a", "b", "a", "b", "b", "a", "a", "b", "b", "a"]   # warm-up, then alternating rounds
+    assert out["a"]["sims_per_s"] == 4.0 and out["b"]["sims_per_s"] == 4.5   # medians of the timed rounds
+    assert out["a"]["sims_per_s_all"] == [1, 5, 3, 9] and out["a"]["req"] == {"x": 1}
