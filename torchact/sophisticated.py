@@ -169,24 +169,25 @@ class _Search:
         t.ensure_capacity(n0 + R, e0 + M)
         eids = torch.arange(e0, e0 + M)
         nids = torch.arange(n0, n0 + R)
+        es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
         t.num_edges, t.num_nodes = e0 + M, n0 + R
-        t.e_node[eids], t.e_action[eids], t.G1[eids] = parents, acts, g1
-        t.n_child[eids] = ob.count
-        t.child_start[eids] = n0 + torch.cumsum(ob.count, 0) - ob.count
-        t.dropped[eids] = ob.dropped
-        t.e_visits[eids] = 1.0
-        t.edge[parents, acts] = eids
-        t.n_edges.index_add_(0, parents, torch.ones_like(parents))
+        t.e_node[es], t.e_action[es], t.G1[es] = parents, acts, g1
+        t.n_child[es] = ob.count
+        t.child_start[es] = n0 + torch.cumsum(ob.count, 0) - ob.count
+        t.dropped[es] = ob.dropped
+        t.e_visits[es] = 1.0
+        t.edge.numpy()[parents_np, acts_np] = eids.numpy()
+        np.add.at(t.n_edges.numpy(), parents_np, 1)
         # the outcome children
         depth = cdepth[ob.row]
-        t.parent_edge[nids], t.depth[nids], t.prob[nids] = eids[ob.row], depth, ob.prob
+        t.parent_edge[ns], t.depth[ns], t.prob[ns] = eids[ob.row], depth, ob.prob
         if self.n_obs:
-            t.outcome[nids] = ob.outcome
-        t.write_beliefs(nids, ob.posterior)
+            t.outcome[ns] = ob.outcome
+        t.write_beliefs(ns, ob.posterior)
         if self.prior is not None:
             lp = _checked_prior(self.prior, model, ob.posterior)
-            t.prior[nids] = lp
-            t.n_allowed[nids] = (lp > -math.inf).sum(1)
+            t.prior[ns] = lp
+            t.n_allowed[ns] = (lp > -math.inf).sum(1)
         at_horizon = depth >= self.dmax
         absorbed = is_terminal(model, ob.posterior) & ~at_horizon
         V0 = torch.zeros(R, dtype=torch.float64)
