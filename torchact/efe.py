@@ -13,13 +13,13 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from .model import Belief, GenerativeModel, ModelError, _Cond
+from .model import LN_FLOOR, LN_FLOOR_OUTCOME, LN_IMPOSSIBLE, Belief, Cond, GenerativeModel, ModelError, safe_log
 
 __all__ = ["efe", "efe_terms", "propagate", "perceive", "is_terminal", "joint", "observed_modalities",
            "outcome_branches", "OutcomeBranches"]
 
-#: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3).
-EPS = 1e-16
+#: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3); the model's :data:`~torchact.model.LN_FLOOR_OUTCOME`.
+EPS = LN_FLOOR_OUTCOME
 
 
 def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -34,8 +34,23 @@ def joint(belief: Belief, parents: Sequence[int], sizes: Sequence[int]) -> tuple
         p, s = parents[0], sizes[0]
         v, i = belief.val[p], belief.idx[p]
         return (_arange(s).expand(v.shape[0], s) if i is None else i), v
-    _, strides, v, li = _joint_entries(belief, parents, sizes)
-    return (li * strides.view(1, -1, 1)).sum(1), v.prod(1)
+    # A chain of broadcast outer products, parent by parent (last parent fastest, C order): the value
+    # product is taken in the same order as a product over the gathered entries, so it is bit-identical
+    # to it, in n - 1 multiplications of growing size instead of a [B, n, J] gather and a reduction.
+    B = belief.val[parents[0]].shape[0]
+    stride = 1
+    terms = []
+    for p, s in zip(reversed(parents), reversed(sizes)):
+        i = belief.idx[p]
+        terms.append(_arange_times(s, stride) if i is None else i * stride)   # state * C-order stride
+        stride *= int(s)
+    terms.reverse()
+    val, idx = belief.val[parents[0]], terms[0]
+    for p, t in zip(parents[1:], terms[1:]):
+        v = belief.val[p]
+        val = (val.unsqueeze(2) * v.unsqueeze(1)).flatten(1)
+        idx = (idx.unsqueeze(2) + t.unsqueeze(1)).flatten(1)
+    return (idx if idx.shape[0] == B else idx.expand(B, -1)), val
 
 
 def _joint_entries(belief: Belief, parents: Sequence[int], sizes: Sequence[int]
@@ -52,6 +67,8 @@ def _joint_entries(belief: Belief, parents: Sequence[int], sizes: Sequence[int]
     cols, strides = _combinations(tuple(widths), tuple(int(s) for s in sizes))
     n, J = len(widths), cols.shape[1]
     B = vals[0].shape[0]
+    if n == 1:  # one parent: its entries are the joint (no gather)
+        return cols, strides, vals[0].unsqueeze(1), locs[0].unsqueeze(1)
     c = cols.view(1, -1).expand(B, -1)  # torch.gather: ~4x faster than advanced indexing along dim 1
     v = torch.gather(torch.cat(vals, 1), 1, c).view(B, n, J)                  # [B, n, J]
     li = torch.gather(torch.cat(locs, 1), 1, c).view(B, n, J)
@@ -69,6 +86,17 @@ def _arange(s: int) -> torch.Tensor:
     return t
 
 
+_ARANGE_TIMES: dict[tuple[int, int], torch.Tensor] = {}
+
+
+def _arange_times(s: int, stride: int) -> torch.Tensor:
+    """``arange(s) * stride`` as a ``[1, s]`` row (a dense parent's contribution to the joint index)."""
+    t = _ARANGE_TIMES.get((s, stride))
+    if t is None:
+        t = _ARANGE_TIMES[(s, stride)] = (torch.arange(s) * stride).view(1, s)
+    return t
+
+
 def _combinations(widths: tuple[int, ...], sizes: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
     """Column table ``[n, J]`` into the concatenated parent entries (last parent fastest), and C-order
     strides ``[n]`` of the parents' state spaces; cached per (widths, sizes)."""
@@ -83,11 +111,14 @@ def _combinations(widths: tuple[int, ...], sizes: tuple[int, ...]) -> tuple[torc
     return hit
 
 
-def _gather(cond: _Cond, u: torch.Tensor, jidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Child indices and probabilities ``[B, J, R]`` for joint parent values ``jidx [B, J]`` under ``u [B]``."""
+def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor, flat: Optional[torch.Tensor] = None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Child indices and probabilities ``[B, J, R]`` for joint parent values ``jidx [B, J]`` under ``u [B]``
+    (``flat``: the rows' :func:`_flat_rows`, when the caller has them)."""
     tab = cond.table
     Up, P, R = tab.index.shape
-    flat = _flat_rows(u, jidx, Up, P)
+    if flat is None:
+        flat = _flat_rows(u, jidx, Up, P)
     B, J = jidx.shape
     return (tab.index.view(-1, R).index_select(0, flat).view(B, J, R),
             tab.prob.view(-1, R).index_select(0, flat).view(B, J, R))
@@ -100,24 +131,27 @@ def _flat_rows(u: torch.Tensor, jidx: torch.Tensor, Up: int, P: int) -> torch.Te
     return (u.unsqueeze(1) * P + jidx).reshape(-1)
 
 
-def _coalesce(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, B: int, size: int
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sum duplicate ``(row, col)`` entries and pad per row: ``(index [B, K], value [B, K])``."""
-    keep = vals > 0
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
-    key = rows * size + cols
-    uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
-    summed = torch.zeros(uniq.numel(), dtype=vals.dtype).index_add_(0, inv, vals)
-    r = uniq // size
-    counts = torch.bincount(r, minlength=B)
-    K = max(int(counts.max()) if counts.numel() else 1, 1)
-    start = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(uniq.numel()) - start[r]
-    out_i = torch.zeros(B, K, dtype=torch.long)
-    out_v = torch.zeros(B, K, dtype=vals.dtype)
-    out_i[r, slot] = uniq % size
-    out_v[r, slot] = summed
-    return out_i, out_v
+def _coalesce(ci: torch.Tensor, w: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sum duplicate state entries row by row and drop zeros: ``(index [n, K], value [n, K])`` from
+    ``ci, w [n, W]``, each row's states in increasing order, padded with (0, 0) to the largest row's count.
+
+    One stable sort per row: duplicates become adjacent in their original order, so each sum is taken in
+    the same order as accumulating the entries one by one (bit-identical to a global ``unique``).
+    """
+    n, W = ci.shape
+    pos = w > 0
+    if W == 1:  # one entry per row (e.g. a known position): nothing to merge
+        return torch.where(pos, ci, 0), torch.where(pos, w, 0)
+    sk, perm = torch.sort(torch.where(pos, ci, size), dim=1, stable=True)   # dropped entries sort last
+    sv = torch.gather(w, 1, perm)
+    valid = sk < size
+    new = torch.ones_like(valid)
+    new[:, 1:] = sk[:, 1:] != sk[:, :-1]
+    slot = torch.where(valid, new.cumsum(1) - 1, W)                          # column W: the dropped ones
+    K = max(int((new & valid).sum(1).max()) if n else 1, 1)
+    out_v = torch.zeros(n, W + 1, dtype=w.dtype).scatter_add_(1, slot, torch.where(valid, sv, 0))
+    out_i = torch.zeros(n, W + 1, dtype=ci.dtype).scatter_(1, slot, torch.where(valid, sk, 0))
+    return out_i[:, :K], out_v[:, :K]
 
 
 def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief:
@@ -130,7 +164,8 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
     B = belief.batch
     vals: list = [None] * len(model.B)
     idxs: list = [None] * len(model.B)
-    for members, index, prob in _transition_groups(model):
+    for group in model.transition_groups:
+        members, index, prob = group.members, group.index, group.prob
         f0 = members[0]
         cond = model.B[f0]
         G = len(members)
@@ -162,61 +197,21 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
         elif cond.table.index.shape[-1] == 1 and cond.parents == (f,):
             # a deterministic map: rows whose action is injective keep their entries distinct as they are;
             # only the others (e.g. RockSample's "sample", which merges good and bad) need coalescing
-            inj = _injective_actions(model, f)
+            inj = model.injective[f]
             ok = inj[u] if inj.numel() > 1 else inj.expand(B)
             if bool(ok.all()):
                 vals[f], idxs[f] = w, ci
             else:
                 bad = (~ok).nonzero().flatten()
-                r = torch.arange(bad.numel()).unsqueeze(1).expand(-1, ci.shape[1])
-                i2, v2 = _coalesce(r.reshape(-1), ci[bad].reshape(-1), w[bad].reshape(-1), bad.numel(),
-                                   model.sizes[f])
+                i2, v2 = _coalesce(ci[bad], w[bad], model.sizes[f])
                 K = max(ci.shape[1], i2.shape[1])
                 pad = lambda t: torch.nn.functional.pad(t, (0, K - t.shape[1]))  # noqa: E731
                 out_i, out_v = pad(ci), pad(w)
                 out_i[bad], out_v[bad] = pad(i2), pad(v2)
                 vals[f], idxs[f] = out_v, out_i
         else:
-            r = torch.arange(B).unsqueeze(1).expand_as(ci)
-            idxs[f], vals[f] = _coalesce(r.reshape(-1), ci.reshape(-1), w.reshape(-1), B, model.sizes[f])
+            idxs[f], vals[f] = _coalesce(ci, w, model.sizes[f])
     return Belief(vals, idxs)
-
-
-def _transition_groups(model: GenerativeModel) -> list:
-    """Factors whose transitions can be propagated as one stacked batch (cached on the model):
-    dense factors of the same size with parents of the same sizes and storage and tables of the same
-    shape. Returns ``(members, stacked index [G*U', P, R], stacked prob)`` per group."""
-    cache = model.__dict__.get("_transition_groups_cache")
-    if cache is not None:
-        return cache
-    groups: dict = {}
-    for f, cond in enumerate(model.B):
-        if model.dense[f]:
-            key = (model.sizes[f], cond.sizes, tuple(model.dense[p] for p in cond.parents),
-                   tuple(cond.table.index.shape))
-        else:
-            key = ("alone", f)
-        groups.setdefault(key, []).append(f)
-    out = []
-    for members in groups.values():
-        if len(members) == 1:
-            out.append((members, None, None))
-        else:
-            index = torch.cat([model.B[f].table.index for f in members], 0)
-            prob = torch.cat([model.B[f].table.prob for f in members], 0)
-            out.append((members, index, prob))
-    model.__dict__["_transition_groups_cache"] = out
-    return out
-
-
-def _injective_actions(model: GenerativeModel, f: int) -> torch.Tensor:
-    """``[U']`` bool: under which actions factor ``f``'s deterministic map sends distinct states to
-    distinct states (cached on the model)."""
-    cache = model.__dict__.setdefault("_injective_cache", {})
-    if f not in cache:
-        ix = model.B[f].table.index[..., 0]
-        cache[f] = torch.tensor([torch.unique(row).numel() == row.numel() for row in ix])
-    return cache[f]
 
 
 def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
@@ -232,13 +227,15 @@ def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Be
     for m, cond in enumerate(model.A):
         x = parent if model.modalities[m].pre_action else child
         jidx, jval = joint(x, cond.parents, cond.sizes)
-        oi, op = _gather(cond, u, jidx)                                         # [B, J, R]
+        flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
+        oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
         o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
         o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
         lnC = model.lnC[m]
-        risk += (o * (torch.log(o.clamp_min(EPS)) - lnC)).sum(1)               # eq. (8), risk
-        H = model.H[m]                                                          # [U', P]
-        Hx = H.view(-1).index_select(0, _flat_rows(u, jidx, H.shape[0], H.shape[1])).view_as(jval)
+        risk += (o * (safe_log(o, EPS) - lnC)).sum(1)                           # eq. (8), risk
+        if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
+            continue
+        Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
         amb += (jval * Hx).sum(1)                                                # eq. (8), x . H
     return risk, amb
 
@@ -290,10 +287,10 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
         if not 0 <= o < mod.size:
             raise ModelError(f"observation for modality {mod.name!r}: outcome {o} outside [0, {mod.size})")
         lik = cond.table.likelihood(0 if u is None else int(u), o).view(cond.sizes)
-        # ln A . o_t; an impossible outcome gets -1e30 (exp gives exactly 0, and 0 * -1e30 stays finite)
-        loglik.append((m, torch.where(lik > 0, torch.log(lik.clamp_min(1e-300)), torch.full_like(lik, -1e30)), lik))
+        # ln A . o_t; an impossible outcome gets LN_IMPOSSIBLE (exp gives exactly 0, 0 * it stays finite)
+        loglik.append((m, safe_log(lik, LN_FLOOR, LN_IMPOSSIBLE), lik))
     q = [p.clone() for p in prior]
-    lnprior = [torch.where(p > 0, torch.log(p.clamp_min(1e-300)), torch.full_like(p, -1e30)) for p in prior]
+    lnprior = [safe_log(p, LN_FLOOR, LN_IMPOSSIBLE) for p in prior]
     n_iter = 1 if len(model.sizes) == 1 else iterations
     for _ in range(n_iter):
         for f in range(len(q)):
@@ -440,13 +437,17 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
     wn = wk[ok].to(torch.float64) / P_o[kept][ch]
     out_val: list = [None] * F
     out_idx: list = [None] * F
+    # every observed factor's marginals side by side in one [n_kept, sum of widths] table, filled by one
+    # accumulating scatter (each cell receives the same entries in the same order as factor by factor)
+    width = int(sum(widths))
+    flat_cell = (ch.unsqueeze(1) * width + offs.view(1, -1) + slot[e_ok]).reshape(-1)
+    qall = torch.zeros(n_kept * width, dtype=torch.float64)
+    qall.index_put_((flat_cell,), wn.unsqueeze(1).expand(-1, len(fo)).reshape(-1), accumulate=True)
+    qall = qall.view(n_kept, width)
     for f in range(F):
         if f in fo:
             k = fo.index(f)
-            width = predicted.val[f].shape[1]
-            q = torch.zeros(n_kept, width, dtype=torch.float64)
-            q.index_put_((ch, slot[e_ok, k]), wn, accumulate=True)
-            out_val[f] = q.to(predicted.val[f].dtype)
+            out_val[f] = qall[:, int(offs[k]):int(offs[k]) + widths[k]].to(predicted.val[f].dtype).contiguous()
         else:
             out_val[f] = predicted.val[f][row]
         out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row]

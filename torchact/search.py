@@ -29,8 +29,10 @@ built from the same stages (selection logits and the root policy in :mod:`torcha
 from __future__ import annotations
 
 import math
+import os
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable, Literal, Optional
 
 import numpy as np
@@ -39,11 +41,11 @@ import torch
 from .action_selection import choose, exploration_log_prior, ln_action_prior, root_policy, selection_logits
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
-from .model import Belief, GenerativeModel
+from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
 from .tree import ROOT, UNVISITED, Tree, root_values
 from .types import Evaluator, HeuristicPrior
 
-__all__ = ["SearchConfig", "SearchResult", "search", "ActPlanner", "max_depth", "exploration_log_prior",
+__all__ = ["SearchConfig", "SearchResult", "SearchStats", "search", "default_threads", "ActPlanner", "max_depth", "exploration_log_prior",
            "root_policy", "SEARCHES"]
 
 #: the searches :func:`search` dispatches to (``SearchConfig.search``)
@@ -154,6 +156,52 @@ class SearchConfig:
 
 
 @dataclass
+class SearchStats(Mapping):
+    """What a decision measured (both searches), typed; it also reads as a mapping (``stats["simulations"]``,
+    ``stats.get(...)``, ``"solved" in stats``), where the fields that a search does not fill (``None``) are
+    absent, so that code written for the former ``dict`` keeps working. :meth:`as_dict` gives a plain dict.
+
+    simulations: simulations run (paper: evaluated new nodes and terminal visits; sophisticated: expanded
+    edges); evaluations: nodes (edges) the evaluator scored; iterations: batched iterations; seconds: wall
+    time; tree_nodes; max_depth: the deepest node; root_G: the root's path-integrated ``G`` (paper) or
+    ``V(b0)`` (sophisticated); threads: torch intra-op threads. Sophisticated only: tree_edges, root_q
+    (``Q(b0, a)``, ``None`` where unexpanded), outcomes_per_edge, dropped_mass (the largest outcome mass
+    dropped by the threshold), solved (the root's value is exact).
+    """
+
+    simulations: int
+    evaluations: int
+    iterations: int
+    seconds: float
+    tree_nodes: int
+    max_depth: int
+    root_G: float
+    threads: int
+    tree_edges: Optional[int] = None
+    root_q: Optional[list] = None
+    outcomes_per_edge: Optional[float] = None
+    dropped_mass: Optional[float] = None
+    solved: Optional[bool] = None
+
+    def _keys(self) -> list:
+        return [f.name for f in fields(self) if getattr(self, f.name) is not None]
+
+    def __getitem__(self, key: str):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self) -> int:
+        return len(self._keys())
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self._keys()}
+
+
+@dataclass
 class SearchResult:
     """What one decision returns: the action, the root's distribution over actions, the tree and stats.
 
@@ -165,7 +213,7 @@ class SearchResult:
     action: int
     policy: torch.Tensor  # [U]
     tree: Any
-    stats: dict = field(default_factory=dict)
+    stats: Mapping = field(default_factory=dict)  # a SearchStats from both searches
     q: Optional[torch.Tensor] = None  # [U]
 
 
@@ -180,6 +228,24 @@ def _checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief
     if (lp == -math.inf).all(1).any():
         raise ValueError(f"heuristic prior {prior!r} forbids every action at some node")
     return lp
+
+
+#: The smallest batch ``K`` at which two torch threads were measured faster than one
+#: (``python -m benchmarks.throughput --threads 1,2 --batch 16,256``, docs/performance.md §3); ``None``: no
+#: batch size measured so far (K <= 256 on RS(7,8) and RS(11,11), both searches) was faster with 2 threads.
+TWO_THREADS_FROM_BATCH: Optional[int] = None
+
+
+def default_threads(model: GenerativeModel, batch: int) -> int:
+    """The torch intra-op threads a decision of ``model`` with ``K = batch`` should use by default (the runner's
+    ``--threads`` default): 2 from :data:`TWO_THREADS_FROM_BATCH` on (and only with at least 2 cores), else 1.
+
+    Every op of the search works on a batch of at most ``K`` beliefs, so the batch decides whether an op is
+    large enough to split; the measurement found no such size (docs/performance.md §3), so this is 1.
+    """
+    if TWO_THREADS_FROM_BATCH is not None and batch >= TWO_THREADS_FROM_BATCH and (os.cpu_count() or 1) >= 2:
+        return 2
+    return 1
 
 
 def check_root(model: GenerativeModel, root: Belief) -> None:
@@ -201,7 +267,7 @@ def _checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tens
 
 
 def _gumbel(shape, generator: torch.Generator) -> torch.Tensor:
-    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(1e-300, 1 - 1e-16)
+    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(LN_FLOOR, 1 - LN_FLOOR_OUTCOME)
     return -torch.log(-torch.log(u))
 
 
@@ -285,20 +351,22 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
     tree.ensure_capacity(n0 + M)
     tree.num_nodes = n0 + M
     new_ids = np.arange(n0, n0 + M)
-    parents, acts, ids = torch.from_numpy(parents_np), torch.from_numpy(acts_np), torch.from_numpy(new_ids)
-    depth = tree.depth[parents] + 1
-    tree.parent[ids] = parents
-    tree.action[ids] = acts
-    tree.depth[ids] = depth
-    tree.children[parents, acts] = ids
-    tree.n_children.index_add_(0, parents, torch.ones_like(parents))
-    pb = tree.read_beliefs(parents)
+    ids = slice(n0, n0 + M)  # the new nodes are contiguous: slice writes, no index tensors
+    # the tree's bookkeeping goes through zero-copy numpy views (a torch index_put costs ~5 us per call)
+    depth_np = tree.depth.numpy()[parents_np] + 1
+    tree.parent.numpy()[ids] = parents_np
+    tree.action.numpy()[ids] = acts_np
+    tree.depth.numpy()[ids] = depth_np
+    tree.children.numpy()[parents_np, acts_np] = new_ids
+    np.add.at(tree.n_children.numpy(), parents_np, 1)
+    acts, depth = torch.from_numpy(acts_np), torch.from_numpy(depth_np)
+    pb = tree.read_beliefs(torch.from_numpy(parents_np))
     cb = propagate(model, pb, acts)                                      # x' = B(u') x
     tree.write_beliefs(ids, cb)
-    term = depth >= config.max_depth
+    term = depth_np >= config.max_depth
     if config.absorbing == "terminal":
-        term |= is_terminal(model, cb)
-    tree.terminal[ids] = term
+        term |= is_terminal(model, cb).numpy()
+    tree.terminal.numpy()[ids] = term
     if prior is not None:
         lp = _checked_prior(prior, model, cb)
         tree.prior[ids] = lp
@@ -410,16 +478,9 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     action = choose(policy, q, config.greedy, generator)
     n = tree.num_nodes
     seconds = time.perf_counter() - t0
-    stats = {
-        "simulations": sims,
-        "evaluations": evals,
-        "iterations": iters,
-        "seconds": seconds,
-        "tree_nodes": n,
-        "max_depth": int(tree.depth[:n].max()),
-        "root_G": float(tree.G[ROOT]),
-        "threads": torch.get_num_threads(),
-    }
+    stats = SearchStats(simulations=sims, evaluations=evals, iterations=iters, seconds=seconds, tree_nodes=n,
+                        max_depth=int(tree.depth[:n].max()), root_G=float(tree.G[ROOT]),
+                        threads=torch.get_num_threads())
     return SearchResult(action=action, policy=policy, tree=tree, stats=stats, q=q)
 
 
