@@ -25,17 +25,15 @@ rates after each simulation of the one search that chose the action, in time lin
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass, field
 from typing import Literal, Optional, Sequence
 
 import torch
 
-from .action_selection import selection_logits
 from .efe import is_terminal, perceive, propagate
 from .model import Belief, GenerativeModel
 from .search import SearchConfig, SearchResult, search
-from .tree import NO_PARENT, ROOT, UNVISITED, Tree
+from .tree import Tree
 
 __all__ = ["branch_probabilities", "reach_probabilities", "predictive_belief", "smooth", "transition_matrices",
            "unit_rates", "EpisodeRaster", "record_episode", "without_absorbing"]
@@ -51,46 +49,13 @@ def _check_single_dense(model: GenerativeModel) -> int:
 
 
 def branch_probabilities(tree: Tree, rule: Rule = "efe", gamma: float = 1.0, kappa: float = 1.0) -> torch.Tensor:
-    """Probability of the edge into each node from its parent, ``[num_nodes]`` (1 at the root).
-
-    Siblings are the expanded children of one node; each node's children sum to 1.
-    ``rule``: ``"efe"``: ``softmax(-gamma G(v'))`` with ``G`` path-integrated (the search's ``"efe"`` root
-    rule, "the distribution of control states inferred" at that node); ``"visits"``: ``N(v') / sum N``;
-    ``"selection"``: the selection distribution ``softmax(kappa ln E(v') - gamma G(v') + ln E_h)`` (eq. 5,
-    second line) that the next simulation would sample from.
-    """
-    if rule not in ("efe", "visits", "selection"):
-        raise ValueError(f"rule must be 'efe', 'visits' or 'selection', got {rule!r}")
-    n = tree.num_nodes
-    ch = tree.children[:n]                                               # [n, U]
-    has = ch != UNVISITED
-    chs = ch.clamp_min(0)
-    nv = tree.visits[chs].clamp_min(1)
-    G = tree.G_sum[chs] / nv
-    if rule == "visits":
-        logits = torch.log(tree.visits[chs].clamp_min(1e-300))
-    elif rule == "selection":  # the search's own selection logits (torchact.action_selection)
-        logits = torch.from_numpy(selection_logits(G.numpy(), nv.numpy(), has.numpy(), tree.prior[:n].numpy(),
-                                                   kappa=kappa, gamma=gamma))
-    else:
-        logits = -gamma * G
-    logits = torch.where(has, logits, torch.full_like(logits, -math.inf))
-    p = torch.softmax(logits, 1).nan_to_num(0.0)                         # rows without children -> 0
-    out = torch.ones(n, dtype=torch.float64)
-    nodes = ch[has]
-    out[nodes] = p[has]
-    return out
+    """:meth:`Tree.branch_probabilities` (kept here, where Fig. 9 first used it)."""
+    return tree.branch_probabilities(rule, gamma, kappa)
 
 
 def reach_probabilities(tree: Tree, branch: torch.Tensor) -> torch.Tensor:
-    """Probability of reaching each node from the root (product of branch probabilities), ``[num_nodes]``."""
-    n = tree.num_nodes
-    reach = branch[:n].clone()
-    depth, parent = tree.depth[:n], tree.parent[:n]
-    for d in range(1, int(depth.max()) + 1 if n else 0):  # level by level: parents are final first
-        at = (depth == d).nonzero().flatten()
-        reach[at] = reach[at] * reach[parent[at]]
-    return reach
+    """:meth:`Tree.reach_probabilities` (kept here, where Fig. 9 first used it)."""
+    return tree.reach_probabilities(branch)
 
 
 def transition_matrices(model: GenerativeModel) -> torch.Tensor:

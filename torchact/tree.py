@@ -12,7 +12,7 @@ from typing import Optional
 
 import torch
 
-from .action_selection import root_policy
+from .action_selection import root_policy, selection_logits
 from .model import Belief, GenerativeModel
 
 __all__ = ["Tree", "AndOrTree", "ROOT", "UNVISITED", "NO_PARENT"]
@@ -177,6 +177,48 @@ class Tree:
         policy = root_policy(root_values(ch, self.G_sum, math.nan), self.visits[ch.clamp_min(0)], rule=rule,
                              gamma=gamma, per_visit=rule == "efe")
         return _summary(self.root_visits(), self.root_q(), policy, nodes=self.num_nodes)
+
+    def branch_probabilities(self, rule: str = "efe", gamma: float = 1.0, kappa: float = 1.0) -> torch.Tensor:
+        """Probability of the edge into each node from its parent, ``[num_nodes]`` (1 at the root).
+
+        Siblings are the expanded children of one node; each node's children sum to 1.
+        ``rule``: ``"efe"``: ``softmax(-gamma G(v'))`` with ``G`` path-integrated (the search's ``"efe"`` root
+        rule, "the distribution of control states inferred" at that node); ``"visits"``: ``N(v') / sum N``;
+        ``"selection"``: the selection distribution ``softmax(kappa ln E(v') - gamma G(v') + ln E_h)`` (eq. 5,
+        second line) that the next simulation would sample from.
+        """
+        if rule not in ("efe", "visits", "selection"):
+            raise ValueError(f"rule must be 'efe', 'visits' or 'selection', got {rule!r}")
+        n = self.num_nodes
+        ch = self.children[:n]                                               # [n, U]
+        has = ch != UNVISITED
+        chs = ch.clamp_min(0)
+        nv = self.visits[chs].clamp_min(1)
+        G = self.G_sum[chs] / nv
+        if rule == "visits":
+            logits = torch.log(self.visits[chs].clamp_min(1e-300))
+        elif rule == "selection":  # the search's own selection logits (torchact.action_selection)
+            logits = torch.from_numpy(selection_logits(G.numpy(), nv.numpy(), has.numpy(), self.prior[:n].numpy(),
+                                                       kappa=kappa, gamma=gamma))
+        else:
+            logits = -gamma * G
+        logits = torch.where(has, logits, torch.full_like(logits, -math.inf))
+        p = torch.softmax(logits, 1).nan_to_num(0.0)                         # rows without children -> 0
+        out = torch.ones(n, dtype=torch.float64)
+        nodes = ch[has]
+        out[nodes] = p[has]
+        return out
+
+
+    def reach_probabilities(self, branch: torch.Tensor) -> torch.Tensor:
+        """Probability of reaching each node from the root (product of branch probabilities), ``[num_nodes]``."""
+        n = self.num_nodes
+        reach = branch[:n].clone()
+        depth, parent = self.depth[:n], self.parent[:n]
+        for d in range(1, int(depth.max()) + 1 if n else 0):  # level by level: parents are final first
+            at = (depth == d).nonzero().flatten()
+            reach[at] = reach[at] * reach[parent[at]]
+        return reach
 
     def path(self, node: int) -> list[int]:
         """Node ids from the root to ``node``."""

@@ -2,7 +2,7 @@
 
 The tree after a decision is drawn level by level (root on top): nodes coloured by their path-integrated
 ``G`` (Algorithm 1's running mean; lower is better), edges as wide as the probability of choosing that
-branch (:func:`torchact.neuronal.branch_probabilities`, ``softmax(-gamma G)`` over a node's expanded
+branch (:meth:`torchact.tree.Tree.branch_probabilities`, ``softmax(-gamma G)`` over a node's expanded
 children by default, as the paper's Fig. 9). Large trees are cut to ``max_depth`` levels and to the
 ``max_nodes`` nodes most likely to be reached, so the picture stays readable; terminal nodes are squares.
 
@@ -22,7 +22,6 @@ from typing import Any, Optional, Sequence
 import numpy as np
 import torch
 
-from .neuronal import branch_probabilities, reach_probabilities
 from .tree import ROOT, Tree
 
 __all__ = ["select_nodes", "tree_layout", "draw_tree", "plot_tree", "save_tree", "tree_image", "LastTreePlot",
@@ -101,7 +100,7 @@ def draw_tree(ax: Any, tree: Tree, *, action_labels: Optional[Sequence[str]] = N
     """Draw ``tree`` into the matplotlib axes ``ax``; returns the node scatter (a ``PathCollection``).
 
     action_labels: names of the actions (edge labels), e.g. ``model.actions``; default ``u0, u1, ...``.
-    rule / gamma / kappa: branch probabilities (:func:`~torchact.neuronal.branch_probabilities`); an edge's
+    rule / gamma / kappa: branch probabilities (:meth:`~torchact.tree.Tree.branch_probabilities`); an edge's
         width is ``0.3 + max_width * p``.
     color: ``"G"`` (path-integrated, ``G_sum / N``) or ``"G_node"`` (the node's own EFE, undiscounted).
     labels: write the action under each node (default: when at most 40 nodes are drawn).
@@ -111,8 +110,8 @@ def draw_tree(ax: Any, tree: Tree, *, action_labels: Optional[Sequence[str]] = N
         raise ValueError(f"color must be 'G' or 'G_node', got {color!r}")
     if tree.num_nodes < 1:
         raise ValueError("the tree is empty")
-    branch = branch_probabilities(tree, rule, gamma, kappa)
-    reach = reach_probabilities(tree, branch)
+    branch = tree.branch_probabilities(rule, gamma, kappa)
+    reach = tree.reach_probabilities(branch)
     nodes = select_nodes(tree, reach, max_depth=max_depth, max_nodes=max_nodes)
     pos = tree_layout(tree, nodes)
     n = tree.num_nodes
