@@ -15,7 +15,7 @@ __all__ = ["register_planner", "make_planner", "planner_names"]
 
 _REGISTRY: dict[str, Callable] = {}
 #: planners that live in their own module, imported on first use
-_LAZY: dict[str, str] = {"uct": "torchact.uct", "uct-discounted": "torchact.uct"}
+_LAZY: dict[str, str] = {"uct": "torchact.uct", "uct-discounted": "torchact.uct", "pomcp": "torchact.pomcp"}
 
 
 def register_planner(name: str):

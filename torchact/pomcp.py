@@ -1,0 +1,618 @@
+"""POMCP (Silver & Veness 2010, "Monte-Carlo Planning in Large POMDPs") on any torchact generative model.
+
+``--planner pomcp`` plans on the agent's :class:`~torchact.model.GenerativeModel` used as a simulator:
+``s' ~ B_f(. | parents, a)`` factor by factor, ``o_m ~ A_m(. | s', a)`` for every *observed* modality
+(pre-action modalities are never perceived, :func:`torchact.efe.perceive`, so they are not simulated as
+observations either), and a reward ``r(s, a, o)`` from the problem's reward model (:func:`reward_model`;
+per problem in docs/peers.md). So it runs on every registered problem and every ``.pomdp`` file.
+
+One simulation (Silver & Veness's Algorithm 1, iteratively):
+
+1. **Root sample.** ``s ~ b(h_0)``, the root belief handed to :meth:`POMCPPlanner.plan` (each factor
+   drawn from its marginal), or, with ``root="particles"``, a particle of the planner's own filter.
+2. **Selection** in the tree of histories: at a history ``h`` take the action maximising UCB1
+   ``V(ha) + c sqrt(ln N(h) / N(ha))`` (unvisited actions first, ties at random), sample ``(s', o, r)``
+   from the simulator, add ``s`` to ``h``'s particles ``B(h)`` and go on to the history ``hao``.
+3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
+4. **Rollout** from it: actions from the rollout policy (uniform, or the problem's preferred actions)
+   until a terminal state or the horizon ``d_max`` (the first depth with ``gamma^d < epsilon``).
+5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
+   ``V(ha) += (R - V(ha)) / N(ha)``.
+
+A simulated state that is terminal (absorbing in some factor, :attr:`GenerativeModel.absorbing`) ends
+the simulation. Acting: the root action with the highest ``V`` (Silver & Veness), the policy reported is
+the root's visit distribution. The exploration constant is ``c = kappa * (R_hi - R_lo)``: ``--kappa`` in
+units of the reward range (``kappa = 1`` is Silver & Veness's ``c = R_hi - R_lo``).
+
+**Beliefs.** The runner's agent loop tracks every planner's belief exactly (:func:`torchact.efe.perceive`),
+and ``root="exact"`` (the default) draws the root states from that belief. POMCP's own belief, a particle
+set updated from the simulator by rejection sampling with importance resampling when rejection starves
+(:func:`update_particles`), is ``root="particles"``: :meth:`POMCPPlanner.observe` (called by a loop that
+drives the planner, e.g. ``benchmarks/peers.py``) updates it. Every history node keeps the particles that
+reached it (:meth:`POMCPTree.particles`).
+
+**Hot loop.** No torch op and no per-node object per simulation: every conditional is a flat Python list
+of child values and cumulative probabilities (one row of ``R`` entries per ``(action, parent value)``,
+sampled by a linear scan over at most ``R`` entries; deterministic tables are a plain index), the tree a
+struct of arrays (lists; histories ``[n]``, action nodes ``[n * U]``) with one dict from
+``(action node, observation)`` to the child history, and the particles two flat lists (node, state).
+"""
+from __future__ import annotations
+
+import bisect
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Literal, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .model import Belief, GenerativeModel
+from .planners import register_planner
+from .search import SearchConfig
+
+__all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree", "POMCPResult", "pomcp_search",
+           "POMCPPlanner", "update_particles", "preferred_rollout"]
+
+
+@dataclass(frozen=True)
+class POMCPConfig:
+    """Hyperparameters of one POMCP decision.
+
+    simulations / seconds: the budget (either or both; the search stops at the first reached).
+    kappa: exploration constant in units of the reward range, ``c = kappa * (R_hi - R_lo)``.
+    discount: ``gamma``.
+    epsilon: horizon: tree and rollouts stop at the first depth with ``gamma^d < epsilon`` (Silver & Veness).
+    root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
+        planner's own particle filter, see :meth:`POMCPPlanner.observe`).
+    particles: size of the particle filter's set.
+    """
+
+    simulations: Optional[int] = 1000
+    seconds: Optional[float] = None
+    kappa: float = 1.0
+    discount: float = 0.95
+    epsilon: float = 0.01
+    root: Literal["exact", "particles"] = "exact"
+    particles: int = 1000
+
+    def __post_init__(self):
+        if self.simulations is None and self.seconds is None:
+            raise ValueError("POMCP needs a simulation budget (--sims), a time budget (--seconds), or both")
+        if self.simulations is not None and (not isinstance(self.simulations, int) or self.simulations < 1):
+            raise ValueError(f"simulations must be a positive integer, got {self.simulations!r}")
+        if self.seconds is not None and not self.seconds > 0:
+            raise ValueError(f"seconds must be positive, got {self.seconds!r}")
+        if not math.isfinite(self.kappa) or self.kappa < 0:
+            raise ValueError(f"kappa (the exploration constant) must be a finite number >= 0, got {self.kappa}")
+        if not 0 < self.discount <= 1:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount}")
+        if not 0 < self.epsilon < 1:
+            raise ValueError(f"epsilon must be in (0, 1), got {self.epsilon}")
+        if self.root not in ("exact", "particles"):
+            raise ValueError(f"root must be 'exact' or 'particles', got {self.root!r}")
+        if not isinstance(self.particles, int) or self.particles < 1:
+            raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
+
+    @property
+    def max_depth(self) -> int:
+        """The first depth ``d`` with ``gamma^d < epsilon`` (90 for gamma = 0.95, epsilon = 0.01)."""
+        if self.discount >= 1:
+            return 100
+        return max(1, math.ceil(math.log(self.epsilon) / math.log(self.discount) - 1e-12))
+
+    @classmethod
+    def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
+        """The runner's options: ``--sims``, ``--seconds``, ``--kappa`` (exploration), ``--delta`` (discount)."""
+        return cls(simulations=config.simulations, seconds=config.seconds, kappa=config.kappa,
+                   discount=config.delta)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------------------
+# Rewards per problem
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class RewardModel:
+    """``r(s, a, o) = sa[a][flat(s)] + sum_m obs[m][o_m]`` (either part may be absent).
+
+    sa: ``[U][S_joint]`` reward of taking ``a`` in the joint state (C order over the factors), or None.
+    obs: per observed modality (in model order) a list ``[O_m]`` of outcome rewards, or None.
+    source: what the reward is, for records and docs.
+    """
+
+    sa: Optional[list]
+    obs: list
+    source: str
+
+    def bounds(self) -> tuple[float, float]:
+        """``(R_lo, R_hi)``: the smallest and largest one-step reward."""
+        lo = hi = 0.0
+        if self.sa is not None:
+            a = np.asarray(self.sa)
+            lo, hi = float(a.min()), float(a.max())
+        for o in self.obs:
+            if o is not None:
+                lo, hi = lo + min(o), hi + max(o)
+        return lo, hi
+
+
+def _rocksample_reward(problem) -> RewardModel:
+    """RockSample's environment reward as ``R(s, a)``: +10 for leaving east, +10 / -10 for sampling a good /
+    bad rock on its cell, 0 otherwise (problems/rocksample.py, ``RockSampleEnv.step``)."""
+    from problems.rocksample import EAST, SAMPLE
+    lay = problem.env.layout
+    n, k = lay.n, lay.k
+    Q, cells = 2 ** k, n * n
+    S = problem.model.num_states
+    if S < cells * Q + 1:
+        raise ValueError(f"POMCP's RockSample reward expects the standard state space, got {S} joint states")
+    s = np.arange(S)
+    inside = s < cells * Q
+    pos, q = np.where(inside, s // Q, cells), np.where(inside, s % Q, 0)
+    R = np.zeros((problem.model.num_actions, S))
+    R[EAST, inside & (pos % n == n - 1)] = 10.0
+    for i, (rx, ry) in enumerate(lay.rocks):
+        at = inside & (pos == ry * n + rx)
+        good = (q >> (k - 1 - i)) & 1
+        R[SAMPLE, at] = np.where(good[at] == 1, 10.0, -10.0)
+    return RewardModel(R.tolist(), [None] * len(problem.model.modalities), "rocksample: R(s, a) of the environment")
+
+
+def _tmaze_reward(problem) -> RewardModel:
+    """The T-maze environment's reward: +1 for a reward outcome, -1 for a penalty (problems/tmaze.py)."""
+    from problems.tmaze import PENALTY, REWARD
+    O = problem.model.modalities[0].size
+    r = [1.0 if o % 4 == REWARD else -1.0 if o % 4 == PENALTY else 0.0 for o in range(O)]
+    return RewardModel(None, [r], "tmaze: +1 reward outcome, -1 penalty outcome")
+
+
+def _pomdp_reward(problem) -> RewardModel:
+    """A .pomdp file's reward as ``E[R | s, a] = sum_k P(v_k | s, a) v_k`` from the model's reward modality
+    (whose outcomes are the file's distinct reward values, torchact.pomdp_file.build_model)."""
+    m = problem.model
+    k = next(i for i, mod in enumerate(m.modalities) if mod.name == "reward")
+    tab = m.A[k].table
+    vals = m.reward_values.to(tab.prob.dtype)
+    ex = (tab.prob * vals[tab.index]).sum(-1)                        # [U', S]
+    ex = ex.expand(m.num_actions, -1) if ex.shape[0] == 1 else ex
+    return RewardModel(ex.tolist(), [None] * len(m.modalities), "pomdp: E[R(s, a, s', o) | s, a] of the file")
+
+
+def _preference_reward(problem) -> RewardModel:
+    """Fallback: the model's log-preferences ``ln C`` (the EFE's extrinsic term) as the reward: ``ln C_m(o_m)``
+    of every observed modality, and ``E[ln C_m | s, a]`` of every pre-action one."""
+    m = problem.model
+    sa = None
+    obs = []
+    for mod, cond, lnc in zip(m.modalities, m.A, m.lnC):
+        if mod.pre_action:
+            if len(cond.parents) != len(m.sizes) and cond.parents != tuple(range(len(cond.parents))):
+                raise ValueError(f"POMCP's preference reward needs pre-action modality {mod.name!r} to depend "
+                                 f"on every factor in order")
+            tab = cond.table
+            ex = (tab.prob * lnc[tab.index]).sum(-1)
+            ex = ex.expand(m.num_actions, -1).numpy() if ex.shape[0] == 1 else ex.numpy()
+            sa = ex if sa is None else sa + ex
+            obs.append(None)
+        else:
+            obs.append(lnc.tolist())
+    return RewardModel(None if sa is None else sa.tolist(), obs, "preferences: ln C of the outcomes")
+
+
+#: problem name -> reward model builder (the environment's reward where the problem has one)
+REWARDS: dict[str, Callable] = {"rocksample": _rocksample_reward, "tmaze": _tmaze_reward, "pomdp": _pomdp_reward}
+
+
+def reward_model(problem) -> RewardModel:
+    """The reward POMCP plans for on ``problem`` (the environment's where known, else ``ln C``)."""
+    return REWARDS.get(problem.name, _preference_reward)(problem)
+
+
+# --------------------------------------------------------------------------------------------------
+# The simulator: flat tables for sampling
+# --------------------------------------------------------------------------------------------------
+class _Cond:
+    """One conditional as flat lists: ``idx``/``cum`` of length ``U' * P * R`` (row ``(u, p)``)."""
+
+    __slots__ = ("parents", "strides", "P", "R", "act", "idx", "cum", "prob")
+
+    def __init__(self, parents, sizes, table):
+        self.parents = list(parents)
+        st, acc = [], 1
+        for s in reversed(sizes):
+            st.append(acc)
+            acc *= s
+        self.strides = list(reversed(st))
+        Up, P, R = table.index.shape
+        self.P, self.R, self.act = P, R, Up > 1
+        cum = table.prob.to(torch.float64).cumsum(-1)
+        cum = cum / cum[..., -1:].clamp_min(1e-300)                  # the last real entry's cum is exactly 1
+        self.idx = table.index.reshape(-1).tolist()
+        self.cum = cum.reshape(-1).tolist()
+        self.prob = table.prob.to(torch.float64).reshape(-1).tolist()
+
+    def row(self, s, a: int) -> int:
+        p = 0
+        for q, st in zip(self.parents, self.strides):
+            p += s[q] * st
+        return ((a if self.act else 0) * self.P + p) * self.R
+
+    def sample(self, s, a: int, rand) -> int:
+        base = self.row(s, a)
+        if self.R == 1:
+            return self.idx[base]
+        x, k, end, cum = rand(), base, base + self.R - 1, self.cum
+        while k < end and x >= cum[k]:
+            k += 1
+        return self.idx[k]
+
+    def likelihood(self, s, a: int, value: int) -> float:
+        base = self.row(s, a)
+        return sum(self.prob[k] for k in range(base, base + self.R) if self.idx[k] == value and self.prob[k] > 0)
+
+
+class Simulator:
+    """The generative model as a sampler: ``step(s, a, rand) -> (s', observation key, reward, terminal)``.
+
+    States are lists of factor values; the observation key is the mixed-radix number of the observed
+    modalities' outcomes (model order). ``rand`` is a ``random.Random().random``.
+    """
+
+    def __init__(self, model: GenerativeModel, reward: RewardModel):
+        self.model = model
+        self.F, self.U = len(model.sizes), model.num_actions
+        self.B = [_Cond(c.parents, c.sizes, c.table) for c in model.B]
+        self.observed = [m for m, mod in enumerate(model.modalities) if not mod.pre_action]
+        self.A = [_Cond(model.A[m].parents, model.A[m].sizes, model.A[m].table) for m in self.observed]
+        self.O = [int(model.modalities[m].size) for m in self.observed]
+        self.absorbing = [None if a is None else a.tolist() for a in model.absorbing]
+        st, acc = [], 1
+        for s in reversed(model.sizes):
+            st.append(acc)
+            acc *= s
+        self.strides = list(reversed(st))
+        self.reward = reward
+        self.r_sa = reward.sa
+        self.r_obs = [reward.obs[m] for m in self.observed]
+        unobserved_reward = [m for m, r in enumerate(reward.obs) if r is not None and m not in self.observed]
+        if unobserved_reward:
+            raise ValueError(f"reward on unobserved modalities {unobserved_reward}")
+        self.r_lo, self.r_hi = reward.bounds()
+
+    def flat(self, s) -> int:
+        f = 0
+        for v, st in zip(s, self.strides):
+            f += v * st
+        return f
+
+    def unflat(self, j: int) -> list:
+        out = []
+        for st, S in zip(self.strides, self.model.sizes):
+            out.append((j // st) % S)
+        return out
+
+    def terminal(self, s) -> bool:
+        for f, mask in enumerate(self.absorbing):
+            if mask is not None and mask[s[f]]:
+                return True
+        return False
+
+    def step(self, s, a: int, rand):
+        r = self.r_sa[a][self.flat(s)] if self.r_sa is not None else 0.0
+        s2 = [c.sample(s, a, rand) for c in self.B]
+        key = 0
+        for c, O, ro in zip(self.A, self.O, self.r_obs):
+            o = c.sample(s2, a, rand)
+            key = key * O + o
+            if ro is not None:
+                r += ro[o]
+        return s2, key, r, self.terminal(s2)
+
+    def obs_key(self, obs: Sequence[Optional[int]]) -> int:
+        """The key of a real observation (one entry per modality of the model, as the environment gives it)."""
+        key = 0
+        for m, O in zip(self.observed, self.O):
+            if obs[m] is None:
+                raise ValueError(f"observation of modality {self.model.modalities[m].name!r} is missing")
+            key = key * O + int(obs[m])
+        return key
+
+    def obs_likelihood(self, s2, a: int, key: int) -> float:
+        """``prod_m A_m(o_m | s', a)`` of the observation with key ``key``."""
+        p = 1.0
+        for c, O in zip(reversed(self.A), reversed(self.O)):
+            key, o = divmod(key, O)
+            p *= c.likelihood(s2, a, o)
+        return p
+
+
+class _RootSampler:
+    """Draws root states from a (mean-field) belief: each factor from its marginal (bisect on cumulants)."""
+
+    def __init__(self, model: GenerativeModel, belief: Belief):
+        if belief.batch != 1:
+            raise ValueError(f"POMCP plans from one belief, got a batch of {belief.batch}")
+        self.vals, self.cums = [], []
+        for f in range(len(model.sizes)):
+            v = belief.val[f][0].to(torch.float64)
+            i = belief.idx[f][0] if belief.idx[f] is not None else torch.arange(v.shape[0])
+            keep = v > 0
+            v, i = v[keep], i[keep]
+            if v.numel() == 0:
+                raise ValueError(f"belief over factor {model.factors[f].name!r} has no mass")
+            c = v.cumsum(0)
+            self.vals.append(i.tolist())
+            self.cums.append((c / c[-1]).tolist())
+
+    def __call__(self, rand) -> list:
+        out = []
+        for v, c in zip(self.vals, self.cums):
+            k = bisect.bisect_right(c, rand())
+            out.append(v[min(k, len(v) - 1)])
+        return out
+
+
+def preferred_rollout(problem, sim: Simulator, chunk: int = 4096) -> Optional[tuple[list, list]]:
+    """The problem's heuristic prior (``problem.prior``, e.g. RockSample's section 4.3 rule) as POMCP's
+    preferred actions in rollouts: the prior read on the point-mass belief of every joint state, once.
+
+    Returns ``(mask_of_state [S_joint], actions_of_mask [M])`` (state -> index of its set of preferred
+    actions -> the actions), or None when the problem has no prior.
+    """
+    prior = problem.prior
+    if prior is None:
+        return None
+    m = problem.model
+    J = m.num_states
+    masks: dict[tuple, int] = {}
+    of_state = []
+    for lo in range(0, J, chunk):
+        j = torch.arange(lo, min(J, lo + chunk))
+        vals, idxs = [], []
+        for f, S in enumerate(m.sizes):
+            v = (j // sim.strides[f]) % S
+            if m.dense[f]:
+                vals.append(torch.nn.functional.one_hot(v, S).to(m.dtype))
+                idxs.append(None)
+            else:
+                vals.append(torch.ones(len(j), 1, dtype=m.dtype))
+                idxs.append(v.unsqueeze(1))
+        lp = prior(m, Belief(vals, idxs))                             # [B, U] log-prior
+        pref = (lp >= lp.max(1, keepdim=True).values - 1e-9).numpy()
+        for row in pref:
+            key = tuple(np.flatnonzero(row).tolist())
+            of_state.append(masks.setdefault(key, len(masks)))
+    actions = [None] * len(masks)
+    for key, i in masks.items():
+        actions[i] = list(key)
+    return of_state, actions
+
+
+# --------------------------------------------------------------------------------------------------
+# The tree and the search
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class POMCPTree:
+    """Histories ``[n]`` (``N``, ``depth``), their action nodes ``[n * U]`` (``N``, ``V``), the observation
+    edges ``(action node, observation key) -> history`` and the particles (flat: node, state)."""
+
+    num_actions: int
+    hN: list = field(default_factory=list)
+    depth: list = field(default_factory=list)
+    aN: list = field(default_factory=list)
+    aV: list = field(default_factory=list)
+    children: dict = field(default_factory=dict)
+    p_node: list = field(default_factory=list)
+    p_state: list = field(default_factory=list)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.hN)
+
+    def add(self, depth: int) -> int:
+        self.hN.append(0)
+        self.depth.append(depth)
+        self.aN.extend([0] * self.num_actions)
+        self.aV.extend([0.0] * self.num_actions)
+        return len(self.hN) - 1
+
+    def root_visits(self) -> torch.Tensor:
+        return torch.tensor(self.aN[:self.num_actions], dtype=torch.float64)
+
+    def child(self, node: int, action: int, key: int) -> Optional[int]:
+        return self.children.get((node * self.num_actions + action, key))
+
+    def particles(self, node: int) -> list:
+        """The flat joint states of the particles that reached history ``node`` (``B(h)``)."""
+        pn = np.asarray(self.p_node)
+        return np.asarray(self.p_state)[pn == node].tolist()
+
+
+@dataclass
+class POMCPResult:
+    """One decision (the shape of AcT's ``SearchResult``): ``q`` holds the root's action values ``V(h0 a)``
+    (returns, higher is better; NaN where unvisited)."""
+
+    action: int
+    policy: torch.Tensor
+    tree: POMCPTree
+    q: torch.Tensor
+    stats: dict = field(default_factory=dict)
+
+
+def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
+                 rollout: Optional[tuple[list, list]] = None) -> POMCPResult:
+    """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
+    t0 = time.perf_counter()
+    U, gamma, dmax = sim.U, config.discount, config.max_depth
+    c = config.kappa * max(sim.r_hi - sim.r_lo, 1e-12)
+    tree = POMCPTree(U)
+    tree.add(0)
+    hN, aN, aV, children, depth = tree.hN, tree.aN, tree.aV, tree.children, tree.depth
+    p_node, p_state = tree.p_node, tree.p_state
+    rand, randrange = rng.random, rng.randrange
+    step, terminal, flat = sim.step, sim.terminal, sim.flat
+    of_state, pref_actions = rollout if rollout is not None else (None, None)
+    budget = config.simulations if config.simulations is not None else 1 << 62
+    deadline = t0 + config.seconds if config.seconds is not None else math.inf
+    log, sqrt = math.log, math.sqrt
+    n = rollout_steps = 0
+    path_a: list = []
+    path_r: list = []
+    while n < budget and (n == 0 or time.perf_counter() < deadline):
+        n += 1
+        s = root_sample(rand)
+        h, d = 0, 0
+        del path_a[:], path_r[:]
+        ret = 0.0
+        while True:
+            # selection: UCB1 at history h (unvisited actions first, ties at random) ---------------
+            base = h * U
+            Nh = hN[h]
+            best, best_s, ties = 0, -math.inf, 0
+            lnN = log(Nh) if Nh > 0 else 0.0
+            for a in range(U):
+                na = aN[base + a]
+                sc = math.inf if na == 0 else aV[base + a] + c * sqrt(lnN / na)
+                if sc > best_s:
+                    best, best_s, ties = a, sc, 1
+                elif sc == best_s:
+                    ties += 1
+                    if randrange(ties) == 0:
+                        best = a
+            a = best
+            p_node.append(h)
+            p_state.append(flat(s))
+            s, key, r, term = step(s, a, rand)
+            path_a.append(base + a)
+            path_r.append(r)
+            d += 1
+            if term or d >= dmax:
+                break
+            e = (base + a, key)
+            nxt = children.get(e)
+            if nxt is None:                                          # expansion, then rollout
+                children[e] = tree.add(d)
+                disc = 1.0
+                while d < dmax and not term:
+                    if of_state is None:
+                        u = randrange(U)
+                    else:
+                        acts = pref_actions[of_state[flat(s)]]
+                        u = acts[randrange(len(acts))]
+                    s, _, r, term = step(s, u, rand)
+                    ret += disc * r
+                    disc *= gamma
+                    d += 1
+                    rollout_steps += 1
+                break
+            h = nxt
+        # backup: R = r + gamma R' along the path ------------------------------------------------
+        hs = 0
+        for i in range(len(path_a) - 1, -1, -1):
+            ret = path_r[i] + gamma * ret
+            j = path_a[i]
+            aN[j] += 1
+            aV[j] += (ret - aV[j]) / aN[j]
+            hN[j // U] += 1
+    # acting: the highest value among the visited root actions -------------------------------------
+    q = torch.full((U,), math.nan, dtype=torch.float64)
+    for a in range(U):
+        if aN[a]:
+            q[a] = aV[a]
+    visits = tree.root_visits()
+    best = max((a for a in range(U) if aN[a]), key=lambda a: (aV[a], aN[a]))
+    stats = {"simulations": n, "evaluations": 0, "rollout_steps": rollout_steps, "seconds": time.perf_counter() - t0,
+             "tree_nodes": tree.num_nodes, "max_depth": max(depth), "root_value": aV[best], "exploration_c": c}
+    return POMCPResult(action=best, policy=visits / visits.sum(), tree=tree, q=q, stats=stats)
+
+
+def update_particles(sim: Simulator, particles: Sequence[int], action: int, key: int, n: int, rng: random.Random,
+                     max_tries: int = 20) -> tuple[list, str]:
+    """The particle filter: ``n`` particles of ``b(hao)`` from the flat states ``particles`` of ``b(h)``.
+
+    Rejection sampling from the simulator (a particle ``s``, ``s' ~ B``, ``o' ~ A``; kept when
+    ``o' = o``; Silver & Veness's update) for at most ``max_tries * n`` draws; if fewer than ``n`` were
+    accepted the rest come from importance resampling: every particle propagated once and weighted by
+    ``A(o | s', a)``. Returns ``(particles, how)`` with ``how`` ``"rejection"`` or ``"importance"``.
+    Raises ValueError when no particle can produce the observation.
+    """
+    if not particles:
+        raise ValueError("the particle set is empty")
+    rand, out = rng.random, []
+    npart = len(particles)
+    for _ in range(max_tries * n):
+        s = sim.unflat(particles[int(rand() * npart)])
+        s2, k, _, _ = sim.step(s, action, rand)
+        if k == key:
+            out.append(sim.flat(s2))
+            if len(out) == n:
+                return out, "rejection"
+    prop, w = [], []
+    for j in particles:
+        s2 = [cd.sample(sim.unflat(j), action, rand) for cd in sim.B]
+        prop.append(sim.flat(s2))
+        w.append(sim.obs_likelihood(s2, action, key))
+    tot = sum(w)
+    if tot <= 0:
+        raise ValueError("no particle explains the observation (particle deprivation)")
+    cum = np.cumsum(w) / tot
+    while len(out) < n:
+        out.append(prop[min(bisect.bisect_right(cum, rand()), npart - 1)])
+    return out, "importance"
+
+
+class POMCPPlanner:
+    """POMCP as a :class:`~torchact.types.Planner` on a problem's generative model."""
+
+    def __init__(self, problem, config: POMCPConfig, reward: Optional[RewardModel] = None, rollout="problem"):
+        self.problem, self.model, self.config = problem, problem.model, config
+        self.reward = reward if reward is not None else reward_model(problem)
+        self.sim = Simulator(self.model, self.reward)
+        self.rollout = preferred_rollout(problem, self.sim) if rollout == "problem" else None
+        self.rng = random.Random(0)
+        self.particles: Optional[list] = None
+
+    # the planner's own belief (root="particles") ------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Start an episode: the particle set drawn from ``D``."""
+        self.rng = random.Random(seed)
+        sample = _RootSampler(self.model, self.model.initial_belief())
+        self.particles = [self.sim.flat(sample(self.rng.random)) for _ in range(self.config.particles)]
+
+    def observe(self, action: int, observation: Sequence[Optional[int]]) -> str:
+        """Update the particle set with the real ``action`` and ``observation`` (one entry per modality)."""
+        if self.particles is None:
+            raise ValueError("call reset(seed) before observe()")
+        self.particles, how = update_particles(self.sim, self.particles, action, self.sim.obs_key(observation),
+                                               self.config.particles, self.rng)
+        return how
+
+    def plan(self, belief: Belief, *, generator: torch.Generator, progress=None) -> POMCPResult:
+        seed = int(torch.randint(0, 2 ** 62, (1,), generator=generator))
+        rng = random.Random(seed)
+        if self.config.root == "particles" and self.particles is not None:
+            parts, sim = self.particles, self.sim
+            root = lambda rand: sim.unflat(parts[int(rand() * len(parts))])  # noqa: E731
+        else:
+            self.model.check_belief(belief)
+            root = _RootSampler(self.model, belief)
+        res = pomcp_search(self.sim, root, self.config, rng, self.rollout)
+        if progress is not None:
+            progress(res.stats["simulations"])
+        return res
+
+    def __repr__(self) -> str:
+        return f"POMCPPlanner({self.config}, reward={self.reward.source!r}, rollout={'preferred' if self.rollout else 'uniform'})"
+
+
+@register_planner("pomcp")
+def _pomcp(problem, config: SearchConfig, evaluator=None):
+    """POMCP on the agent's generative model: ``--sims``/``--seconds`` budget, ``c = kappa (R_hi - R_lo)``,
+    discount ``delta``; rollouts follow the problem's heuristic prior where it has one (``--heuristic``)."""
+    return POMCPPlanner(problem, POMCPConfig.from_search_config(config))
