@@ -1,0 +1,198 @@
+"""POMCP on the generative model: Tiger behaviour, the particle filter against the exact belief, the
+simulator's tables, rewards per problem and the runner."""
+from __future__ import annotations
+
+import math
+import os
+import random
+
+import numpy as np
+import pytest
+import torch
+
+import problems
+from torchact.efe import perceive
+from torchact.planners import make_planner
+from torchact.pomcp import (POMCPConfig, POMCPPlanner, Simulator, pomcp_search, reward_model, update_particles)
+from torchact.run import main
+from torchact.search import SearchConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TIGER = os.path.join(ROOT, "examples", "tiger.pomdp")
+LISTEN, OPEN_LEFT, OPEN_RIGHT = range(3)
+
+
+def tiger():
+    return problems.make("pomdp", file=TIGER)
+
+
+def test_tiger_listens_before_opening():
+    """With 300 simulations POMCP listens before its first open in >= 90% of seeded episodes."""
+    prob = tiger()
+    planner = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))
+    from torchact.agent import run_episode
+    listened_first = 0
+    episodes = 20
+    for seed in range(episodes):
+        rec = run_episode(prob.env, prob.model, planner, seed=seed, max_steps=4)
+        first_open = next((t for t, a in enumerate(rec.actions) if a != "listen"), len(rec.actions))
+        listened_first += first_open >= 1
+    assert listened_first >= 0.9 * episodes
+
+
+def test_tiger_reward_and_exploration_constant():
+    prob = tiger()
+    r = reward_model(prob)
+    assert r.sa == [[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]]   # R(s, a): listen, open-left, open-right
+    assert r.bounds() == (-100.0, 10.0)
+    res = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5)).plan(
+        prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    assert res.stats["exploration_c"] == pytest.approx(55.0)                # kappa * (R_hi - R_lo)
+    assert res.stats["simulations"] == 50 and res.policy.sum() == pytest.approx(1.0)
+
+
+def test_particle_filter_matches_exact_belief():
+    """Rejection-sampling updates of 4000 particles track perceive's posterior on a seeded observation sequence,
+    within 4 standard errors of a sequential filter: each step adds the binomial error ``p (1 - p) / n`` of its
+    resampling to the previous error carried through the Bayes map ``p' = L0 p / (L0 p + L1 (1 - p))``."""
+    prob = tiger()
+    m = prob.model
+    sim = Simulator(m, reward_model(prob))
+    rng = random.Random(1)
+    n = 4000
+    parts = [rng.randrange(2) for _ in range(n)]
+    belief = perceive(m, m.initial_belief(), None, [None, None])
+    p, var = 0.5, 0.25 / n
+    for o in (0, 0, 1, 0, 0, 0, 1):                         # listen, hear left/right
+        parts, how = update_particles(sim, parts, LISTEN, sim.obs_key([o, None]), n, rng)
+        assert how == "rejection"
+        belief = perceive(m, belief, LISTEN, [o, None])
+        L0, L1 = (0.85, 0.15) if o == 0 else (0.15, 0.85)  # P(o | left), P(o | right)
+        slope = L0 * L1 / (L0 * p + L1 * (1 - p)) ** 2     # d p' / d p
+        p = float(belief.val[0][0, 0])
+        var = slope ** 2 * var + p * (1 - p) / n
+        est = parts.count(0) / n
+        assert abs(est - p) < 4 * math.sqrt(var), (est, p, math.sqrt(var))
+
+
+def test_particle_filter_importance_fallback():
+    """An observation that rejection never produces within its tries falls back to importance resampling."""
+    prob = tiger()
+    sim = Simulator(prob.model, reward_model(prob))
+    rng = random.Random(0)
+    # every particle tiger-left; hearing right has probability 0.15 per draw: with 1 try per particle
+    parts, how = update_particles(sim, [0] * 200, LISTEN, sim.obs_key([1, None]), 200, rng, max_tries=0)
+    assert how == "importance" and set(parts) == {0}
+    with pytest.raises(ValueError, match="empty"):
+        update_particles(sim, [], LISTEN, 0, 10, rng)
+
+
+def test_planner_particle_root():
+    """root="particles": the planner's own filter (reset / observe) drives the root states."""
+    prob = tiger()
+    pl = POMCPPlanner(prob, POMCPConfig(simulations=200, root="particles", particles=500))
+    pl.reset(0)
+    for _ in range(3):
+        pl.observe(LISTEN, [0, None])
+    assert pl.particles.count(0) / 500 > 0.9                 # three "left"s: P(left) = 0.994
+    res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))  # a 50/50 belief
+    root = res.tree.particles(0)
+    assert len(root) == 200 and root.count(0) / 200 > 0.9    # the root states came from the particles
+
+
+def test_simulator_samples_the_tables():
+    """The flat sampler reproduces B and A of a factorised model (RockSample(2,1) with a stochastic sensor)."""
+    prob = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=1, model="factorised")
+    m = prob.model
+    sim = Simulator(m, reward_model(prob))
+    rng = random.Random(0)
+    s = [m.sizes[0] - 2, 1, 0]                                   # a cell, rock 0 good, rock 1 bad
+    counts = np.zeros(3)
+    check0 = 5
+    n = 20000
+    for _ in range(n):
+        s2, key, r, term = sim.step(s, check0, rng.random)
+        assert s2 == s and r == 0.0 and not term
+        counts[key % 3] += 1                                     # key = position * 3 + sensor
+    p_good = float(m.A[1].table.likelihood(check0, 1)[sim.flat(s) if False else
+                   int(np.ravel_multi_index(tuple(s), m.A[1].sizes))])
+    assert abs(counts[1] / n - p_good) < 4 * math.sqrt(p_good * (1 - p_good) / n)
+    assert counts[0] == 0
+
+
+def test_rocksample_reward_matches_environment():
+    """R(s, a) of the POMCP reward model equals the environment's reward for every action from the start."""
+    prob = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=3)
+    r = reward_model(prob)
+    env = prob.env
+    lay = env.layout
+    Q = 2 ** lay.k
+    for seed in range(4):
+        env.reset(seed)
+        q = int("".join("1" if g else "0" for g in env.good), 2)
+        s = lay.cell(env.x, env.y) * Q + q
+        for a in range(prob.model.num_actions):
+            env.reset(seed)
+            assert r.sa[a][s] == env.step(a).reward
+    # sampling on a rock's cell
+    (rx, ry) = lay.rocks[0]
+    for q in range(Q):
+        good = (q >> (lay.k - 1)) & 1
+        assert r.sa[4][lay.cell(rx, ry) * Q + q] == (10.0 if good else -10.0)
+
+
+def test_rocksample_preferred_rollout_and_terminal():
+    """--heuristic gives preferred-action rollouts; exiting is terminal and the search respects the budget."""
+    prob = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=2, heuristic=True)
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))
+    assert pl.rollout is not None
+    of_state, acts = pl.rollout
+    assert len(of_state) == prob.model.num_states and all(acts)
+    res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] > 0
+    assert sum(res.tree.aN[:prob.model.num_actions]) == 300
+    sim = pl.sim
+    exit_state = [prob.model.num_states - 1]
+    assert sim.terminal(exit_state)
+
+
+def test_tmaze_goes_to_the_cue_first():
+    prob = problems.make("tmaze")
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.9))
+    res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    assert prob.model.actions[res.action] == "go-cue"
+
+
+def test_seconds_budget_and_errors():
+    prob = tiger()
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=None, seconds=0.05))
+    res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    assert res.stats["simulations"] >= 1
+    with pytest.raises(ValueError, match="simulation budget"):
+        POMCPConfig(simulations=None, seconds=None)
+    with pytest.raises(ValueError, match="kappa"):
+        POMCPConfig(kappa=-1)
+    with pytest.raises(ValueError, match="batch of 2"):
+        b = prob.model.initial_belief()
+        pl.plan(b.select(torch.tensor([0, 0])), generator=torch.Generator())
+
+
+def test_same_seed_same_episode(tmp_path):
+    out1, out2 = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    for out in (out1, out2):
+        assert main(["--pomdp", TIGER, "--planner", "pomcp", "--sims", "100", "--episodes", "2", "--quiet",
+                     "--max-steps", "5", "--out", str(out)]) == 0
+    import json
+    strip = lambda f: [{k: v for k, v in json.loads(l).items() if "seconds" not in k}  # noqa: E731
+                       for l in f.read_text().splitlines()]
+    assert strip(out1) == strip(out2)
+
+
+def test_runs_on_every_problem():
+    """The planner builds and plans on every registered problem's model."""
+    for name in problems.names():
+        kw = {"n": 3, "k": 2, "layout": "random"} if name == "rocksample" else {}
+        prob = problems.make(name, **kw)
+        pl = make_planner("pomcp", prob, SearchConfig(simulations=20))
+        res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+        assert 0 <= res.action < prob.model.num_actions, name
