@@ -26,6 +26,24 @@ from torchact.sophisticated import exhaustive_q
 PYMDP_SI = {5: 4.2, 6: 480.0}  # seconds; H = 6 is a lower bound ("over 480 s")
 
 
+def exact_config(H: int, batch: int = 256) -> SearchConfig:
+    """A sophisticated-search budget that expands the whole depth-``H`` AND-OR tree of the T-maze."""
+    return SearchConfig(search="sophisticated", simulations=10 ** 8, batch=batch, expand="all", delta=0.9,
+                        epsilon=0.9 ** H + 1e-12, outcome_threshold=1e-12)
+
+
+def exact_time(H: int, repeats: int = 3, batch: int = 256) -> float:
+    """Median seconds to the exact depth-``H`` values of the T-maze (benchmarks/peers.py times pymdp beside it)."""
+    m = problems.make("tmaze").model
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        res = search(m, m.initial_belief(), config=exact_config(H, batch), generator=torch.Generator().manual_seed(r))
+        times.append(time.perf_counter() - t0)
+    assert res.stats["solved"], "the budget did not expand the whole tree"
+    return statistics.median(times)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--horizons", default="4,5,6,7,8")
@@ -42,8 +60,7 @@ def main(argv=None) -> None:
     print("| H | seconds (median) | edges | nodes | q(cue) | max abs diff to recursion | pymdp SI tree search | ratio |")
     print("|---|---|---|---|---|---|---|---|")
     for H in [int(x) for x in a.horizons.split(",")]:
-        cfg = SearchConfig(search="sophisticated", simulations=10 ** 8, batch=a.batch, expand="all", delta=0.9,
-                           epsilon=0.9 ** H + 1e-12, outcome_threshold=1e-12)
+        cfg = exact_config(H, a.batch)
         times = []
         for r in range(a.repeats):
             t0 = time.perf_counter()

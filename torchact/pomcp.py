@@ -15,7 +15,8 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
    from the simulator, add ``s`` to ``h``'s particles ``B(h)`` and go on to the history ``hao``.
 3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
 4. **Rollout** from it: actions from the rollout policy (uniform, or the problem's preferred actions)
-   until a terminal state or the horizon ``d_max`` (the first depth with ``gamma^d < epsilon``).
+   until a terminal state or the horizon ``d_max`` (in the runner AcT's ``ceil(ln eps / ln delta)``; Silver &
+   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here).
 5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
    ``V(ha) += (R - V(ha)) / N(ha)``.
 
@@ -64,7 +65,7 @@ class POMCPConfig:
     simulations / seconds: the budget (either or both; the search stops at the first reached).
     kappa: exploration constant in units of the reward range, ``c = kappa * (R_hi - R_lo)``.
     discount: ``gamma``.
-    epsilon: horizon: tree and rollouts stop at the first depth with ``gamma^d < epsilon`` (Silver & Veness).
+    max_depth: horizon of tree and rollouts (from the runner: AcT's ``d_max = ceil(ln eps / ln delta)``, as UCT).
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
         planner's own particle filter, see :meth:`POMCPPlanner.observe`).
     particles: size of the particle filter's set.
@@ -74,7 +75,7 @@ class POMCPConfig:
     seconds: Optional[float] = None
     kappa: float = 1.0
     discount: float = 0.95
-    epsilon: float = 0.01
+    max_depth: int = 90
     root: Literal["exact", "particles"] = "exact"
     particles: int = 1000
 
@@ -89,25 +90,19 @@ class POMCPConfig:
             raise ValueError(f"kappa (the exploration constant) must be a finite number >= 0, got {self.kappa}")
         if not 0 < self.discount <= 1:
             raise ValueError(f"discount must be in (0, 1], got {self.discount}")
-        if not 0 < self.epsilon < 1:
-            raise ValueError(f"epsilon must be in (0, 1), got {self.epsilon}")
+        if not isinstance(self.max_depth, int) or self.max_depth < 1:
+            raise ValueError(f"max_depth must be a positive integer, got {self.max_depth!r}")
         if self.root not in ("exact", "particles"):
             raise ValueError(f"root must be 'exact' or 'particles', got {self.root!r}")
         if not isinstance(self.particles, int) or self.particles < 1:
             raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
 
-    @property
-    def max_depth(self) -> int:
-        """The first depth ``d`` with ``gamma^d < epsilon`` (90 for gamma = 0.95, epsilon = 0.01)."""
-        if self.discount >= 1:
-            return 100
-        return max(1, math.ceil(math.log(self.epsilon) / math.log(self.discount) - 1e-12))
-
     @classmethod
     def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
-        """The runner's options: ``--sims``, ``--seconds``, ``--kappa`` (exploration), ``--delta`` (discount)."""
+        """The runner's options: ``--sims``, ``--seconds``, ``--kappa`` (exploration), ``--delta`` (discount),
+        ``--epsilon`` (the depth limit ``d_max``, the same as AcT's)."""
         return cls(simulations=config.simulations, seconds=config.seconds, kappa=config.kappa,
-                   discount=config.delta)
+                   discount=config.delta, max_depth=config.max_depth)
 
     def to_dict(self) -> dict:
         return asdict(self)
