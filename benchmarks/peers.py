@@ -11,6 +11,7 @@ s.e., steps, simulations per decision, seconds per decision, N).
 
     python -m benchmarks.peers tiger --sims 500 --episodes 100
     python -m benchmarks.peers rocksample --seconds 0.25 --episodes 20
+    python -m benchmarks.peers tmaze --seconds 0.05 --episodes 100
     python -m benchmarks.peers pymdp --horizons 4,5,6,7,8 --limit 120
     python -m benchmarks.peers plot                      # docs/results/peers_rocksample.png from the JSONL
     python -m benchmarks.peers tiny                      # everything end to end with tiny settings
@@ -323,6 +324,23 @@ def tiger(a) -> dict:
     return recs
 
 
+ACT_ARMS = {"act": ["--search", "paper"], "act-sophisticated": ["--search", "sophisticated"],
+            "fe": ["--planner", "fe", "--search", "paper"], "pomcp": ["--planner", "pomcp"]}
+
+
+def tmaze(a) -> dict:
+    """AcT (paper), AcT (sophisticated), FE and our POMCP on the T-maze (pomdp-py has no T-maze model)."""
+    budget = ["--seconds", str(a.seconds)] if a.seconds else ["--sims", str(a.sims)]
+    common = ["tmaze", "--seed", str(a.seed), "--threads", "1", *budget]
+    want = [n for n in a.planners.split(",") if n in ACT_ARMS]
+    arms = [TorchactArm(n, common + ACT_ARMS[n]) for n in want]
+    print("pomdp-py has no T-maze model: its POMCP is not run here")
+    b = f"{a.seconds}s" if a.seconds else f"{a.sims}sims"
+    recs = run_interleaved(arms, a.episodes, lambda n: os.path.join(a.out_dir, f"peers_tmaze_{_slug(b)}_{n}.jsonl"))
+    print_table(f"T-maze, {b} per decision", recs)
+    return recs
+
+
 def rocksample(a) -> dict:
     """AcT (paper), AcT (sophisticated), FE, our POMCP and pomdp-py's POMCP on RS(n,k) at equal wall time."""
     import problems
@@ -333,9 +351,7 @@ def rocksample(a) -> dict:
     if a.max_steps:
         common += ["--max-steps", str(a.max_steps)]
     want = a.planners.split(",")
-    spec = {"act": ["--search", "paper"], "act-sophisticated": ["--search", "sophisticated"],
-            "fe": ["--planner", "fe", "--search", "paper"], "pomcp": ["--planner", "pomcp"]}
-    arms = [TorchactArm(n, common + spec[n]) for n in want if n in spec]
+    arms = [TorchactArm(n, common + ACT_ARMS[n]) for n in want if n in ACT_ARMS]
     if "pomdp-py-pomcp" in want:
         if have("pomdp_py"):
             prob = problems.make("rocksample", n=a.n, k=a.k, layout=a.layout, layout_seed=a.layout_seed)
@@ -474,6 +490,7 @@ def tiny(a) -> None:
     """Every part end to end with tiny settings (the fast test)."""
     base = dict(out_dir=a.out_dir, seed=0, particles=100)
     tiger(argparse.Namespace(**base, file=TIGER, sims=20, episodes=2, max_steps=3, with_act=True))
+    tmaze(argparse.Namespace(**base, seconds=None, sims=4, episodes=2, planners="act,pomcp"))
     rocksample(argparse.Namespace(**base, n=3, k=2, layout="random", layout_seed=0, seconds=None, sims=10,
                                   episodes=2, max_steps=4, planners="act,act-sophisticated,fe,pomcp,pomdp-py-pomcp"))
     pymdp_timing(argparse.Namespace(out_dir=a.out_dir, horizons="1", limit=60))
@@ -481,7 +498,7 @@ def tiny(a) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("what", choices=("tiger", "rocksample", "pymdp", "plot", "tiny"))
+    ap.add_argument("what", choices=("tiger", "tmaze", "rocksample", "pymdp", "plot", "tiny"))
     ap.add_argument("--out-dir", default=os.path.join(ROOT, "docs", "results"))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
@@ -499,12 +516,16 @@ def main(argv=None) -> None:
     ap.add_argument("--horizons", default="4,5,6,7,8")
     ap.add_argument("--limit", type=float, default=120.0, help="pymdp: seconds per call before it is stopped")
     a = ap.parse_args(argv)
+    import torch
+    torch.set_num_threads(1)  # as the runner's --threads 1: on a loaded 2-core machine 2 threads are far slower
     os.makedirs(a.out_dir, exist_ok=True)
     if a.what == "tiger":
         a.max_steps = a.max_steps or 20
         tiger(a)
     elif a.what == "rocksample":
         rocksample(a)
+    elif a.what == "tmaze":
+        tmaze(a)
     elif a.what == "pymdp":
         pymdp_timing(a)
     elif a.what == "plot":

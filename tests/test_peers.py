@@ -20,6 +20,9 @@ def test_peers_tiny(tmp_path, capsys):
         recs = [json.loads(l) for l in open(tmp_path / f"peers_rs32_10sims_{arm}.jsonl")]
         assert len(recs) == 2 and all(1 <= r["steps"] <= 4 for r in recs), arm
     assert "| pomcp |" in out and "| act |" in out
+    for arm in ("act", "pomcp"):
+        recs = [json.loads(l) for l in open(tmp_path / f"peers_tmaze_4sims_{arm}.jsonl")]
+        assert len(recs) == 2 and all(r["steps"] <= 4 for r in recs)
     if peers.have("pomdp_py"):
         recs = [json.loads(l) for l in open(tmp_path / "peers_tiger_20sims_pomdp-py-pomcp.jsonl")]
         assert len(recs) == 2 and all(r["simulations"] == 60 for r in recs)
