@@ -37,6 +37,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from torchact.pomcp import exploration_constant
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIGER = os.path.join(ROOT, "examples", "tiger.pomdp")
 
@@ -307,7 +309,8 @@ def tiger(a) -> dict:
     depth = arms[0].built.config.max_depth
     if have("pomdp_py"):
         prob = problems.make("pomdp", file=a.file)
-        c = arms[0].built.planner.sim.r_hi - arms[0].built.planner.sim.r_lo
+        pl = arms[0].built.planner
+        c = exploration_constant(pl.sim, pl.config)                 # the same c as ours
         arms.append(PomdpPyArm("pomdp-py-pomcp", prob, TigerAdapter(prob, a.particles), sims=a.sims, seconds=None,
                                max_depth=depth, discount=prob.env.discount, c=c, max_steps=a.max_steps,
                                seed0=a.seed))
@@ -358,9 +361,12 @@ def rocksample(a) -> dict:
             ref = arms[0].built if arms else None
             depth = ref.config.max_depth if ref else 18
             steps = ref.max_steps if ref else prob.max_steps
+            from torchact.pomcp import POMCPConfig, Simulator, reward_model
+            cfg = POMCPConfig(discount=prob.env.discount, max_depth=depth)
+            c = exploration_constant(Simulator(prob.model, reward_model(prob)), cfg)   # the same c as ours
             arms.append(PomdpPyArm("pomdp-py-pomcp", prob, RockSampleAdapter(prob, a.particles),
                                    sims=None if a.seconds else a.sims, seconds=a.seconds, max_depth=depth,
-                                   discount=prob.env.discount, c=20.0, max_steps=steps, seed0=a.seed))
+                                   discount=prob.env.discount, c=c, max_steps=steps, seed0=a.seed))
         else:
             print("pomdp-py is not installed (pip install 'torchact[peers]'): skipping pomdp-py's POMCP")
     b = f"{a.seconds}s" if a.seconds else f"{a.sims}sims"

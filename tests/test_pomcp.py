@@ -47,7 +47,8 @@ def test_tiger_reward_and_exploration_constant():
     assert r.bounds() == (-100.0, 10.0)
     res = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5)).plan(
         prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
-    assert res.stats["exploration_c"] == pytest.approx(55.0)                # kappa * (R_hi - R_lo)
+    horizon = (1 - 0.95 ** 18) / (1 - 0.95)                                 # d_max = 18 (eps 0.4)
+    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110 * horizon)  # kappa (R_hi - R_lo) sum gamma^t
     assert res.stats["simulations"] == 50 and res.policy.sum() == pytest.approx(1.0)
 
 

@@ -22,8 +22,9 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 
 A simulated state that is terminal (absorbing in some factor, :attr:`GenerativeModel.absorbing`) ends
 the simulation. Acting: the root action with the highest ``V`` (Silver & Veness), the policy reported is
-the root's visit distribution. The exploration constant is ``c = kappa * (R_hi - R_lo)``: ``--kappa`` in
-units of the reward range (``kappa = 1`` is Silver & Veness's ``c = R_hi - R_lo``).
+the root's visit distribution. The exploration constant is ``c = kappa * (R_hi - R_lo) * sum_{t < d_max}
+gamma^t`` (:func:`exploration_constant`): ``--kappa`` in units of the range of discounted returns over the
+horizon (Silver & Veness's ``c = R_hi - R_lo`` is the range of returns seen in trial runs).
 
 **Beliefs.** The runner's agent loop tracks every planner's belief exactly (:func:`torchact.efe.perceive`),
 and ``root="exact"`` (the default) draws the root states from that belief. POMCP's own belief, a particle
@@ -55,7 +56,7 @@ from .planners import register_planner
 from .search import SearchConfig
 
 __all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree", "POMCPResult", "pomcp_search",
-           "POMCPPlanner", "update_particles", "preferred_rollout"]
+           "POMCPPlanner", "update_particles", "preferred_rollout", "exploration_constant"]
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,7 @@ class POMCPConfig:
     """Hyperparameters of one POMCP decision.
 
     simulations / seconds: the budget (either or both; the search stops at the first reached).
-    kappa: exploration constant in units of the reward range, ``c = kappa * (R_hi - R_lo)``.
+    kappa: exploration constant in units of the return range, ``c = kappa * (R_hi - R_lo) * sum_{t<d_max} gamma^t``.
     discount: ``gamma``.
     max_depth: horizon of tree and rollouts (from the runner: AcT's ``d_max = ceil(ln eps / ln delta)``, as UCT).
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
@@ -186,7 +187,7 @@ def _preference_reward(problem) -> RewardModel:
     obs = []
     for mod, cond, lnc in zip(m.modalities, m.A, m.lnC):
         if mod.pre_action:
-            if len(cond.parents) != len(m.sizes) and cond.parents != tuple(range(len(cond.parents))):
+            if cond.parents != tuple(range(len(m.sizes))):                # its P index must be the joint state
                 raise ValueError(f"POMCP's preference reward needs pre-action modality {mod.name!r} to depend "
                                  f"on every factor in order")
             tab = cond.table
@@ -440,12 +441,21 @@ class POMCPResult:
     stats: dict = field(default_factory=dict)
 
 
+def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
+    """``c = kappa * (R_hi - R_lo) * sum_{t < d_max} gamma^t``: ``kappa`` times the range of the discounted
+    returns over the horizon (Silver & Veness set ``c`` to the range of returns seen in trial runs; this is
+    that range's a-priori bound from the one-step reward range)."""
+    g, d = config.discount, config.max_depth
+    horizon = d if g >= 1 else (1 - g ** d) / (1 - g)
+    return config.kappa * max(sim.r_hi - sim.r_lo, 1e-12) * horizon
+
+
 def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
                  rollout: Optional[tuple[list, list]] = None) -> POMCPResult:
     """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
     t0 = time.perf_counter()
     U, gamma, dmax = sim.U, config.discount, config.max_depth
-    c = config.kappa * max(sim.r_hi - sim.r_lo, 1e-12)
+    c = exploration_constant(sim, config)
     tree = POMCPTree(U)
     tree.add(0)
     hN, aN, aV, children, depth = tree.hN, tree.aN, tree.aV, tree.children, tree.depth
@@ -608,6 +618,6 @@ class POMCPPlanner:
 
 @register_planner("pomcp")
 def _pomcp(problem, config: SearchConfig, evaluator=None):
-    """POMCP on the agent's generative model: ``--sims``/``--seconds`` budget, ``c = kappa (R_hi - R_lo)``,
+    """POMCP on the agent's generative model: ``--sims``/``--seconds`` budget, ``c = kappa`` x the return range,
     discount ``delta``; rollouts follow the problem's heuristic prior where it has one (``--heuristic``)."""
     return POMCPPlanner(problem, POMCPConfig.from_search_config(config))
