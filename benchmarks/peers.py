@@ -471,7 +471,8 @@ def plot(a) -> Optional[str]:
     if not pts:
         print("no RockSample JSONL to plot")
         return None
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    ax.set_xscale("log")
     for name, p in sorted(pts.items()):
         p.sort()
         ax.errorbar([x[0] for x in p], [x[1] for x in p], yerr=[x[2] for x in p], marker="o", capsize=3,
@@ -479,12 +480,12 @@ def plot(a) -> Optional[str]:
     for (name, nk), (m, se, _) in REFERENCES.items():
         if nk == (a.n, a.k):
             ax.axhline(m, ls="--", lw=0.8, color="grey")
-            ax.text(ax.get_xlim()[0], m, f" {name} {m}", va="bottom", fontsize=7, color="grey")
-    ax.set_xscale("log")
+            ax.text(0.01, m, f"{name} {m} (published)", va="bottom", fontsize=7, color="grey",
+                    transform=ax.get_yaxis_transform())
     ax.set_xlabel("seconds per decision")
     ax.set_ylabel("mean discounted return ± s.e.")
     ax.set_title(f"RockSample({a.n},{a.k})")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     out = os.path.join(a.out_dir, f"peers_rocksample_{a.n}{a.k}.png")
     fig.savefig(out, dpi=120)
