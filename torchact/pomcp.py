@@ -170,10 +170,11 @@ def _tmaze_reward(problem) -> RewardModel:
 def _pomdp_reward(problem) -> RewardModel:
     """A .pomdp file's reward as ``E[R | s, a] = sum_k P(v_k | s, a) v_k`` from the model's reward modality
     (whose outcomes are the file's distinct reward values, torchact.pomdp_file.build_model)."""
+    from problems.pomdp import reward_distribution
     m = problem.model
     k = next(i for i, mod in enumerate(m.modalities) if mod.name == "reward")
     tab = m.A[k].table
-    vals = m.reward_values.to(tab.prob.dtype)
+    vals = torch.as_tensor(reward_distribution(problem.env.spec)[0], dtype=tab.prob.dtype)  # the file's values
     ex = (tab.prob * vals[tab.index]).sum(-1)                        # [U', S]
     ex = ex.expand(m.num_actions, -1) if ex.shape[0] == 1 else ex
     return RewardModel(ex.tolist(), [None] * len(m.modalities), "pomdp: E[R(s, a, s', o) | s, a] of the file")
