@@ -47,6 +47,8 @@ from .evaluators import register_evaluator
 from .model import Belief, GenerativeModel
 
 __all__ = ["FeatureLayout", "ValueNet", "AmortisedEFE", "CheckpointError", "features", "model_fingerprint",
+           "AmortisedLeaf", "LeafNet", "MarginalFeatures", "RockFeatures", "leaf_features_for", "leaf_net_for",
+           "model_identity", "save_leaf_checkpoint", "load_leaf_checkpoint", "LEAF_FORMAT",
            "model_signature", "save_checkpoint", "load_checkpoint", "TARGETS", "FORMAT"]
 
 #: checkpoint format tag (bumped when the feature layout or the file changes meaning)
@@ -289,8 +291,9 @@ def _load_failure(e: BaseException) -> str:
     return f"{type(e).__name__}{': ' + detail[:200] if detail else ''}"
 
 
-def _read(path: Union[str, Path]) -> tuple[dict, dict]:
+def _read(path: Union[str, Path], fmt: str = FORMAT, keys: Optional[dict] = None) -> tuple[dict, dict]:
     path = Path(path)
+    keys = _META_KEYS if keys is None else keys
     if not path.is_file():
         raise CheckpointError(f"amortised checkpoint {str(path)!r} does not exist")
     try:
@@ -306,10 +309,10 @@ def _read(path: Union[str, Path]) -> tuple[dict, dict]:
         raise CheckpointError(f"{str(path)!r}: its metadata (meta_json) is not a JSON string") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{str(path)!r}: its metadata is a JSON {type(meta).__name__}, not an object")
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{str(path)!r}: checkpoint format {meta.get('format')!r}, this library reads {FORMAT!r}")
-    missing = [k for k in _META_KEYS if k not in meta]
-    missing += [f"{k}.{kk}" for k, sub in _META_KEYS.items() if k in meta for kk in sub
+    if meta.get("format") != fmt:
+        raise CheckpointError(f"{str(path)!r}: checkpoint format {meta.get('format')!r}, expected {fmt!r}")
+    missing = [k for k in keys if k not in meta]
+    missing += [f"{k}.{kk}" for k, sub in keys.items() if k in meta for kk in sub
                 if not isinstance(meta[k], dict) or kk not in meta[k]]
     if missing:
         raise CheckpointError(f"{str(path)!r}: its metadata lacks {', '.join(missing)} (not written by this "
@@ -375,10 +378,349 @@ def load_checkpoint(path: Union[str, Path], problem: Any = None, *, delta: Optio
     return AmortisedEFE(net, target=meta["target"], own_weight=float(meta.get("own_weight", 1.0)), meta=meta)
 
 
+def _format_of(path: Union[str, Path]) -> Optional[str]:
+    """The format tag in ``path.json`` beside a checkpoint (None if absent or unreadable)."""
+    try:
+        return json.loads(Path(str(path) + ".json").read_text()).get("format")
+    except (OSError, ValueError, AttributeError):
+        pass
+    try:
+        return json.loads(torch.load(path, map_location="cpu", weights_only=True)["meta_json"]).get("format")
+    except Exception:  # noqa: BLE001 - _read reports what is wrong with the file
+        return None
+
+
 @register_evaluator("amortised")
-def _build(problem, arg: Optional[str]) -> AmortisedEFE:
-    """``--evaluator amortised:PATH`` (a checkpoint written by ``python -m train.amortised``)."""
+def _build(problem, arg: Optional[str]):
+    """``--evaluator amortised:PATH`` (a checkpoint written by ``python -m train.amortised``): an
+    :class:`AmortisedEFE`, or an :class:`AmortisedLeaf` for a leaf-value checkpoint (``--target leaf``)."""
     if not arg:
         raise ValueError("--evaluator amortised needs a checkpoint: amortised:PATH")
+    if _format_of(arg) == LEAF_FORMAT:
+        return load_leaf_checkpoint(arg, problem)  # bound to the search by the runner's check_search
     # the search's delta is not known here (it is a search flag); the metadata records the training delta
     return load_checkpoint(arg, problem)
+
+
+# ==================================================================================================
+# The leaf value of the sophisticated search (issue 17)
+# ==================================================================================================
+#: checkpoint format tag of a leaf-value network
+LEAF_FORMAT = "torchact.amortised-leaf/1"
+
+
+def _remaining_block(remaining: torch.Tensor, dmax: int) -> torch.Tensor:
+    """``[r / d_max | one-hot r (d_max + 1)]`` for the remaining steps ``r = d_max - depth``."""
+    r = remaining.long().clamp(0, dmax)
+    return torch.cat([(r.to(torch.float32) / dmax).unsqueeze(1),
+                      nn.functional.one_hot(r, dmax + 1).to(torch.float32)], 1)
+
+
+class MarginalFeatures:
+    """Generic leaf features: every factor's marginal (dense factors only) and the remaining steps."""
+
+    kind = "marginals"
+
+    def __init__(self, sizes: Sequence[int], max_depth: int):
+        self.sizes, self.max_depth = tuple(int(s) for s in sizes), int(max_depth)
+
+    @classmethod
+    def for_problem(cls, problem: Any, max_depth: int) -> "MarginalFeatures":
+        m = problem.model
+        if not all(m.dense):
+            raise CheckpointError(f"{problem.name}: the generic leaf features need dense factors; "
+                                  f"factors {[f.name for f, d in zip(m.factors, m.dense) if not d]} are sparse")
+        return cls(m.sizes, max_depth)
+
+    @property
+    def width(self) -> int:
+        return sum(self.sizes) + self.max_depth + 2
+
+    def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, None]:
+        x = torch.cat([v.to(torch.float32) for v in belief.val] + [_remaining_block(remaining, self.max_depth)], 1)
+        return x, None
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "sizes": list(self.sizes), "max_depth": self.max_depth}
+
+
+class RockFeatures:
+    """RockSample leaf features that do not depend on the layout's identity, so one network serves random
+    layouts: per rock ``[P(good), dx / n, dy / n, |dx| + |dy| / 2n, on the rock]`` (rock minus the rover's
+    expected cell), and globally ``[E x / n, E y / n, P(exit), (n - E x) / n | remaining steps]``. Works on
+    the unfactorised model (rock qualities read off the sparse joint support) and the factorised one."""
+
+    kind = "rocksample"
+    per_rock = 5
+
+    def __init__(self, n: int, k: int, rocks: Sequence[Sequence[int]], factorised: bool, max_depth: int):
+        self.n, self.k, self.factorised, self.max_depth = int(n), int(k), bool(factorised), int(max_depth)
+        self.rx = torch.tensor([float(r[0]) for r in rocks])
+        self.ry = torch.tensor([float(r[1]) for r in rocks])
+
+    @classmethod
+    def for_problem(cls, problem: Any, max_depth: int) -> "RockFeatures":
+        lay = dict(getattr(problem, "params", {}) or {}).get("layout_cells")
+        if not lay:
+            raise CheckpointError(f"{problem.name}: no layout_cells in the problem's params")
+        factorised = len(problem.model.factors) > 1
+        return cls(lay["n"], len(lay["rocks"]), lay["rocks"], factorised, max_depth)
+
+    @property
+    def global_width(self) -> int:
+        return 4 + self.max_depth + 2
+
+    def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n, k, cells = self.n, self.k, self.n * self.n
+        s, v = belief.idx[0], belief.val[0]
+        if s is None:  # stored dense
+            s = torch.arange(v.shape[1]).expand_as(v)
+        if self.factorised:
+            good = torch.stack([belief.val[1 + i][:, 1] for i in range(k)], 1).to(torch.float32)   # [M, k]
+            pos = s
+        else:
+            Q = 1 << k
+            pos = torch.where(s < cells * Q, s // Q, torch.full_like(s, cells))
+            q = torch.where(s < cells * Q, s % Q, torch.zeros_like(s))
+            bits = (q.unsqueeze(2) >> (k - 1 - torch.arange(k))) & 1               # [M, K, k] (_bit's order)
+            good = (v.unsqueeze(2) * bits).sum(1).to(torch.float32)
+        v = v.to(torch.float32)
+        inside = pos < cells
+        p_exit = (v * ~inside).sum(1)
+        ex = (v * torch.where(inside, pos % n, 0).float()).sum(1)
+        ey = (v * torch.where(inside, pos // n, 0).float()).sum(1)
+        dx = (self.rx.unsqueeze(0) - ex.unsqueeze(1)) / n                          # [M, k]
+        dy = (self.ry.unsqueeze(0) - ey.unsqueeze(1)) / n
+        dist = (dx.abs() + dy.abs()) / 2
+        rock = torch.stack([good, dx, dy, dist, (dist < 1e-6).float()], 2)          # [M, k, 5]
+        glob = torch.cat([torch.stack([ex / n, ey / n, p_exit, (n - ex) / n], 1),
+                          _remaining_block(remaining, self.max_depth)], 1)
+        return glob, rock
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "n": self.n, "k": self.k, "factorised": self.factorised,
+                "max_depth": self.max_depth}
+
+
+_FEATURES = {"marginals": MarginalFeatures, "rocksample": RockFeatures}
+
+
+def leaf_features_for(problem: Any, max_depth: int, kind: Optional[str] = None):
+    """The featuriser for ``problem`` (RockSample's layout-free one for ``rocksample``, else the marginals)."""
+    kind = kind or ("rocksample" if problem.name == "rocksample" else "marginals")
+    if kind not in _FEATURES:
+        raise CheckpointError(f"unknown leaf feature kind {kind!r}; known: {sorted(_FEATURES)}")
+    return _FEATURES[kind].for_problem(problem, max_depth)
+
+
+class LeafNet(nn.Module):
+    """``V(b, r) / h(r)``: the per-step value of a belief with ``r`` steps to go (``h(r) = sum_{j<r} delta^j``).
+
+    ``kind="mlp"`` on the global features; ``kind="sets"`` (RockSample): a per-rock encoder ``phi`` on
+    ``[rock features | global]``, mean-pooled over rocks, and ``rho`` on ``[pool | global]``, so the network
+    is invariant to the order of the rocks and to their identity. Output de-standardised with the training
+    targets' mean and sd (buffers).
+    """
+
+    def __init__(self, kind: str, global_width: int, per_rock: int = 0, hidden: Sequence[int] = (64, 64)):
+        super().__init__()
+        if kind not in ("mlp", "sets"):
+            raise ValueError(f"LeafNet kind must be 'mlp' or 'sets', got {kind!r}")
+        self.kind, self.global_width, self.per_rock = kind, int(global_width), int(per_rock)
+        self.hidden = tuple(int(h) for h in hidden)
+
+        def mlp(width: int, out: Optional[int]) -> nn.Sequential:
+            layers: list[nn.Module] = []
+            for h in self.hidden:
+                layers += [nn.Linear(width, h), nn.SiLU()]
+                width = h
+            if out is not None:
+                layers.append(nn.Linear(width, out))
+            return nn.Sequential(*layers)
+
+        if kind == "sets":
+            self.phi = mlp(self.per_rock + self.global_width, None)
+            self.rho = mlp(self.hidden[-1] + self.global_width, 1)
+        else:
+            self.rho = mlp(self.global_width, 1)
+        self.register_buffer("y_mean", torch.zeros(()))
+        self.register_buffer("y_std", torch.ones(()))
+
+    def forward(self, glob: torch.Tensor, rock: Optional[torch.Tensor] = None) -> torch.Tensor:
+        if self.kind == "sets":
+            g = glob.unsqueeze(1).expand(-1, rock.shape[1], -1)
+            pooled = self.phi(torch.cat([rock, g], 2)).mean(1)
+            x = torch.cat([pooled, glob], 1)
+        else:
+            x = glob
+        return self.rho(x).squeeze(1) * self.y_std + self.y_mean
+
+    def architecture(self) -> dict:
+        return {"class": "LeafNet", "kind": self.kind, "global_width": self.global_width, "per_rock": self.per_rock,
+                "hidden": list(self.hidden), "activation": "SiLU"}
+
+
+def leaf_net_for(featuriser, hidden: Sequence[int] = (64, 64)) -> LeafNet:
+    if featuriser.kind == "rocksample":
+        return LeafNet("sets", featuriser.global_width, featuriser.per_rock, hidden)
+    return LeafNet("mlp", featuriser.width, 0, hidden)
+
+
+def model_identity(problem: Any) -> dict:
+    """What a leaf checkpoint must agree with: the model's signature and its sha256, the sha256 of the
+    signature with the preferences (ln C), the full-table fingerprint, and the heuristic prior."""
+    sig = model_signature(problem.model)
+    h = hashlib.sha256(json.dumps(sig, sort_keys=True).encode())
+    signature_sha = h.hexdigest()
+    for x in problem.model.lnC:
+        h.update(x.to(torch.float64).contiguous().numpy().round(12).tobytes())
+    return {"problem": problem.name, "signature": sig, "signature_sha256": signature_sha,
+            "preferences_sha256": h.hexdigest(), "tables_sha256": model_fingerprint(problem.model),
+            "prior": repr(getattr(problem, "prior", None))}
+
+
+#: the search settings a leaf value depends on: a search with others is refused
+LEAF_SEARCH_KEYS = ("delta", "max_depth", "value", "absorbing", "outcome_threshold")
+
+
+def leaf_search_settings(config: Any) -> dict:
+    return {"delta": float(config.delta), "max_depth": int(config.max_depth), "value": config.value,
+            "absorbing": config.absorbing, "outcome_threshold": float(config.outcome_threshold)}
+
+
+class AmortisedLeaf:
+    """The sophisticated search's evaluator with a learned leaf value (the hybrid form): edges get the exact
+    one-step ``G1`` of eq. (8)-(9) (``__call__``, :class:`~torchact.evaluators.ExactEFE`), and every leaf
+    not yet expanded gets ``V(b) = h(r) * net(b, r)`` (``leaf_value``), one network call per iteration over
+    all that iteration's new leaves (the search batches them). Before use it must be bound to a search
+    config (:meth:`check_search`, which the runner calls and which refuses another delta, horizon, value
+    rule, absorbing rule or outcome threshold than the targets were generated with)."""
+
+    name = "amortised-leaf"
+
+    def __init__(self, net: LeafNet, featuriser, meta: dict):
+        self.net = net.eval()
+        self.features = featuriser
+        self.meta = meta
+        self.config: Optional[dict] = None
+        self.h: Optional[torch.Tensor] = None
+        self.reset_timing()
+
+    def reset_timing(self) -> None:
+        self.timing = {"g1_calls": 0, "g1_rows": 0, "g1_seconds": 0.0,
+                       "leaf_calls": 0, "leaf_rows": 0, "leaf_seconds": 0.0}
+
+    @property
+    def path(self) -> str:
+        return str(self.meta.get("path", "?"))
+
+    def __call__(self, model: GenerativeModel, parent: Belief, actions: torch.Tensor, child: Belief,
+                 depth: torch.Tensor) -> torch.Tensor:
+        import time
+        t0 = time.perf_counter()
+        g = efe(model, parent, actions, child).to(torch.float64)
+        tm = self.timing
+        tm["g1_calls"] += 1
+        tm["g1_rows"] += int(actions.numel())
+        tm["g1_seconds"] += time.perf_counter() - t0
+        return g
+
+    def check_search(self, config: Any) -> None:
+        """Refuse (``CheckpointError``) a search the targets do not describe, else bind to it."""
+        if getattr(config, "search", None) != "sophisticated":
+            raise CheckpointError(f"checkpoint {self.path!r} is a leaf value of the sophisticated search; "
+                                  f"the search is {getattr(config, 'search', None)!r} (use --search sophisticated)")
+        want, got = self.meta["search"], leaf_search_settings(config)
+        diff = {k: (want.get(k), got[k]) for k in LEAF_SEARCH_KEYS if want.get(k) != got[k]}
+        if diff:
+            what = ", ".join(f"{k} trained {a!r} vs search {b!r}" for k, (a, b) in diff.items())
+            raise CheckpointError(f"checkpoint {self.path!r} was trained for another search: {what}; a leaf value "
+                                  f"is the value of the remaining steps at that delta and horizon (train one for "
+                                  f"these settings, or run with the trained ones)")
+        self.config = got
+        from .sophisticated import horizon_weights
+        self.h = torch.from_numpy(horizon_weights(got["delta"], got["max_depth"]))
+
+    def leaf_value(self, model: GenerativeModel, belief: Belief, depth: torch.Tensor) -> torch.Tensor:
+        """``V`` of ``belief`` at ``depth`` (undiscounted at that depth): ``h(d_max - depth) * net``."""
+        if self.h is None:
+            raise CheckpointError(f"checkpoint {self.path!r}: the leaf value is not bound to a search config; "
+                                  f"call .check_search(config) first (the runner does)")
+        import time
+        t0 = time.perf_counter()
+        dmax = self.config["max_depth"]
+        r = (dmax - depth.long()).clamp(0, dmax)
+        with torch.inference_mode():
+            y = self.net(*self.features(belief, r)).to(torch.float64)
+        v = y * self.h[dmax - r]
+        tm = self.timing
+        tm["leaf_calls"] += 1
+        tm["leaf_rows"] += int(depth.numel())
+        tm["leaf_seconds"] += time.perf_counter() - t0
+        return v
+
+    def for_problem(self, problem: Any) -> "AmortisedLeaf":
+        """The same network for another problem of the family it was trained on (e.g. a RockSample layout it
+        never saw), after checking the problem's identity; the config binding is kept."""
+        check_leaf_identity(self.meta, problem, path=self.path)
+        out = AmortisedLeaf(self.net, leaf_features_for(problem, self.meta["search"]["max_depth"],
+                                                        self.meta["features"]["kind"]), self.meta)
+        out.config, out.h, out.timing = self.config, self.h, self.timing
+        return out
+
+    def __repr__(self) -> str:
+        return f"AmortisedLeaf(path={self.path!r})"
+
+
+def check_leaf_identity(meta: dict, problem: Any, *, path: str) -> None:
+    """Refuse a problem whose model is not the one (or of the family) the leaf network was trained on."""
+    want, got = meta["identity"], model_identity(problem)
+    if want["problem"] != got["problem"]:
+        raise CheckpointError(f"checkpoint {path!r} was trained for problem {want['problem']!r}, not {got['problem']!r}")
+    if want["signature_sha256"] != got["signature_sha256"]:
+        raise CheckpointError(f"checkpoint {path!r} was trained for a model with factors "
+                              f"{want['signature']['factors']} and {len(want['signature']['actions'])} actions; "
+                              f"this model has {got['signature']['factors']} and {len(got['signature']['actions'])}")
+    if want["preferences_sha256"] != got["preferences_sha256"]:
+        raise CheckpointError(f"checkpoint {path!r} was trained with other preferences (ln C), e.g. another c")
+    if want["prior"] != got["prior"]:
+        raise CheckpointError(f"checkpoint {path!r} was trained with the heuristic prior {want['prior']}, "
+                              f"this problem has {got['prior']}")
+    if not meta.get("layout_free") and want["tables_sha256"] != got["tables_sha256"]:
+        raise CheckpointError(f"checkpoint {path!r} was trained on one model and this one's tables differ "
+                              f"(another layout, sensor or option)")
+
+
+def save_leaf_checkpoint(path: Union[str, Path], net: LeafNet, featuriser, *, problem: Any, config: Any,
+                         layout_free: bool = False, extra: Optional[dict] = None) -> dict:
+    """Write a leaf-value checkpoint (``weights_only`` loadable) and ``PATH.json``; returns the metadata."""
+    meta = {"format": LEAF_FORMAT, "library_version": _version(), "architecture": net.architecture(),
+            "features": featuriser.to_dict(), "identity": model_identity(problem), "layout_free": bool(layout_free),
+            "search": leaf_search_settings(config), **(extra or {})}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": net.state_dict(), "meta_json": json.dumps(meta)}, path)
+    Path(str(path) + ".json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+def load_leaf_checkpoint(path: Union[str, Path], problem: Any, *, config: Any = None) -> AmortisedLeaf:
+    """Load an :class:`AmortisedLeaf` for ``problem`` (refused if not its model or family); with ``config``
+    also bound to (and checked against) that search config."""
+    state, meta = _read(path, fmt=LEAF_FORMAT, keys={"architecture": ("class", "kind", "global_width", "per_rock",
+                                                                          "hidden"),
+                                                     "features": ("kind", "max_depth"), "identity": (),
+                                                     "search": LEAF_SEARCH_KEYS})
+    meta["path"] = str(path)
+    check_leaf_identity(meta, problem, path=str(path))
+    a = meta["architecture"]
+    feats = leaf_features_for(problem, meta["features"]["max_depth"], meta["features"]["kind"])
+    net = LeafNet(a["kind"], a["global_width"], a["per_rock"], a["hidden"])
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{str(path)!r}: weights do not match the architecture in its metadata: {e}") from None
+    ev = AmortisedLeaf(net, feats, meta)
+    if config is not None:
+        ev.check_search(config)
+    return ev

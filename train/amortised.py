@@ -119,6 +119,64 @@ def fit(data: NodeData, *, target: str = "subtree", hidden: Sequence[int] = (128
     return net, hist
 
 
+def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: float = 3e-3, batch_size: int = 128,
+             weight_decay: float = 1e-5, holdout: float = 0.2, seed: int = 0, progress: bool = False) -> dict:
+    """Fit a :class:`torchact.amortised.LeafNet` to ``data.y`` (``V / h(r)``), MSE on standardised targets,
+    held-out split by ``data.group``; keeps the weights of the best held-out epoch. Returns the summary, with
+    the held-out error in nats of ``V`` next to the spread of the held-out targets (their sd, and the RMSE of
+    predicting each ``r``'s training mean)."""
+    g = torch.Generator().manual_seed(seed)
+    groups = torch.unique(data.group)
+    if groups.numel() < 2:
+        raise ValueError(f"need at least 2 groups (episodes or distinct beliefs) to hold some out, got {groups.numel()}")
+    perm = groups[torch.randperm(groups.numel(), generator=g)]
+    n_out = max(1, int(round(holdout * groups.numel())))
+    out = torch.isin(data.group, perm[:n_out])
+    tr, te = data.subset((~out).nonzero().flatten()), data.subset(out.nonzero().flatten())
+    net.y_mean.fill_(float(tr.y.mean()))
+    sd = float(tr.y.std()) if len(tr) > 1 else 0.0
+    net.y_std.fill_(sd if sd > 1e-3 else 1.0)  # near-constant targets: do not blow the loss up by 1 / sd
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+
+    def pred(d):
+        return net(d.glob, d.rock)
+
+    def v_err(d) -> torch.Tensor:
+        with torch.no_grad():
+            return pred(d).double() * h[dmax - d.remaining] - d.V
+
+    best, best_state, best_epoch, curve = math.inf, None, -1, []
+    for epoch in range(epochs):
+        net.train()
+        order = torch.randperm(len(tr), generator=g)
+        for i in range(0, len(tr), batch_size):
+            b = tr.subset(order[i: i + batch_size])
+            loss = (((pred(b) - b.y) / net.y_std) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        net.eval()
+        rmse = float(v_err(te).pow(2).mean().sqrt())
+        curve.append(rmse)
+        if rmse < best:
+            best, best_epoch = rmse, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        if progress and epoch % 50 == 0:
+            print(f"epoch {epoch}: held-out RMSE {rmse:.4f} nats", file=sys.stderr)
+    net.load_state_dict(best_state)
+    net.eval()
+    e = v_err(te)
+    per_r = {int(r): float(tr.V[tr.remaining == r].mean()) for r in torch.unique(tr.remaining)}
+    base = torch.tensor([per_r.get(int(r), float(tr.V.mean())) for r in te.remaining], dtype=torch.float64)
+    return {"examples": len(data), "n_train": len(tr), "n_heldout": len(te), "groups": int(groups.numel()),
+            "heldout_groups": n_out, "heldout_rmse_nats": float(e.pow(2).mean().sqrt()),
+            "heldout_mae_nats": float(e.abs().mean()), "heldout_max_abs_nats": float(e.abs().max()),
+            "heldout_target_sd_nats": float(te.V.std()) if len(te) > 1 else 0.0,
+            "heldout_per_r_mean_rmse_nats": float((base - te.V).pow(2).mean().sqrt()),
+            "train_rmse_nats": float(v_err(tr).pow(2).mean().sqrt()), "best_epoch": best_epoch,
+            "epochs": epochs, "curve_every_10": curve[::10]}
+
+
 def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m train.amortised",
                                 description="Generate AcT search data and train an amortised EFE network.")
@@ -144,8 +202,23 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     d.add_argument("--also-data", nargs="+", default=(), metavar="PATH",
                    help="more cached datasets (of the same problem) to train on; their episodes are renumbered")
     t = p.add_argument_group("training")
-    t.add_argument("--target", choices=TARGETS, default="subtree",
-                   help="subtree: the node's path-integrated value; hybrid: exact G / horizon + the learned rest")
+    t.add_argument("--target", choices=TARGETS + ("leaf",), default="subtree",
+                   help="subtree: the node's path-integrated value; hybrid: exact G / horizon + the learned rest; "
+                        "leaf: the sophisticated search's leaf value V (see --labels)")
+    lf = p.add_argument_group("--target leaf (the sophisticated search's leaf value, issue 17)")
+    lf.add_argument("--labels", choices=("search", "exhaustive"), default="search",
+                    help="label each leaf by a deep sophisticated search from it (--label-sims) or by the "
+                         "exhaustive recursion (tractable on the T-maze and Tiger)")
+    lf.add_argument("--label-sims", type=int, default=2000, help="simulations of a label search (default 2000)")
+    lf.add_argument("--per-decision", type=int, default=2, help="leaves labelled per decision (default 2)")
+    lf.add_argument("--mix", type=int, default=0,
+                    help="per labelled leaf, this many convex mixtures (weight U(0,1)) of it with an earlier leaf "
+                         "belief, labelled the same way: coverage between the few beliefs a T-maze meets "
+                         "(dense beliefs only; default 0)")
+    lf.add_argument("--split", choices=("episode", "belief"), default="episode",
+                    help="held-out unit: episodes (layouts), or distinct beliefs")
+    lf.add_argument("--random-layouts", action="store_true",
+                    help="rocksample: episode i on random layout seed --seed + i (one network for all layouts)")
     t.add_argument("--hidden", default="128,128", help="hidden widths, comma-separated (default 128,128)")
     t.add_argument("--embed", type=int, default=32, help="embedding width for sparse factors (default 32)")
     t.add_argument("--epochs", type=int, default=150)
@@ -239,6 +312,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     show = not args.quiet
+    if args.target == "leaf":
+        return _main_leaf(parser, args, problem, popts, hidden, show)
     t0 = time.perf_counter()
     if args.data and Path(args.data).is_file():
         data = _load_data(parser, args.data)
@@ -282,6 +357,59 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                             "episodes": args.episodes, "seed": args.seed},
                     extra={"training": summary, "logdir": logdir})
     print(json.dumps({"checkpoint": args.out, **summary}))
+    return 0
+
+
+def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) -> int:
+    """``--target leaf``: leaf data from sophisticated-search episodes, a LeafNet, a leaf checkpoint."""
+    import dataclasses
+
+    from torchact.amortised import leaf_features_for, leaf_net_for, save_leaf_checkpoint
+    from torchact.sophisticated import horizon_weights
+
+    from .data import LeafData, generate_leaves
+
+    if args.random_layouts and args.problem != "rocksample":
+        parser.error("--random-layouts is for --problem rocksample")
+    if args.per_decision < 1 or args.label_sims < 1:
+        parser.error("--per-decision and --label-sims must be positive integers")
+    # the paper-search config of the other targets, as the sophisticated search (its absorbing rule resolved anew)
+    config = SearchConfig(**{**search_config(problem, args).to_dict(), "search": "sophisticated",
+                             "absorbing": problem.defaults.get("absorbing")})
+    label_cfg = dataclasses.replace(config, simulations=args.label_sims)
+
+    def make_problem(ep: int):
+        if not args.random_layouts:
+            return problem
+        return problem_registry.make(args.problem, **{**popts, "layout": "random", "layout_seed": args.seed + ep})
+
+    t0 = time.perf_counter()
+    if args.data and Path(args.data).is_file():
+        data = LeafData.from_dict(torch.load(args.data, map_location="cpu", weights_only=True))
+        gen_seconds = 0.0
+    else:
+        data = generate_leaves(make_problem, config, label_cfg, episodes=args.episodes, seed=args.seed,
+                               per_decision=args.per_decision, mix=args.mix, exhaustive=args.labels == "exhaustive",
+                               explore=args.explore, max_steps=args.max_steps, split=args.split, progress=show)
+        gen_seconds = time.perf_counter() - t0
+        if args.data:
+            Path(args.data).parent.mkdir(parents=True, exist_ok=True)
+            torch.save(data.to_dict(), args.data)
+    feats = leaf_features_for(make_problem(0), config.max_depth)
+    torch.manual_seed(args.train_seed)
+    net = leaf_net_for(feats, hidden)
+    t1 = time.perf_counter()
+    summary = fit_leaf(data, net, h=torch.from_numpy(horizon_weights(config.delta, config.max_depth)),
+                       dmax=config.max_depth, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
+                       weight_decay=args.weight_decay, holdout=args.holdout, seed=args.train_seed, progress=show)
+    summary.update(data_seconds=gen_seconds, train_seconds=time.perf_counter() - t1)
+    data_desc = {"episodes": args.episodes, "seed": args.seed, "acting_simulations": config.simulations,
+                 "labels": args.labels, "label_simulations": None if args.labels == "exhaustive" else args.label_sims,
+                 "per_decision": args.per_decision, "mix": args.mix, "explore": args.explore, "split": args.split,
+                 "layout_seeds": ([args.seed, args.seed + args.episodes - 1] if args.random_layouts else None)}
+    save_leaf_checkpoint(args.out, net, feats, problem=make_problem(0), config=config,
+                         layout_free=args.random_layouts, extra={"data": data_desc, "training": summary})
+    print(json.dumps({"checkpoint": args.out, **data_desc, **summary}))
     return 0
 
 

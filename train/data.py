@@ -11,6 +11,7 @@ the episode index (the held-out split is by episode, so nodes of one tree never 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -20,10 +21,11 @@ import torch
 from torchact.agent import run_episode
 from torchact.amortised import FeatureLayout, features
 from torchact.evaluators import ExactEFE
+from torchact.model import Belief
 from torchact.search import ActPlanner, SearchConfig, SearchResult
 from torchact.tree import Tree
 
-__all__ = ["NodeData", "generate", "tree_examples"]
+__all__ = ["NodeData", "generate", "tree_examples", "LeafData", "label_value", "generate_leaves"]
 
 
 @dataclass
@@ -168,3 +170,149 @@ def generate(problem, config: SearchConfig, *, episodes: int, seed: int = 0, hor
     if bar is not None:
         bar.close()
     return NodeData.concat(parts)
+
+
+# ==================================================================================================
+# Leaf values of the sophisticated search (issue 17)
+# ==================================================================================================
+@dataclass
+class LeafData:
+    """Beliefs at the leaves of sophisticated-search trees and the value ``V`` of the remaining steps.
+
+    ``glob [N, G]`` / ``rock [N, k, 5]`` (RockSample) are the features (:mod:`torchact.amortised`),
+    ``remaining [N]`` the steps to the horizon, ``V [N]`` the label, ``y = V / h(r)`` the per-step target,
+    ``group [N]`` the unit of the held-out split (an episode, or a distinct belief).
+    """
+
+    glob: torch.Tensor
+    rock: Optional[torch.Tensor]
+    remaining: torch.Tensor
+    V: torch.Tensor
+    y: torch.Tensor
+    group: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.V.numel())
+
+    def subset(self, rows: torch.Tensor) -> "LeafData":
+        return LeafData(self.glob[rows], None if self.rock is None else self.rock[rows], self.remaining[rows],
+                        self.V[rows], self.y[rows], self.group[rows])
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("glob", "rock", "remaining", "V", "y", "group")}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LeafData":
+        return cls(**d)
+
+    @staticmethod
+    def concat(parts: list["LeafData"]) -> "LeafData":
+        if not parts:
+            raise ValueError("no leaf examples were collected (every leaf was terminal?)")
+        rock = None if parts[0].rock is None else torch.cat([p.rock for p in parts])
+        return LeafData(torch.cat([p.glob for p in parts]), rock, torch.cat([p.remaining for p in parts]),
+                        torch.cat([p.V for p in parts]), torch.cat([p.y for p in parts]),
+                        torch.cat([p.group for p in parts]))
+
+
+def label_value(problem, belief, remaining: int, config: SearchConfig, *, exhaustive: bool,
+                generator: torch.Generator) -> float:
+    """``V`` of ``belief`` with ``remaining`` steps to go: the exhaustive recursion
+    (:func:`torchact.sophisticated.exhaustive_q`) or the backed-up root ``V`` of a sophisticated search of
+    ``config.simulations`` from it, both with ``d_max = remaining`` (and the same delta, value rule, ...)."""
+    from torchact.search import search
+    from torchact.sophisticated import exhaustive_q
+
+    cfg = dataclasses.replace(config, epsilon=config.delta ** remaining, search="sophisticated", seconds=None)
+    if cfg.max_depth != remaining:
+        raise ValueError(f"cannot set d_max = {remaining} from delta {config.delta} (got {cfg.max_depth})")
+    if exhaustive:
+        q = exhaustive_q(problem.model, belief, cfg, prior=problem.prior)
+        q = q[~torch.isnan(q)]
+        if cfg.value == "min":
+            return float(q.min())
+        return float((torch.softmax(-cfg.gamma * q, 0) * q).sum())
+    res = search(problem.model, belief, config=cfg, generator=generator, prior=problem.prior)
+    return float(res.stats["root_G"])
+
+
+def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig, label_config: SearchConfig, *,
+                    episodes: int, seed: int, per_decision: int = 2, mix: int = 0, exhaustive: bool = False, explore: float = 0.1,
+                    max_steps: Optional[int] = None, split: str = "episode", progress: bool = True) -> LeafData:
+    """Leaf examples from ``episodes`` episodes of the sophisticated search (episode ``i``: problem
+    ``make_problem(i)``, seed ``seed + i``; the agent acts on its own plans at ``config``, with ``explore``
+    random root actions). After every decision ``per_decision`` leaves of its tree (not expanded, not
+    terminal, drawn uniformly) are labelled by :func:`label_value` at ``label_config``; ``mix`` more per leaf
+    are convex mixtures ``w b + (1 - w) b'`` (``w ~ U(0, 1)``) of it with an earlier leaf belief ``b'``
+    (dense beliefs only), at the leaf's remaining steps.
+    ``split="belief"``: the held-out unit is the distinct belief (for problems whose episodes all meet the
+    same few beliefs, e.g. the T-maze), else the episode."""
+    from torchact.amortised import leaf_features_for
+    from torchact.sophisticated import horizon_weights
+
+    if split not in ("episode", "belief"):
+        raise ValueError(f"split must be 'episode' or 'belief', got {split!r}")
+    dmax = config.max_depth
+    h = torch.from_numpy(horizon_weights(config.delta, dmax))
+    parts: list[LeafData] = []
+    pool: list = []  # earlier leaf beliefs (for mix)
+    cache: dict = {}  # (episode's problem, belief, r) -> V: the T-maze meets the same few beliefs again and again
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=episodes, desc="leaf data", unit="episode")
+    for ep in range(episodes):
+        problem = make_problem(ep)
+        feats = leaf_features_for(problem, dmax)
+        gen = torch.Generator().manual_seed(seed + ep)
+        planner = ActPlanner(problem.model, config, evaluator=ExactEFE(), prior=problem.prior)
+
+        def keep(res: SearchResult, problem=problem, feats=feats, gen=gen, ep=ep) -> None:
+            t = res.tree
+            n = t.num_nodes
+            ok = (~t.terminal[:n]) & (t.n_edges[:n] == 0) & (t.depth[:n] > 0)
+            cand = ok.nonzero().flatten()
+            if not cand.numel():
+                return
+            pick = cand[torch.randperm(cand.numel(), generator=gen)[:per_decision]]
+            b = t.read_beliefs(pick)
+            r = dmax - t.depth[pick].long()
+            if mix:
+                if any(i is not None for i in b.idx):
+                    raise ValueError("mix needs dense beliefs (this model stores a factor sparse)")
+                pool.append(b)
+                allb = Belief([torch.cat([q.val[f] for q in pool]) for f in range(len(b.val))], [None] * len(b.val))
+                other = torch.randint(allb.batch, (pick.numel() * mix,), generator=gen)
+                w = torch.rand(pick.numel() * mix, 1, generator=gen, dtype=torch.float64)
+                base = torch.arange(pick.numel()).repeat_interleave(mix)
+                mixed = Belief([w.to(v.dtype) * v[base] + (1 - w.to(v.dtype)) * o[other]
+                                for v, o in zip(b.val, allb.val)], [None] * len(b.val))
+                b = Belief([torch.cat([v, m]) for v, m in zip(b.val, mixed.val)], [None] * len(b.val))
+                r = torch.cat([r, r[base]])
+                pick = torch.arange(b.batch)
+            glob, rock = feats(b, r)
+            V = []
+            for j in range(pick.numel()):
+                key = (id(problem), int(r[j]), glob[j].numpy().round(9).tobytes(),
+                       None if rock is None else rock[j].numpy().round(9).tobytes())
+                if key not in cache:
+                    cache[key] = label_value(problem, b.select(torch.tensor([j])), int(r[j]), label_config,
+                                             exhaustive=exhaustive, generator=gen)
+                V.append(cache[key])
+            V = torch.tensor(V, dtype=torch.float64)
+            parts.append(LeafData(glob, rock, r, V, (V / h[dmax - r]).to(torch.float32),
+                                  torch.full((pick.numel(),), ep, dtype=torch.int64)))
+            if bar is not None:
+                bar.set_postfix(leaves=sum(len(p) for p in parts))
+
+        run_episode(problem.env, problem.model, _Exploring(planner, explore, keep), seed=seed + ep,
+                    max_steps=max_steps or problem.max_steps)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    data = LeafData.concat(parts)
+    if split == "belief":  # one group per distinct (features) row: held-out beliefs are never seen in training
+        key = data.glob if data.rock is None else torch.cat([data.glob, data.rock.flatten(1)], 1)
+        _, data.group = torch.unique(key.round(decimals=5), dim=0, return_inverse=True)
+    return data

@@ -1,0 +1,160 @@
+"""The learned leaf value of the sophisticated search (issue 17): targets, fit, behaviour, refusals, batching."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+import problems
+from torchact import ActPlanner, SearchConfig, run_episode
+from torchact.amortised import (AmortisedLeaf, CheckpointError, RockFeatures, leaf_features_for, leaf_net_for,
+                                load_leaf_checkpoint, save_leaf_checkpoint)
+from torchact.evaluators import make_evaluator
+from torchact.run import main as run_main
+from torchact.search import search
+from torchact.sophisticated import exhaustive_q, horizon_weights
+from train.amortised import fit_leaf, main as train_main
+from train.data import generate_leaves, label_value
+
+#: the T-maze with d_max = 4 (epsilon 0.9^4), where the exhaustive value is cheap
+TM_CFG = SearchConfig(search="sophisticated", simulations=16, batch=16, delta=0.9, epsilon=0.6561, greedy=True)
+
+
+@pytest.fixture(scope="module")
+def tmaze():
+    return problems.make("tmaze")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # two intra-op threads on a shared 2-core machine make the small nets 30x slower
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tm_data(tmaze):
+    torch.manual_seed(0)
+    return generate_leaves(lambda ep: tmaze, TM_CFG, TM_CFG, episodes=20, seed=1000, per_decision=4, mix=2,
+                           exhaustive=True, split="belief", progress=False)
+
+
+@pytest.fixture(scope="module")
+def tm_ckpt(tmp_path_factory, tmaze, tm_data):
+    torch.manual_seed(0)
+    feats = leaf_features_for(tmaze, TM_CFG.max_depth)
+    net = leaf_net_for(feats, (64, 64))
+    summary = fit_leaf(tm_data, net, h=torch.from_numpy(horizon_weights(0.9, 4)), dmax=4, epochs=500, lr=1e-2,
+                       batch_size=64, seed=0)  # ~5 s
+    path = tmp_path_factory.mktemp("leaf") / "tmaze_leaf.pt"
+    save_leaf_checkpoint(path, net, feats, problem=tmaze, config=TM_CFG, extra={"training": summary})
+    return path, summary
+
+
+def test_labels_are_the_exhaustive_value(tmaze):
+    """The label of a belief with r steps to go is min_a of exhaustive_q at d_max = r."""
+    b = tmaze.model.initial_belief()
+    for r in (1, 3):
+        cfg = dataclasses.replace(TM_CFG, epsilon=0.9 ** r)
+        assert cfg.max_depth == r
+        v = label_value(tmaze, b, r, TM_CFG, exhaustive=True, generator=torch.Generator())
+        assert v == pytest.approx(float(exhaustive_q(tmaze.model, b, cfg).min()), abs=1e-12)
+    # a deep search from the belief that solves its tree backs up the same value
+    v_search = label_value(tmaze, b, 3, dataclasses.replace(TM_CFG, simulations=5000), exhaustive=False,
+                           generator=torch.Generator().manual_seed(0))
+    assert v_search == pytest.approx(label_value(tmaze, b, 3, TM_CFG, exhaustive=True, generator=None), abs=1e-9)
+
+
+def test_tiny_network_is_within_0_1_nats_of_the_exhaustive_value_on_held_out_beliefs(tmaze, tm_data, tm_ckpt):
+    path, summary = tm_ckpt
+    # held out by distinct belief: none of these beliefs was trained on
+    assert summary["n_heldout"] >= 20 and summary["heldout_max_abs_nats"] < 0.1
+    assert summary["heldout_target_sd_nats"] > 0.2  # the targets do vary: the bar is not trivial
+    # fresh beliefs (other episodes and mixtures), labelled independently with exhaustive_q
+    fresh = generate_leaves(lambda ep: tmaze, TM_CFG, TM_CFG, episodes=4, seed=7000, per_decision=3, mix=3,
+                            exhaustive=True, split="belief", progress=False)
+    ev = load_leaf_checkpoint(path, tmaze, config=TM_CFG)
+    key = lambda g: {tuple(x) for x in g.round(decimals=5).tolist()}  # noqa: E731
+    unseen = torch.tensor([tuple(x) not in key(tm_data.glob) for x in fresh.glob.round(decimals=5).tolist()])
+    assert unseen.sum() >= 10
+    with torch.inference_mode():
+        pred = ev.net(fresh.glob).double() * ev.h[4 - fresh.remaining]
+    assert (pred - fresh.V)[unseen].abs().max() < 0.1
+
+
+def test_search_with_the_learned_leaf_takes_the_cue_then_the_rewarded_arm(tmaze, tm_ckpt):
+    ev = load_leaf_checkpoint(tm_ckpt[0], tmaze, config=TM_CFG)
+    planner = ActPlanner(tmaze.model, TM_CFG, evaluator=ev)
+    ok = 0
+    for seed in range(100):
+        rec = run_episode(tmaze.env, tmaze.model, planner, seed=seed, max_steps=4)
+        ok += rec.actions[:2] == ["go-cue", f"go-{rec.info['context']}"]
+    assert ok >= 95
+
+
+def test_one_network_call_per_iteration_and_exact_g1_on_the_edges(tmaze, tm_ckpt):
+    ev = load_leaf_checkpoint(tm_ckpt[0], tmaze, config=TM_CFG)
+    cfg = dataclasses.replace(TM_CFG, simulations=64, batch=8)
+    res = search(tmaze.model, tmaze.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(1),
+                 evaluator=ev)
+    t = ev.timing
+    assert 1 <= t["leaf_calls"] <= res.stats["iterations"] and t["leaf_rows"] > t["leaf_calls"]
+    exact = search(tmaze.model, tmaze.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(1))
+    m = min(res.tree.num_edges, exact.tree.num_edges)
+    # the root's edges are the same (every root action is expanded first) and their G1 is the exact one
+    U = tmaze.model.num_actions
+    assert m >= U and torch.allclose(res.tree.G1[:U], exact.tree.G1[:U], atol=0)
+
+
+def test_refuses_another_delta_horizon_search_or_problem(tmaze, tm_ckpt, tmp_path, capsys):
+    path = tm_ckpt[0]
+    ev = load_leaf_checkpoint(path, tmaze)
+    with pytest.raises(CheckpointError, match="delta trained 0.9 vs search 0.95"):
+        ev.check_search(dataclasses.replace(TM_CFG, delta=0.95, epsilon=0.95 ** 4))
+    with pytest.raises(CheckpointError, match="max_depth trained 4 vs search 9"):
+        ev.check_search(dataclasses.replace(TM_CFG, epsilon=0.4))
+    with pytest.raises(CheckpointError, match="sophisticated search"):
+        ev.check_search(dataclasses.replace(TM_CFG, search="paper"))
+    with pytest.raises(CheckpointError, match="not bound"):
+        ev.leaf_value(tmaze.model, tmaze.model.initial_belief(), torch.tensor([1]))
+    with pytest.raises(CheckpointError, match="trained for problem 'tmaze'"):
+        load_leaf_checkpoint(path, problems.make("rocksample", n=2, k=1, layout="random"))
+    with pytest.raises(CheckpointError, match="preferences"):
+        load_leaf_checkpoint(path, problems.make("tmaze", utility=3.0))
+    assert isinstance(make_evaluator(f"amortised:{path}", tmaze), AmortisedLeaf)
+    # the CLI: the default T-maze horizon (d_max 9) is refused with one argparse line; the trained one runs
+    with pytest.raises(SystemExit):
+        run_main(["tmaze", "--search", "sophisticated", "--evaluator", f"amortised:{path}", "--episodes", "1",
+                  "--out", str(tmp_path / "a.jsonl")])
+    err = capsys.readouterr().err
+    assert "max_depth trained 4 vs search 9" in err and "Traceback" not in err
+    assert run_main(["tmaze", "--search", "sophisticated", "--epsilon", "0.6561", "--evaluator",
+                     f"amortised:{path}", "--episodes", "2", "--out", str(tmp_path / "b.jsonl")]) == 0
+
+
+def test_rock_features_agree_between_the_two_models_and_ignore_the_layout_identity():
+    uf = problems.make("rocksample", n=5, k=3, layout="random", layout_seed=3)
+    fa = problems.make("rocksample", n=5, k=3, layout="random", layout_seed=3, model="factorised")
+    r = torch.tensor([7])
+    for p in (uf, fa):
+        assert isinstance(leaf_features_for(p, 18), RockFeatures)
+    b_u, b_f = uf.model.initial_belief(), fa.model.initial_belief()
+    g_u, k_u = leaf_features_for(uf, 18)(b_u, r)
+    g_f, k_f = leaf_features_for(fa, 18)(b_f, r)
+    assert torch.allclose(g_u, g_f) and torch.allclose(k_u, k_f)
+    assert torch.allclose(k_u[0, :, 0], torch.full((3,), 0.5))        # P(good) of every rock at the start
+    lay = uf.params["layout_cells"]
+    assert torch.allclose(k_u[0, :, 1] * 5, torch.tensor([float(x) - lay["start"][0] for x, _ in lay["rocks"]]))
+
+
+def test_train_cli_leaf_target(tmp_path):
+    out = tmp_path / "t.pt"
+    assert train_main(["--problem", "tmaze", "--target", "leaf", "--labels", "exhaustive", "--epsilon", "0.6561",
+                       "--episodes", "4", "--per-decision", "2", "--mix", "1", "--split", "belief", "--epochs", "5",
+                       "--hidden", "8", "--out", str(out), "--quiet"]) == 0
+    meta = load_leaf_checkpoint(out, problems.make("tmaze")).meta
+    assert meta["search"]["max_depth"] == 4 and meta["search"]["delta"] == 0.9
+    assert meta["identity"]["tables_sha256"] and not meta["layout_free"]
+    assert meta["data"]["labels"] == "exhaustive" and meta["training"]["examples"] > 0
