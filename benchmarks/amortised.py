@@ -1,7 +1,8 @@
 """Exact vs amortised EFE: ADR and seconds per decision at equal simulation budgets and at equal wall time.
 
 ``python -m benchmarks.amortised --problem PROBLEM [problem options] --checkpoint PATH --budgets 100,300,1000,1350
---episodes 5``
+--episodes 5``; ``python -m benchmarks.amortised leaf ...``: the learned leaf value of the sophisticated search
+against its exact (horizon-rule) leaf, ADR against wall time per decision (:func:`leaf_main`).
 
 For every budget ``b`` both evaluators play the same seeded episodes (seed ``--seed + i``; for each
 episode the exact and the amortised agent run back to back, so machine load hits both alike). Then the
@@ -113,8 +114,202 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+# ==================================================================================================
+# ``leaf``: exact vs learned leaf values in the sophisticated search, ADR against wall time (issue 17)
+# ==================================================================================================
+def _paired(a: Sequence[float], b: Sequence[float]) -> dict:
+    """Mean and s.e. of ``b - a`` over paired episodes."""
+    d = torch.tensor([y - x for x, y in zip(a, b)], dtype=torch.float64)
+    n = d.numel()
+    return {"n": n, "mean": float(d.mean()), "se": float(d.std() / math.sqrt(n)) if n > 1 else 0.0}
+
+
+def _mean_se(x: Sequence[float]) -> tuple[float, float]:
+    t = torch.tensor(list(x), dtype=torch.float64)
+    return float(t.mean()), (float(t.std() / math.sqrt(t.numel())) if t.numel() > 1 else 0.0)
+
+
+def leaf_rows(records: Sequence[dict]) -> list[dict]:
+    """One row per (budget, arm) from the per-episode records, with the paired difference to exact."""
+    rows = []
+    budgets = sorted({r["budget"] for r in records}, key=lambda b: (isinstance(b, str), b))
+    for b in budgets:
+        by = {arm: sorted((r for r in records if r["budget"] == b and r["arm"] == arm), key=lambda r: r["episode"])
+              for arm in ("exact", "amortised")}
+        for arm, recs in by.items():
+            if not recs:
+                continue
+            m, se = _mean_se([r["discounted_return"] for r in recs])
+            steps = sum(r["steps"] for r in recs)
+            row = {"budget": b, "budget_kind": recs[0].get("budget_kind"), "arm": arm, "episodes": len(recs), "adr": m, "adr_se": se,
+                   "steps_mean": steps / len(recs),
+                   "simulations_per_decision": sum(r["simulations"] for r in recs) / steps,
+                   "seconds_per_decision": sum(r["seconds"] for r in recs) / steps}
+            if arm == "amortised":
+                sims = sum(r["simulations"] for r in recs)
+                row["net_us_per_simulation"] = 1e6 * sum(r["leaf_seconds"] for r in recs) / sims
+                row["efe_us_per_simulation"] = 1e6 * sum(r["g1_seconds"] for r in recs) / sims
+                row["search_us_per_simulation"] = 1e6 * sum(r["seconds"] for r in recs) / sims
+                ex = {r["episode"]: r for r in by["exact"]}
+                pairs = [(ex[r["episode"]]["discounted_return"], r["discounted_return"]) for r in recs
+                         if r["episode"] in ex]
+                if pairs:
+                    row["paired_minus_exact"] = _paired(*zip(*pairs))
+            rows.append(row)
+    return rows
+
+
+def leaf_table(rows: Sequence[dict]) -> str:
+    out = ["| budget / decision | leaf | N | ADR ± s.e. | amortised − exact (paired) ± s.e. | simulations / decision | "
+           "s / decision | network µs / sim | EFE µs / sim |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pd = r.get("paired_minus_exact")
+        b = f"{r['budget']} s" if r.get("budget_kind") == "seconds" else f"{r['budget']} simulations"
+        out.append(f"| {b} | {r['arm']} | {r['episodes']} | {r['adr']:.2f} ± {r['adr_se']:.2f} | "
+                   + (f"{pd['mean']:+.2f} ± {pd['se']:.2f}" if pd else "") + f" | {r['simulations_per_decision']:.0f} | "
+                   f"{r['seconds_per_decision']:.3f} | " + (f"{r['net_us_per_simulation']:.1f}" if "net_us_per_simulation" in r else "")
+                   + " | " + (f"{r['efe_us_per_simulation']:.1f}" if "efe_us_per_simulation" in r else "") + " |")
+    return "\n".join(out)
+
+
+def leaf_plot(rows: Sequence[dict], path: str, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for arm, c in (("exact", "tab:blue"), ("amortised", "tab:orange")):
+        rs = [r for r in rows if r["arm"] == arm and not isinstance(r["budget"], str)]
+        if rs:
+            ax.errorbar([r["seconds_per_decision"] for r in rs], [r["adr"] for r in rs],
+                        yerr=[r["adr_se"] for r in rs], marker="o", capsize=3, color=c,
+                        label=f"{arm} leaf" + (" (horizon rule)" if arm == "exact" else " (learned V)"))
+    ax.set_xscale("log")
+    ax.set_xlabel("wall seconds per decision (measured)")
+    ax.set_ylabel("ADR (mean ± s.e.)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def leaf_main(argv: Sequence[str]) -> int:
+    """``python -m benchmarks.amortised leaf --problem P --checkpoint PATH --seconds 0.05,0.1,0.25,1 ...``.
+
+    For every per-decision wall budget (in the order given) and every episode ``i`` (env seed ``--seed + i``;
+    with ``--random-layouts`` a RockSample layout ``--layout-seed + i``, never one the network was trained
+    on: the training layouts are checked), the exact-leaf and the learned-leaf searches play the same
+    episode back to back, alternating which goes first, in this one process, so load hits both alike.
+    Every episode is one JSONL line (``--jsonl``); the table, a PNG and the summary go to stdout/--png/--out.
+    ``--sims N`` instead runs fixed simulation budgets (the sanity rows)."""
+    from torchact.amortised import load_leaf_checkpoint
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--problem", default="rocksample")
+    known, _ = pre.parse_known_args(argv)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.amortised leaf", description=leaf_main.__doc__.splitlines()[0])
+    p.add_argument("--problem", default="rocksample")
+    p.add_argument("--checkpoint", required=True, help="leaf checkpoint (python -m train.amortised --target leaf)")
+    p.add_argument("--seconds", default=None, help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
+    p.add_argument("--sims", default=None, help="or: simulations per decision, comma-separated")
+    p.add_argument("--exact-only", default="", help="budgets (of --seconds/--sims) run for the exact leaf only")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--random-layouts", action="store_true", help="rocksample: layout seed --layout-seed + i")
+    p.add_argument("--layout-seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--epsilon", type=float, default=None)
+    p.add_argument("--greedy", action="store_true", help="act on argmin Q (default: the problem's rule)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--jsonl", required=True, help="per-episode records (appended)")
+    p.add_argument("--out", default=None, help="summary JSON")
+    p.add_argument("--png", default=None)
+    p.add_argument("--quiet", action="store_true")
+    add_problem_options(p, known.problem)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
+    if (args.seconds is None) == (args.sims is None):
+        p.error("give one of --seconds or --sims")
+    kind = "seconds" if args.seconds else "simulations"
+    budgets = [float(x) if kind == "seconds" else int(x) for x in (args.seconds or args.sims).split(",") if x]
+    exact_only = {float(x) if kind == "seconds" else int(x) for x in args.exact_only.split(",") if x}
+
+    def make_problem(i: int):
+        if args.random_layouts:
+            return problem_registry.make(args.problem, **{**popts, "layout": "random", "layout_seed": args.layout_seed + i})
+        return problem_registry.make(args.problem, **popts)
+
+    try:
+        base = make_problem(0)
+        kw = {k: v for k, v in base.defaults.items() if k in SearchConfig.__dataclass_fields__}
+        kw.update(search="sophisticated", seconds=None)
+        if args.epsilon is not None:
+            kw["epsilon"] = args.epsilon
+        if args.greedy:
+            kw["greedy"] = True
+        base_cfg = SearchConfig(**kw)
+        leaf = load_leaf_checkpoint(args.checkpoint, base, config=base_cfg)
+    except (ValueError, TypeError) as e:
+        p.error(str(e))
+    trained = (leaf.meta.get("data") or {}).get("layout_seeds")
+    if args.random_layouts and trained:
+        lo, hi = trained
+        overlap = [args.layout_seed + i for i in range(args.episodes) if lo <= args.layout_seed + i <= hi]
+        if overlap:
+            p.error(f"layout seeds {overlap} were used in training ({lo}..{hi}): choose --layout-seed outside")
+    max_steps = args.max_steps or base.max_steps
+    Path(args.jsonl).parent.mkdir(parents=True, exist_ok=True)
+    records = []
+    t0 = time.perf_counter()
+    with open(args.jsonl, "a") as fh:
+        for b in budgets:
+            cfg = dataclasses.replace(base_cfg, seconds=b if kind == "seconds" else None,
+                                      simulations=None if kind == "seconds" else b)
+            for i in range(args.episodes):
+                problem = make_problem(i)
+                arms = [("exact", ExactEFE())]
+                if b not in exact_only:
+                    arms.append(("amortised", leaf.for_problem(problem)))
+                if i % 2:
+                    arms.reverse()
+                for arm, ev in arms:
+                    if arm == "amortised":
+                        ev.reset_timing()
+                    planner = make_planner("act", problem, cfg, ev)
+                    rec = run_episode(problem.env, problem.model, planner, seed=args.seed + i, max_steps=max_steps).to_dict()
+                    row = {"budget": b, "budget_kind": kind, "arm": arm, "episode": i, "seed": args.seed + i,
+                           "layout_seed": args.layout_seed + i if args.random_layouts else None,
+                           **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")}}
+                    if arm == "amortised":
+                        row.update({k: ev.timing[k] for k in ("leaf_seconds", "leaf_calls", "leaf_rows", "g1_seconds")})
+                    fh.write(json.dumps(row) + "\n")
+                    fh.flush()
+                    records.append(row)
+                if not args.quiet:
+                    print(f"budget {b} episode {i}: " + ", ".join(f"{r['arm']} {r['discounted_return']:.2f}"
+                                                                 for r in records[-len(arms):]), file=sys.stderr)
+    rows = leaf_rows(records)
+    print(leaf_table(rows))
+    rec = {"problem": args.problem, "params": popts, "random_layouts": args.random_layouts,
+           "layout_seeds": [args.layout_seed, args.layout_seed + args.episodes - 1] if args.random_layouts else None,
+           "checkpoint": args.checkpoint, "training": leaf.meta.get("training"), "data": leaf.meta.get("data"),
+           "config": dataclasses.asdict(base_cfg), "episodes": args.episodes, "seed": args.seed,
+           "threads": torch.get_num_threads(), "jsonl": args.jsonl, "wall_seconds": time.perf_counter() - t0,
+           "rows": rows}
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(rec, indent=1, default=str) + "\n")
+    if args.png:
+        leaf_plot(rows, args.png, f"{args.problem} {popts if not args.random_layouts else '(random layouts)'}")
+    return 0
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["leaf"]:
+        return leaf_main(argv[1:])
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--problem", default="tmaze")
     known, _ = pre.parse_known_args(argv)
