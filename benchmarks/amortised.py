@@ -198,7 +198,7 @@ def leaf_main(argv: Sequence[str]) -> int:
     """``python -m benchmarks.amortised leaf --problem P --checkpoint PATH --seconds 0.05,0.1,0.25,1 ...``.
 
     For every per-decision wall budget (in the order given) and every episode ``i`` (env seed ``--seed + i``;
-    with ``--random-layouts`` a RockSample layout ``--layout-seed + i``, never one the network was trained
+    with ``--random-layouts`` a RockSample layout ``--first-layout + i``, never one the network was trained
     on: the training layouts are checked), the exact-leaf and the learned-leaf searches play the same
     episode back to back, alternating which goes first, in this one process, so load hits both alike.
     Every episode is one JSONL line (``--jsonl``); the table, a PNG and the summary go to stdout/--png/--out.
@@ -214,10 +214,11 @@ def leaf_main(argv: Sequence[str]) -> int:
     p.add_argument("--seconds", default=None, help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
     p.add_argument("--sims", default=None, help="or: simulations per decision, comma-separated")
     p.add_argument("--exact-only", default="", help="budgets (of --seconds/--sims) run for the exact leaf only")
+    p.add_argument("--amortised-only", default="", help="budgets run for the learned leaf only")
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--random-layouts", action="store_true", help="rocksample: layout seed --layout-seed + i")
-    p.add_argument("--layout-seed", type=int, default=0)
+    p.add_argument("--random-layouts", action="store_true", help="rocksample: layout seed --first-layout + i")
+    p.add_argument("--first-layout", type=int, default=0, help="with --random-layouts: episode i's layout seed is this + i")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--epsilon", type=float, default=None)
     p.add_argument("--greedy", action="store_true", help="act on argmin Q (default: the problem's rule)")
@@ -235,10 +236,11 @@ def leaf_main(argv: Sequence[str]) -> int:
     kind = "seconds" if args.seconds else "simulations"
     budgets = [float(x) if kind == "seconds" else int(x) for x in (args.seconds or args.sims).split(",") if x]
     exact_only = {float(x) if kind == "seconds" else int(x) for x in args.exact_only.split(",") if x}
+    amortised_only = {float(x) if kind == "seconds" else int(x) for x in args.amortised_only.split(",") if x}
 
     def make_problem(i: int):
         if args.random_layouts:
-            return problem_registry.make(args.problem, **{**popts, "layout": "random", "layout_seed": args.layout_seed + i})
+            return problem_registry.make(args.problem, **{**popts, "layout": "random", "layout_seed": args.first_layout + i})
         return problem_registry.make(args.problem, **popts)
 
     try:
@@ -256,9 +258,9 @@ def leaf_main(argv: Sequence[str]) -> int:
     trained = (leaf.meta.get("data") or {}).get("layout_seeds")
     if args.random_layouts and trained:
         lo, hi = trained
-        overlap = [args.layout_seed + i for i in range(args.episodes) if lo <= args.layout_seed + i <= hi]
+        overlap = [args.first_layout + i for i in range(args.episodes) if lo <= args.first_layout + i <= hi]
         if overlap:
-            p.error(f"layout seeds {overlap} were used in training ({lo}..{hi}): choose --layout-seed outside")
+            p.error(f"layout seeds {overlap} were used in training ({lo}..{hi}): choose --first-layout outside")
     max_steps = args.max_steps or base.max_steps
     Path(args.jsonl).parent.mkdir(parents=True, exist_ok=True)
     records = []
@@ -269,7 +271,7 @@ def leaf_main(argv: Sequence[str]) -> int:
                                       simulations=None if kind == "seconds" else b)
             for i in range(args.episodes):
                 problem = make_problem(i)
-                arms = [("exact", ExactEFE())]
+                arms = [] if b in amortised_only else [("exact", ExactEFE())]
                 if b not in exact_only:
                     arms.append(("amortised", leaf.for_problem(problem)))
                 if i % 2:
@@ -280,7 +282,7 @@ def leaf_main(argv: Sequence[str]) -> int:
                     planner = make_planner("act", problem, cfg, ev)
                     rec = run_episode(problem.env, problem.model, planner, seed=args.seed + i, max_steps=max_steps).to_dict()
                     row = {"budget": b, "budget_kind": kind, "arm": arm, "episode": i, "seed": args.seed + i,
-                           "layout_seed": args.layout_seed + i if args.random_layouts else None,
+                           "layout_seed": args.first_layout + i if args.random_layouts else None,
                            **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")}}
                     if arm == "amortised":
                         row.update({k: ev.timing[k] for k in ("leaf_seconds", "leaf_calls", "leaf_rows", "g1_seconds")})
@@ -293,7 +295,7 @@ def leaf_main(argv: Sequence[str]) -> int:
     rows = leaf_rows(records)
     print(leaf_table(rows))
     rec = {"problem": args.problem, "params": popts, "random_layouts": args.random_layouts,
-           "layout_seeds": [args.layout_seed, args.layout_seed + args.episodes - 1] if args.random_layouts else None,
+           "layout_seeds": [args.first_layout, args.first_layout + args.episodes - 1] if args.random_layouts else None,
            "checkpoint": args.checkpoint, "training": leaf.meta.get("training"), "data": leaf.meta.get("data"),
            "config": dataclasses.asdict(base_cfg), "episodes": args.episodes, "seed": args.seed,
            "threads": torch.get_num_threads(), "jsonl": args.jsonl, "wall_seconds": time.perf_counter() - t0,

@@ -457,6 +457,18 @@ class RockFeatures:
         self.n, self.k, self.factorised, self.max_depth = int(n), int(k), bool(factorised), int(max_depth)
         self.rx = torch.tensor([float(r[0]) for r in rocks])
         self.ry = torch.tensor([float(r[1]) for r in rocks])
+        # per state of the position (factorised) or joint (unfactorised) factor: [x / n, y / n, exit, good bits]
+        cells, Q = n * n, 1 << k
+        S = cells + 1 if factorised else cells * Q + 1
+        s = torch.arange(S)
+        pos = s if factorised else torch.where(s < cells * Q, s // Q, torch.full_like(s, cells))
+        inside = pos < cells
+        cols = [torch.where(inside, pos % n, 0).float() / n, torch.where(inside, pos // n, 0).float() / n,
+                (~inside).float()]
+        if not factorised:
+            q = torch.where(s < cells * Q, s % Q, torch.zeros_like(s))
+            cols += [((q >> (k - 1 - i)) & 1).float() for i in range(k)]   # rock i's bit (_bit's order)
+        self.table = torch.stack(cols, 1)                                     # [S, 3 (+ k)]
 
     @classmethod
     def for_problem(cls, problem: Any, max_depth: int) -> "RockFeatures":
@@ -471,29 +483,19 @@ class RockFeatures:
         return 4 + self.max_depth + 2
 
     def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        n, k, cells = self.n, self.k, self.n * self.n
-        s, v = belief.idx[0], belief.val[0]
-        if s is None:  # stored dense
-            s = torch.arange(v.shape[1]).expand_as(v)
+        s, v = belief.idx[0], belief.val[0].to(torch.float32)
+        # expectations under the belief of the per-state table: one gather and one contraction
+        m = torch.einsum("mk,mkc->mc", v, self.table[s]) if s is not None else v @ self.table   # [M, 3 (+ k)]
+        ex, ey, p_exit = m[:, 0], m[:, 1], m[:, 2]
         if self.factorised:
-            good = torch.stack([belief.val[1 + i][:, 1] for i in range(k)], 1).to(torch.float32)   # [M, k]
-            pos = s
+            good = torch.stack([belief.val[1 + i][:, 1] for i in range(self.k)], 1).to(torch.float32)   # [M, k]
         else:
-            Q = 1 << k
-            pos = torch.where(s < cells * Q, s // Q, torch.full_like(s, cells))
-            q = torch.where(s < cells * Q, s % Q, torch.zeros_like(s))
-            bits = (q.unsqueeze(2) >> (k - 1 - torch.arange(k))) & 1               # [M, K, k] (_bit's order)
-            good = (v.unsqueeze(2) * bits).sum(1).to(torch.float32)
-        v = v.to(torch.float32)
-        inside = pos < cells
-        p_exit = (v * ~inside).sum(1)
-        ex = (v * torch.where(inside, pos % n, 0).float()).sum(1)
-        ey = (v * torch.where(inside, pos // n, 0).float()).sum(1)
-        dx = (self.rx.unsqueeze(0) - ex.unsqueeze(1)) / n                          # [M, k]
-        dy = (self.ry.unsqueeze(0) - ey.unsqueeze(1)) / n
+            good = m[:, 3:]
+        dx = self.rx / self.n - ex.unsqueeze(1)                                    # [M, k]
+        dy = self.ry / self.n - ey.unsqueeze(1)
         dist = (dx.abs() + dy.abs()) / 2
-        rock = torch.stack([good, dx, dy, dist, (dist < 1e-6).float()], 2)          # [M, k, 5]
-        glob = torch.cat([torch.stack([ex / n, ey / n, p_exit, (n - ex) / n], 1),
+        rock = torch.stack([good, dx, dy, dist, (dist < 1e-4).float()], 2)          # [M, k, 5] (cells are 1 / 2n apart)
+        glob = torch.cat([ex.unsqueeze(1), ey.unsqueeze(1), p_exit.unsqueeze(1), (1 - ex).unsqueeze(1),
                           _remaining_block(remaining, self.max_depth)], 1)
         return glob, rock
 
@@ -650,7 +652,7 @@ class AmortisedLeaf:
         t0 = time.perf_counter()
         dmax = self.config["max_depth"]
         r = (dmax - depth.long()).clamp(0, dmax)
-        with torch.inference_mode():
+        with torch.no_grad():
             y = self.net(*self.features(belief, r)).to(torch.float64)
         v = y * self.h[dmax - r]
         tm = self.timing
