@@ -158,3 +158,31 @@ def test_train_cli_leaf_target(tmp_path):
     assert meta["search"]["max_depth"] == 4 and meta["search"]["delta"] == 0.9
     assert meta["identity"]["tables_sha256"] and not meta["layout_free"]
     assert meta["data"]["labels"] == "exhaustive" and meta["training"]["examples"] > 0
+
+
+def test_rocksample_random_layouts_network_serves_unseen_layouts_and_refuses_others(tmp_path):
+    out = tmp_path / "rs.pt"
+    args = ["--problem", "rocksample", "--n", "4", "--k", "2", "--layout", "random", "--heuristic", "--target", "leaf", "--labels",
+            "search", "--label-sims", "30", "--sims", "20", "--episodes", "3", "--max-steps", "3",
+            "--per-decision", "2", "--epochs", "3", "--hidden", "8", "--quiet"]
+    assert train_main(args + ["--random-layouts", "--out", str(out)]) == 0
+    ev = load_leaf_checkpoint(out, problems.make("rocksample", n=4, k=2, heuristic=True, layout="random",
+                                                 layout_seed=1000))
+    assert ev.meta["layout_free"] and ev.meta["data"]["layout_seeds"] == [1000, 1002]
+    unseen = problems.make("rocksample", n=4, k=2, heuristic=True, layout="random", layout_seed=7)
+    cfg = SearchConfig(**{**{k: v for k, v in unseen.defaults.items() if k in SearchConfig.__dataclass_fields__},
+                          "search": "sophisticated", "simulations": 40})
+    ev.check_search(cfg)
+    e7 = ev.for_problem(unseen)
+    res = search(unseen.model, unseen.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0),
+                 evaluator=e7, prior=unseen.prior)
+    assert e7.timing["leaf_calls"] >= 1 and res.stats["simulations"] == 40
+    with pytest.raises(CheckpointError, match="heuristic prior"):
+        ev.for_problem(problems.make("rocksample", n=4, k=2, layout="random", layout_seed=7))
+    with pytest.raises(CheckpointError, match="factors"):
+        ev.for_problem(problems.make("rocksample", n=4, k=3, heuristic=True, layout="random", layout_seed=7))
+    # trained on one layout only: another layout is refused
+    one = tmp_path / "one.pt"
+    assert train_main(args + ["--layout-seed", "5", "--out", str(one)]) == 0
+    with pytest.raises(CheckpointError, match="tables differ"):
+        load_leaf_checkpoint(one, unseen)
