@@ -144,6 +144,25 @@ class _Exploring:
         return res
 
 
+def _play_episodes(episodes: int, desc: str, progress: bool, episode: Callable[[int], tuple]) -> None:
+    """For each ``ep``, ``episode(ep)`` returns ``(problem, planner, keep, seed, explore, max_steps)`` and one
+    episode is played with ``planner`` wrapped by :class:`_Exploring` (``keep`` sees every decision's
+    result); a tqdm bar whose postfix ``keep`` may set through ``_play_episodes.note``."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=episodes, desc=desc, unit="episode")
+    _play_episodes.note = (lambda **kw: bar.set_postfix(**kw)) if bar is not None else (lambda **kw: None)
+    for ep in range(episodes):
+        problem, planner, keep, seed, explore, max_steps = episode(ep)
+        run_episode(problem.env, problem.model, _Exploring(planner, explore, keep), seed=seed,
+                    max_steps=max_steps or problem.max_steps)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+
+
 def generate(problem, config: SearchConfig, *, episodes: int, seed: int = 0, horizon: Optional[int] = 4,
              n_min: int = 4, explore: float = 0.0, max_steps: Optional[int] = None, progress: bool = True) -> NodeData:
     """Examples from ``episodes`` exact-AcT episodes (episode ``i`` uses seed ``seed + i``), with tqdm."""
@@ -152,23 +171,16 @@ def generate(problem, config: SearchConfig, *, episodes: int, seed: int = 0, hor
     layout = FeatureLayout.for_model(problem.model, config.max_depth)
     planner = ActPlanner(problem.model, config, evaluator=ExactEFE(), prior=problem.prior)
     parts: list[NodeData] = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=episodes, desc=f"data {problem.name}", unit="episode")
-    for ep in range(episodes):
-        def keep(res: SearchResult, ep=ep) -> None:
+
+    def episode(ep: int) -> tuple:
+        def keep(res: SearchResult) -> None:
             d = tree_examples(res.tree, layout, config.delta, n_min, ep, horizon)
             if d is not None:
                 parts.append(d)
-            if bar is not None:
-                bar.set_postfix(nodes=sum(len(p) for p in parts))
-        run_episode(problem.env, problem.model, _Exploring(planner, explore, keep), seed=seed + ep,
-                    max_steps=max_steps or problem.max_steps)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+            _play_episodes.note(nodes=sum(len(p) for p in parts))
+        return problem, planner, keep, seed + ep, explore, max_steps
+
+    _play_episodes(episodes, f"data {problem.name}", progress, episode)
     return NodeData.concat(parts)
 
 
@@ -257,17 +269,14 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
     parts: list[LeafData] = []
     pool: list = []  # earlier leaf beliefs (for mix)
     cache: dict = {}  # (episode's problem, belief, r) -> V: the T-maze meets the same few beliefs again and again
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=episodes, desc="leaf data", unit="episode")
-    for ep in range(episodes):
+
+    def episode(ep: int) -> tuple:
         problem = make_problem(ep)
         feats = leaf_features_for(problem, dmax)
         gen = torch.Generator().manual_seed(seed + ep)
         planner = ActPlanner(problem.model, config, evaluator=ExactEFE(), prior=problem.prior)
 
-        def keep(res: SearchResult, problem=problem, feats=feats, gen=gen, ep=ep) -> None:
+        def keep(res: SearchResult) -> None:
             t = res.tree
             n = t.num_nodes
             ok = (~t.terminal[:n]) & (t.n_edges[:n] == 0) & (t.depth[:n] > 0)
@@ -302,15 +311,11 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
             V = torch.tensor(V, dtype=torch.float64)
             parts.append(LeafData(glob, rock, r, V, (V / h[dmax - r]).to(torch.float32),
                                   torch.full((pick.numel(),), ep, dtype=torch.int64)))
-            if bar is not None:
-                bar.set_postfix(leaves=sum(len(p) for p in parts))
+            _play_episodes.note(leaves=sum(len(p) for p in parts))
 
-        run_episode(problem.env, problem.model, _Exploring(planner, explore, keep), seed=seed + ep,
-                    max_steps=max_steps or problem.max_steps)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+        return problem, planner, keep, seed + ep, explore, max_steps
+
+    _play_episodes(episodes, "leaf data", progress, episode)
     data = LeafData.concat(parts)
     if split == "belief":  # one group per distinct (features) row: held-out beliefs are never seen in training
         key = data.glob if data.rock is None else torch.cat([data.glob, data.rock.flatten(1)], 1)
