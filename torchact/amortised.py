@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence, Union
@@ -618,7 +619,6 @@ class AmortisedLeaf:
 
     def __call__(self, model: GenerativeModel, parent: Belief, actions: torch.Tensor, child: Belief,
                  depth: torch.Tensor) -> torch.Tensor:
-        import time
         t0 = time.perf_counter()
         g = efe(model, parent, actions, child).to(torch.float64)
         tm = self.timing
@@ -648,7 +648,6 @@ class AmortisedLeaf:
         if self.h is None:
             raise CheckpointError(f"checkpoint {self.path!r}: the leaf value is not bound to a search config; "
                                   f"call .check_search(config) first (the runner does)")
-        import time
         t0 = time.perf_counter()
         dmax = self.config["max_depth"]
         r = (dmax - depth.long()).clamp(0, dmax)
