@@ -31,22 +31,15 @@ from torchact.evaluators import ExactEFE
 from torchact.planners import make_planner
 from torchact.run import summarise
 from torchact.search import SearchConfig
-from train.amortised import add_problem_options
+from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 
 __all__ = ["main", "compare"]
 
 
 def _config(problem, args, **over) -> SearchConfig:
-    kw = {k: v for k, v in problem.defaults.items() if k in SearchConfig.__dataclass_fields__}
-    kw["search"] = "paper"  # the evidence of docs/amortised.md was measured with the paper's search
-    for k in ("batch", "root_action", "kappa", "epsilon"):
-        v = getattr(args, k.replace("-", "_"), None)
-        if v is not None:
-            kw[k] = v
-    if args.greedy:
-        kw["greedy"] = True
-    kw.update(over)
-    return SearchConfig(**kw)
+    """The search flags, then ``over``, then the problem's defaults; the paper search (the evidence of
+    docs/amortised.md was measured with it)."""
+    return dataclasses.replace(search_options(args), search="paper").resolve({**problem.defaults, **over})
 
 
 def _play(problem, config: SearchConfig, evaluator, seed: int, max_steps: int, planner: str) -> dict:
@@ -220,17 +213,16 @@ def leaf_main(argv: Sequence[str]) -> int:
     p.add_argument("--random-layouts", action="store_true", help="rocksample: layout seed --first-layout + i")
     p.add_argument("--first-layout", type=int, default=0, help="with --random-layouts: episode i's layout seed is this + i")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--epsilon", type=float, default=None)
-    p.add_argument("--greedy", action="store_true", help="act on argmin Q (default: the problem's rule)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--jsonl", required=True, help="per-episode records (appended)")
     p.add_argument("--out", default=None, help="summary JSON")
     p.add_argument("--png", default=None)
     p.add_argument("--quiet", action="store_true")
-    add_problem_options(p, known.problem)
+    add_search_flags(p, ("epsilon", "greedy"))
+    add_problem_flags(p, known.problem)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
+    popts = problem_options(args)
     if (args.seconds is None) == (args.sims is None):
         p.error("give one of --seconds or --sims")
     kind = "seconds" if args.seconds else "simulations"
@@ -245,13 +237,8 @@ def leaf_main(argv: Sequence[str]) -> int:
 
     try:
         base = make_problem(0)
-        kw = {k: v for k, v in base.defaults.items() if k in SearchConfig.__dataclass_fields__}
-        kw.update(search="sophisticated", seconds=None)
-        if args.epsilon is not None:
-            kw["epsilon"] = args.epsilon
-        if args.greedy:
-            kw["greedy"] = True
-        base_cfg = SearchConfig(**kw)
+        base_cfg = dataclasses.replace(search_options(args), search="sophisticated").resolve(
+            {**base.defaults, "seconds": None})
         leaf = load_leaf_checkpoint(args.checkpoint, base, config=base_cfg)
     except (ValueError, TypeError) as e:
         p.error(str(e))
@@ -328,19 +315,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--planner", default="act")
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--root-action", choices=("efe", "visits"), default=None)
-    p.add_argument("--kappa", type=float, default=None)
-    p.add_argument("--epsilon", type=float, default=None)
-    p.add_argument("--greedy", action="store_true")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="JSON output file")
     p.add_argument("--quiet", action="store_true")
-    add_problem_options(p, known.problem)
+    add_search_flags(p, ("batch", "root_action", "kappa", "epsilon", "greedy"))
+    add_problem_flags(p, known.problem)
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
+    popts = problem_options(args)
     try:
         problem = problem_registry.make(args.problem, **popts)
         ints = lambda x: [int(b) for b in x.split(",") if b]  # noqa: E731

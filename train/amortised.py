@@ -14,6 +14,7 @@ Example: ``python -m train.amortised --problem tmaze --episodes 40 --sims 200 --
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -27,11 +28,12 @@ import torch
 import problems as problem_registry
 from torchact.amortised import TARGETS, ValueNet, save_checkpoint
 from torchact.config import check_search_budget
+from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 from torchact.search import SearchConfig
 
 from .data import NodeData, generate
 
-__all__ = ["fit", "split", "main", "build_parser", "add_problem_options"]
+__all__ = ["fit", "split", "main", "build_parser", "search_config"]
 
 
 def split(data: NodeData, holdout: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -185,11 +187,6 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     d.add_argument("--episodes", type=int, default=20, help="episodes of data (default 20)")
     d.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i (default 1000, apart from "
                                                           "the benchmarks' 0..)")
-    d.add_argument("--sims", type=int, default=None, help="simulations per decision (default: the problem's)")
-    d.add_argument("--batch", type=int, default=None, help="K walkers per iteration (default: the problem's)")
-    d.add_argument("--delta", type=float, default=None, help="discount (default: the problem's)")
-    d.add_argument("--epsilon", type=float, default=None, help="discount horizon (default: the problem's)")
-    d.add_argument("--root-action", choices=("efe", "visits"), default=None, help="root rule while acting")
     d.add_argument("--horizon", type=int, default=4,
                    help="h: the target is the mean of the first h backups through a node, so one evaluation "
                         "stands for h exact simulations (default 4); 0: the final running mean of nodes with "
@@ -232,37 +229,17 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     o.add_argument("--logdir", default=None, help="TensorBoard directory (default runs/amortised/NAME__seed__time)")
     o.add_argument("--threads", type=int, default=None)
     o.add_argument("--quiet", action="store_true")
-    add_problem_options(p, problem)
+    add_search_flags(p, ("sims", "batch", "delta", "epsilon", "root_action"),
+                     title="data search (default: the problem's)")
+    add_problem_flags(p, problem)
     return p
 
 
-def add_problem_options(p: argparse.ArgumentParser, problem: str) -> None:
-    """The problem's own options as ``--name`` flags (dest ``p_name``), as ``python -m torchact.run`` has them."""
-    try:
-        spec = problem_registry.spec(problem)
-    except problem_registry.UnknownProblem:
-        return
-    pg = p.add_argument_group(f"{problem} options")
-    for opt in spec.options:
-        flag = "--" + opt.name.replace("_", "-")
-        if opt.type is bool:
-            pg.add_argument(flag, dest=f"p_{opt.name}", action=argparse.BooleanOptionalAction, default=opt.default)
-        else:
-            pg.add_argument(flag, dest=f"p_{opt.name}", type=opt.type, default=opt.default, choices=opt.choices,
-                            help=f"{opt.help} (default {opt.default})")
-
-
 def search_config(problem, args) -> SearchConfig:
-    kw = {k: v for k, v in problem.defaults.items() if k in SearchConfig.__dataclass_fields__}
-    for k, v in (("simulations", args.sims), ("batch", args.batch), ("delta", args.delta),
-                 ("epsilon", args.epsilon), ("root_action", args.root_action)):
-        if v is not None:
-            kw[k] = v
-    kw["seconds"] = None
-    kw["backup"] = "mean"
-    kw["search"] = "paper"  # the targets are backups through the paper search's tree (train/data.py)
-    kw.setdefault("simulations", 200)
-    return SearchConfig(**kw)
+    """The data searches' config: the search flags, then the problem's defaults (200 simulations where it has
+    none); the paper search with the mean backup, whose tree the node targets are read from (train/data.py)."""
+    opts = dataclasses.replace(search_options(args), backup="mean", search="paper")
+    return opts.resolve({"simulations": 200, **problem.defaults, "seconds": None})
 
 
 def _load_data(parser: argparse.ArgumentParser, path: str) -> NodeData:
@@ -290,7 +267,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.error(str(e))
     if args.threads:
         torch.set_num_threads(args.threads)
-    popts = {k[2:]: v for k, v in vars(args).items() if k.startswith("p_")}
+    popts = problem_options(args)
     for name in ("episodes", "epochs", "batch_size", "embed"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
