@@ -197,3 +197,25 @@ def test_runs_on_every_problem():
         pl = make_planner("pomcp", prob, SearchConfig(simulations=20))
         res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
         assert 0 <= res.action < prob.model.num_actions, name
+
+
+def test_pomcp_particles_in_the_agent_loop():
+    """--planner pomcp-particles: the agent loop drives the planner's own filter (reset on the first belief,
+    observe after every step), Tiger still listens before opening, and its filter tracks the exact belief."""
+    from torchact.agent import run_episode
+    prob = tiger()
+    planner = make_planner("pomcp-particles", prob, SearchConfig(simulations=300, delta=0.95))
+    assert planner.own_belief and not make_planner("pomcp", prob, SearchConfig(simulations=10)).own_belief
+    listened_first = 0
+    for seed in range(20):
+        rec = run_episode(prob.env, prob.model, planner, seed=seed, max_steps=2)
+        first_open = next((t for t, a in enumerate(rec.actions) if a != "listen"), len(rec.actions))
+        listened_first += first_open >= 1
+        if rec.actions == ["listen", "listen"]:  # two listens: the filter's P(tiger-left) against the exact one
+            b = prob.model.initial_belief()
+            for o in rec.observations[1:]:
+                b = perceive(prob.model, b, LISTEN, o)
+            p_left = float(b.dense(prob.model.sizes)[0][0, 0])
+            p_hat = planner.particles.count(0) / len(planner.particles)
+            assert abs(p_hat - p_left) < 4 * math.sqrt(p_left * (1 - p_left) / len(planner.particles)) + 0.02
+    assert listened_first >= 18

@@ -120,6 +120,9 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
     obs, belief = first_belief(env, model, seed)
     rec = EpisodeRecord(seed=int(seed), discount=float(getattr(env, "discount", 1.0)))
     rec.observations.append(_plain(obs))
+    own_belief = bool(getattr(planner, "own_belief", False))  # a planner with a belief of its own (types.Planner)
+    if own_belief:
+        planner.reset(int(seed), belief)
     for t in range(max_steps):
         if bool(is_terminal(model, belief)[0]):
             break
@@ -140,5 +143,7 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
             rec.done = True
             break
         belief = perceive(model, belief, res.action, step.observation)  # eq. (5), t > 1
+        if own_belief:
+            planner.observe(res.action, step.observation)
     rec.info = dict(env.info())
     return rec

@@ -22,7 +22,8 @@ _REGISTRY: dict[str, Callable] = {}
 #: planners registered with ``progress=True``
 _PROGRESS: set[str] = set()
 #: planners that live in their own module, imported on first use
-_LAZY: dict[str, str] = {"uct": "torchact.uct", "uct-discounted": "torchact.uct", "pomcp": "torchact.pomcp"}
+_LAZY: dict[str, str] = {"uct": "torchact.uct", "uct-discounted": "torchact.uct", "pomcp": "torchact.pomcp",
+                       "pomcp-particles": "torchact.pomcp"}
 
 
 @runtime_checkable

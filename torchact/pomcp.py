@@ -45,6 +45,7 @@ import bisect
 import math
 import random
 import time
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Literal, Optional, Sequence
 
@@ -585,10 +586,16 @@ class POMCPPlanner:
         self.particles: Optional[list] = None
 
     # the planner's own belief (root="particles") ------------------------------------------------------
-    def reset(self, seed: int) -> None:
-        """Start an episode: the particle set drawn from ``D``."""
+    @property
+    def own_belief(self) -> bool:
+        """Whether the agent loop must drive :meth:`reset` / :meth:`observe` (``root="particles"``)."""
+        return self.config.root == "particles"
+
+    def reset(self, seed: int, belief: Optional[Belief] = None) -> None:
+        """Start an episode: the particle set drawn from ``belief`` (the agent's first belief, after the first
+        observation; each factor from its marginal), or from ``D``."""
         self.rng = random.Random(seed)
-        sample = _RootSampler(self.model, self.model.initial_belief())
+        sample = _RootSampler(self.model, self.model.initial_belief() if belief is None else belief)
         self.particles = [self.sim.flat(sample(self.rng.random)) for _ in range(self.config.particles)]
 
     def observe(self, action: int, observation: Sequence[Optional[int]]) -> str:
@@ -622,3 +629,10 @@ def _pomcp(problem, config: SearchConfig, evaluator=None):
     """POMCP on the agent's generative model: ``--sims``/``--seconds`` budget, ``c = kappa`` x the return range,
     discount ``delta``; rollouts follow the problem's heuristic prior where it has one (``--heuristic``)."""
     return POMCPPlanner(problem, POMCPConfig.from_search_config(config))
+
+
+@register_planner("pomcp-particles")
+def _pomcp_particles(problem, config: SearchConfig, evaluator=None):
+    """POMCP with its own belief, as Silver & Veness: root states from a particle filter that the agent loop
+    updates with each real action and observation (rejection sampling, importance resampling when it starves)."""
+    return POMCPPlanner(problem, dataclasses.replace(POMCPConfig.from_search_config(config), root="particles"))

@@ -75,6 +75,11 @@ class Environment(Protocol):
 
 class Planner(Protocol):
     """Anything that maps a belief to an action: ``plan(belief, generator=...)`` returns an object with
-    ``.action`` (int), ``.policy`` (``[U]`` distribution over root actions) and ``.stats`` (a dict)."""
+    ``.action`` (int), ``.policy`` (``[U]`` distribution over root actions) and ``.stats`` (a dict).
+
+    A planner that keeps a belief of its own (e.g. POMCP's particle filter, ``--planner pomcp-particles``)
+    says so with ``own_belief = True`` and has ``reset(seed, belief)`` and ``observe(action, observation)``: the agent loop calls ``reset`` at the
+    start of an episode with the first belief (after the first observation), then ``observe(action,
+    observation)`` after every step; ``plan`` still receives the exact belief, which such a planner may ignore."""
 
     def plan(self, belief: Belief, *, generator: torch.Generator) -> Any: ...
