@@ -69,7 +69,7 @@ def test_predictive_rows_follow_the_tree(rec):
     assert torch.allclose(rec.raster[16:24, 15], predictive_belief(model, res.tree, 2, br))
     # depth 1: the softmax(-G) mixture of the root's children = the root policy applied to their beliefs
     ch = res.tree.children[0]
-    mix = (res.policy.unsqueeze(1) * res.tree.bval[0][ch]).sum(0)
+    mix = (res.policy.unsqueeze(1) * res.tree.belief_val[0][ch]).sum(0)
     assert torch.allclose(rec.raster[8:16, 15], mix)
 
 

@@ -207,9 +207,9 @@ def test_tree_grows_past_its_capacity():
     t = res.tree
     n, cap = t.num_nodes, t.capacity
     fields = ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node", "G_delta",
-              "terminal", "prior", "n_allowed")
+              "terminal", "ln_heuristic", "n_allowed")
     before = {k: getattr(t, k)[:n].clone() for k in fields}
-    beliefs = [v[:n].clone() for v in t.bval]
+    beliefs = [v[:n].clone() for v in t.belief_val]
     t.ensure_capacity(cap + 1)  # one past: it doubles
     assert t.capacity == 2 * cap
     for k in fields:
@@ -217,13 +217,13 @@ def test_tree_grows_past_its_capacity():
         assert torch.equal(getattr(t, k)[:n], before[k]), k
     assert torch.equal(t.parent[cap:], torch.full((cap,), NO_PARENT))
     assert bool((t.children[cap:] == UNVISITED).all()) and bool((t.n_allowed[cap:] == m.num_actions).all())
-    assert all(torch.equal(v[:n], b) for v, b in zip(t.bval, beliefs))
+    assert all(torch.equal(v[:n], b) for v, b in zip(t.belief_val, beliefs))
     t.ensure_capacity(5 * cap)  # far past: exactly what is asked
     assert t.capacity == 5 * cap
     check_invariants(t, cfg)
     empty = Tree.empty(m, 8)
     empty.ensure_capacity(9)
-    assert empty.capacity == 16 and empty.bval[0].shape == (16, m.sizes[0])
+    assert empty.capacity == 16 and empty.belief_val[0].shape == (16, m.sizes[0])
 
 
 def test_heuristic_prior_orders_and_forbids():

@@ -45,15 +45,15 @@ def exploration_log_prior(child_visits, mask=None):
         return a - amax - np.log(np.exp(a - amax).sum(-1, keepdims=True))
 
 
-def selection_logits(value: np.ndarray, child_visits: np.ndarray, has: np.ndarray, ln_prior: np.ndarray, *,
+def selection_logits(value: np.ndarray, child_visits: np.ndarray, has: np.ndarray, ln_heuristic: np.ndarray, *,
                      kappa: float, gamma: float, ln_E: Optional[np.ndarray] = None) -> np.ndarray:
     """The selection logits ``[n, U]`` of eq. (5), second line (``-inf`` where no child exists).
 
     value: ``[n, U]`` the children's ``G`` (paper) or ``Q`` (sophisticated), lower is better;
     child_visits: ``[n, U]`` ``N(v')`` (1 where no child exists); has: ``[n, U]`` bool, the child exists;
-    ln_prior: ``[n, U]`` ``ln E_h`` (0 without a heuristic); ln_E: ``[U]`` ``ln E`` of the model or ``None``.
+    ln_heuristic: ``[n, U]`` ``ln E_h`` (0 without a heuristic); ln_E: ``[U]`` ``ln E`` of the model or ``None``.
     """
-    logits = -gamma * value + ln_prior                                    # -gamma G(v') [+ ln E_h]
+    logits = -gamma * value + ln_heuristic                                    # -gamma G(v') [+ ln E_h]
     if kappa:
         logits = logits + kappa * exploration_log_prior(child_visits, has)  # + kappa ln E(v')
     if ln_E is not None:

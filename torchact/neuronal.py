@@ -89,7 +89,7 @@ def predictive_belief(model: GenerativeModel, tree: Tree, depth: int, branch: to
         raise ValueError(f"depth must be >= 0, got {depth}")
     n = tree.num_nodes
     reach = reach_probabilities(tree, branch)
-    bel = tree.bval[0][:n]                                                # [n, S]
+    bel = tree.belief_val[0][:n]                                                # [n, S]
     d = tree.depth[:n]
     out = torch.zeros(S, dtype=torch.float64)
     at = (d == depth).nonzero().flatten()

@@ -283,7 +283,7 @@ def _walker_ranks(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return uniq, inv, rank
 
 
-def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_prior: np.ndarray, noise: np.ndarray,
+def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_heuristic: np.ndarray, noise: np.ndarray,
                       expand: str) -> tuple[np.ndarray, np.ndarray]:
     """EXPANSION's "draw randomly an unused action" for walkers at ``nodes`` (one per walker): ``(parents,
     actions)`` of the new edges.
@@ -291,12 +291,12 @@ def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_prior: np.ndar
     Unused actions are ranked by ``ln E_h + Gumbel noise`` (random, prior-weighted); with ``expand="one"``
     walker j at a node takes that node's rank-th unused action (a walker left without one is dropped), with
     ``"all"`` every unused action of every reached node is taken. ``children`` ``[N, U]`` (``UNVISITED``
-    where unused), ``ln_prior`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
+    where unused), ``ln_heuristic`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
     """
     U = children.shape[1]
     uniq, inv, rank = _walker_ranks(nodes)
-    unused = (children[uniq] == UNVISITED) & (ln_prior[uniq] > -np.inf)   # [n_u, U]
-    score = np.where(unused, ln_prior[uniq] + noise[:uniq.size], -np.inf)
+    unused = (children[uniq] == UNVISITED) & (ln_heuristic[uniq] > -np.inf)   # [n_u, U]
+    score = np.where(unused, ln_heuristic[uniq] + noise[:uniq.size], -np.inf)
     order = np.argsort(-score, axis=1, kind="stable")
     n_unused = unused.sum(1)
     if expand == "one":
@@ -316,7 +316,7 @@ def _select(tree: Tree, k: int, noise: np.ndarray, kappa: float, gamma: float, l
     where walkers stopped at a terminal node and those where they will expand (one entry per walker)."""
     terminal, n_children, n_allowed = tree.terminal.numpy(), tree.n_children.numpy(), tree.n_allowed.numpy()
     children, visits, G_sum, lnEh = tree.children.numpy(), tree.visits.numpy(), tree.G_sum.numpy(), \
-        tree.prior.numpy()
+        tree.ln_heuristic.numpy()
     cur = np.zeros(k, dtype=np.int64)
     live = np.arange(k)
     at_terminal, at_expand = [], []
@@ -369,7 +369,7 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
     tree.terminal.numpy()[ids] = term
     if prior is not None:
         lp = _checked_prior(prior, model, cb)
-        tree.prior[ids] = lp
+        tree.ln_heuristic[ids] = lp
         tree.n_allowed[ids] = (lp > -math.inf).sum(1)
     g = _checked_values(evaluator, evaluator(model, pb, acts, cb, depth), M)   # one call for every new node
     tree.G_node[ids] = g
@@ -431,8 +431,8 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     tree.write_beliefs(torch.tensor([ROOT]), root)
     tree.num_nodes = 1
     if prior is not None:
-        tree.prior[ROOT] = _checked_prior(prior, model, root)[0]
-        tree.n_allowed[ROOT] = int((tree.prior[ROOT] > -math.inf).sum())
+        tree.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
+        tree.n_allowed[ROOT] = int((tree.ln_heuristic[ROOT] > -math.inf).sum())
     ln_E = ln_action_prior(model)
     sims = evals = iters = 0
     gumbel_rows = dmax + 2  # selection levels (<= d_max + 1) and one row for expansion
@@ -452,7 +452,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
         room = None if budget is None else budget - sims - term_leaves.size
         new_ids = np.empty(0, dtype=np.int64)
         if exp_nodes.size and (room is None or room > 0):
-            parents_np, acts_np = expansion_actions(exp_nodes, tree.children.numpy(), tree.prior.numpy(),
+            parents_np, acts_np = expansion_actions(exp_nodes, tree.children.numpy(), tree.ln_heuristic.numpy(),
                                                     noise[-1], config.expand)
             if room is not None and parents_np.size > room:
                 parents_np, acts_np = parents_np[:room], acts_np[:room]

@@ -92,8 +92,8 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
         if prior is not None:
-            t.prior[ROOT] = _checked_prior(prior, model, root)[0]
-            t.n_allowed[ROOT] = int((t.prior[ROOT] > -math.inf).sum())
+            t.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
+            t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
 
     # -- stage 1: selection --------------------------------------------------------------------------
     def select(self, k: int, noise: np.ndarray) -> tuple[np.ndarray, list, list]:
@@ -104,7 +104,7 @@ class _Search:
         n_edges, n_allowed, edge = t.n_edges.numpy(), t.n_allowed.numpy(), t.edge.numpy()
         Q, e_visits, e_solved = t.Q.numpy(), t.e_visits.numpy(), t.e_solved.numpy()
         start, n_child, prob, visits = t.child_start.numpy(), t.n_child.numpy(), t.prob.numpy(), t.visits.numpy()
-        lnEh = t.prior.numpy()
+        lnEh = t.ln_heuristic.numpy()
         cur = np.zeros(k, dtype=np.int64)
         live = np.arange(k)
         at_expand, passed_nodes, passed_edges = [], [], []
@@ -186,7 +186,7 @@ class _Search:
         t.write_beliefs(ns, ob.posterior)
         if self.prior is not None:
             lp = _checked_prior(self.prior, model, ob.posterior)
-            t.prior[ns] = lp
+            t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
         at_horizon = depth >= self.dmax
         absorbed = is_terminal(model, ob.posterior) & ~at_horizon
@@ -197,7 +197,7 @@ class _Search:
             a = absorbed.nonzero().flatten()
             g = _all_actions_g1(model, self.evaluator, ob.posterior.select(a), depth[a])
             self.evaluations += g.numel()
-            g = torch.where(t.prior[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
+            g = torch.where(t.ln_heuristic[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
             V0[a] = g.min(1).values * h[a]
         leaf = ~(at_horizon | absorbed)
         if bool(leaf.any()):
@@ -298,7 +298,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
         s.visit(passed_nodes, passed_edges)
         if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
             break
-        parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.prior.numpy(), noise[-1], expand)
+        parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1], expand)
         if budget is not None and parents.size > budget - sims:
             parents, acts = parents[: budget - sims], acts[: budget - sims]
         new_edges = s.expand(parents, acts, set_floor=iters == 1)

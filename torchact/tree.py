@@ -26,32 +26,32 @@ NO_PARENT = -1
 # belief storage, shared by both trees: dense factors [N, S_f], sparse ones padded (index, value) [N, K_f]
 # ---------------------------------------------------------------------------------------------------
 def alloc_beliefs(model: GenerativeModel, capacity: int) -> tuple[list, list]:
-    bval, bidx = [], []
+    belief_val, belief_idx = [], []
     for f, S in enumerate(model.sizes):
         if model.dense[f]:
-            bval.append(torch.zeros(capacity, S, dtype=model.dtype))
-            bidx.append(None)
+            belief_val.append(torch.zeros(capacity, S, dtype=model.dtype))
+            belief_idx.append(None)
         else:
-            bval.append(torch.zeros(capacity, 1, dtype=model.dtype))
-            bidx.append(torch.zeros(capacity, 1, dtype=torch.long))
-    return bval, bidx
+            belief_val.append(torch.zeros(capacity, 1, dtype=model.dtype))
+            belief_idx.append(torch.zeros(capacity, 1, dtype=torch.long))
+    return belief_val, belief_idx
 
 
-def grow_beliefs(bval: list, bidx: list, new: int) -> None:
+def grow_beliefs(belief_val: list, belief_idx: list, new: int) -> None:
     """Reallocate every factor's store to ``new`` rows (in place in the lists)."""
-    for f in range(len(bval)):
-        v = torch.zeros(new, *bval[f].shape[1:], dtype=bval[f].dtype)
-        v[: bval[f].shape[0]] = bval[f]
-        bval[f] = v
-        if bidx[f] is not None:
-            i = torch.zeros(new, bidx[f].shape[1], dtype=torch.long)
-            i[: bidx[f].shape[0]] = bidx[f]
-            bidx[f] = i
+    for f in range(len(belief_val)):
+        v = torch.zeros(new, *belief_val[f].shape[1:], dtype=belief_val[f].dtype)
+        v[: belief_val[f].shape[0]] = belief_val[f]
+        belief_val[f] = v
+        if belief_idx[f] is not None:
+            i = torch.zeros(new, belief_idx[f].shape[1], dtype=torch.long)
+            i[: belief_idx[f].shape[0]] = belief_idx[f]
+            belief_idx[f] = i
 
 
-def read_beliefs(bval: list, bidx: list, nodes: torch.Tensor) -> Belief:
+def read_beliefs(belief_val: list, belief_idx: list, nodes: torch.Tensor) -> Belief:
     """The beliefs at rows ``nodes`` as a :class:`Belief` batch."""
-    return Belief([v[nodes] for v in bval], [None if i is None else i[nodes] for i in bidx])
+    return Belief([v[nodes] for v in belief_val], [None if i is None else i[nodes] for i in belief_idx])
 
 
 def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.Tensor:
@@ -63,22 +63,22 @@ def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.T
     return out
 
 
-def write_beliefs(bval: list, bidx: list, nodes, belief: Belief) -> None:
+def write_beliefs(belief_val: list, belief_idx: list, nodes, belief: Belief) -> None:
     """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes`` (an index tensor or, cheaper, a slice of
     contiguous rows), widening a sparse store when needed."""
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
         if i is None:
-            bval[f][nodes] = v
+            belief_val[f][nodes] = v
             continue
         K = v.shape[1]
-        if K > bval[f].shape[1]:  # widen the padded store
-            pad = K - bval[f].shape[1]
-            bval[f] = torch.nn.functional.pad(bval[f], (0, pad))
-            bidx[f] = torch.nn.functional.pad(bidx[f], (0, pad))
-        if K < bval[f].shape[1]:  # clear the padding of a narrower belief
-            bval[f][nodes] = 0
-        bval[f][nodes, :K] = v
-        bidx[f][nodes, :K] = i
+        if K > belief_val[f].shape[1]:  # widen the padded store
+            pad = K - belief_val[f].shape[1]
+            belief_val[f] = torch.nn.functional.pad(belief_val[f], (0, pad))
+            belief_idx[f] = torch.nn.functional.pad(belief_idx[f], (0, pad))
+        if K < belief_val[f].shape[1]:  # clear the padding of a narrower belief
+            belief_val[f][nodes] = 0
+        belief_val[f][nodes, :K] = v
+        belief_idx[f][nodes, :K] = i
 
 
 @dataclass
@@ -91,8 +91,8 @@ class Tree:
         visits [N] float64 (``N(v)``), G_sum [N] float64 (sum of the ``G_Delta`` backed up through v),
         G_node [N] float64 (the evaluator's ``G(v)`` of the node alone, undiscounted),
         G_delta [N] float64 (``delta^tau G(v)``), terminal [N] bool,
-        prior [N, U] float64 (``ln E_h``, the heuristic log-prior; 0 without a heuristic),
-        n_allowed [N] int64 (actions whose prior is not ``-inf``; a node is fully expanded when
+        ln_heuristic [N, U] float64 (``ln E_h``, the heuristic log-prior; 0 without a heuristic),
+        n_allowed [N] int64 (actions whose ln_heuristic is not ``-inf``; a node is fully expanded when
         ``n_children == n_allowed``).
     ``G(v)`` of Algorithm 1 (the running mean of path integration) is ``G_sum / visits``.
     """
@@ -107,23 +107,24 @@ class Tree:
     G_node: torch.Tensor
     G_delta: torch.Tensor
     terminal: torch.Tensor
-    prior: torch.Tensor
+    ln_heuristic: torch.Tensor
     n_allowed: torch.Tensor
-    bval: list[torch.Tensor]
-    bidx: list[Optional[torch.Tensor]]
+    belief_val: list[torch.Tensor]
+    belief_idx: list[Optional[torch.Tensor]]
     num_nodes: int = 0
 
     @classmethod
     def empty(cls, model: GenerativeModel, capacity: int) -> "Tree":
         U = model.num_actions
         z = lambda *s, dt=torch.float64: torch.zeros(*s, dtype=dt)  # noqa: E731
-        bval, bidx = alloc_beliefs(model, capacity)
+        belief_val, belief_idx = alloc_beliefs(model, capacity)
         return cls(parent=torch.full((capacity,), NO_PARENT, dtype=torch.long),
                    action=torch.full((capacity,), -1, dtype=torch.long), depth=z(capacity, dt=torch.long),
                    children=torch.full((capacity, U), UNVISITED, dtype=torch.long),
                    n_children=z(capacity, dt=torch.long), visits=z(capacity), G_sum=z(capacity),
                    G_node=z(capacity), G_delta=z(capacity), terminal=z(capacity, dt=torch.bool),
-                   prior=z(capacity, U), n_allowed=torch.full((capacity,), U, dtype=torch.long), bval=bval, bidx=bidx)
+                   ln_heuristic=z(capacity, U), n_allowed=torch.full((capacity,), U, dtype=torch.long),
+                   belief_val=belief_val, belief_idx=belief_idx)
 
     @property
     def capacity(self) -> int:
@@ -141,7 +142,7 @@ class Tree:
             return
         new = max(n, 2 * self.capacity)
         for name in ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node",
-                     "G_delta", "terminal", "prior", "n_allowed"):
+                     "G_delta", "terminal", "ln_heuristic", "n_allowed"):
             old = getattr(self, name)
             fill = NO_PARENT if name == "parent" else (UNVISITED if name in ("children", "action") else 0)
             if name == "n_allowed":
@@ -149,15 +150,15 @@ class Tree:
             t = torch.full((new, *old.shape[1:]), fill, dtype=old.dtype)
             t[: old.shape[0]] = old
             setattr(self, name, t)
-        grow_beliefs(self.bval, self.bidx, new)
+        grow_beliefs(self.belief_val, self.belief_idx, new)
 
     def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
         """Store ``belief`` (batch ``[len(nodes)]``) at ``nodes``."""
-        write_beliefs(self.bval, self.bidx, nodes, belief)
+        write_beliefs(self.belief_val, self.belief_idx, nodes, belief)
 
     def read_beliefs(self, nodes: torch.Tensor) -> Belief:
         """The beliefs at ``nodes`` as a :class:`Belief` batch."""
-        return read_beliefs(self.bval, self.bidx, nodes)
+        return read_beliefs(self.belief_val, self.belief_idx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's child per action (0 where not expanded)."""
@@ -198,7 +199,7 @@ class Tree:
         if rule == "visits":
             logits = torch.log(self.visits[chs].clamp_min(1e-300))
         elif rule == "selection":  # the search's own selection logits (torchact.action_selection)
-            logits = torch.from_numpy(selection_logits(G.numpy(), nv.numpy(), has.numpy(), self.prior[:n].numpy(),
+            logits = torch.from_numpy(selection_logits(G.numpy(), nv.numpy(), has.numpy(), self.ln_heuristic[:n].numpy(),
                                                        kappa=kappa, gamma=gamma))
         else:
             logits = -gamma * G
@@ -270,7 +271,7 @@ class AndOrTree:
         absorbing continuation, or an evaluator's estimate), terminal [N] bool (never expanded: depth
         ``d_max`` or absorbing), solved [N] bool (its value is exact: every path below ends at a terminal
         node), edge [N, U] int64 (``UNVISITED`` where not expanded), n_edges [N], n_allowed [N] (actions
-        the heuristic prior allows), prior [N, U] float64 (``ln E_h``).
+        the heuristic prior allows), ln_heuristic [N, U] float64 (``ln E_h``).
     Edge fields (``E`` = edge capacity):
         e_node [E], e_action [E], G1 [E], Q [E] (``G1 + delta * sum_o P(o) V(child)``), e_visits [E],
         child_start [E], n_child [E], dropped [E] (outcome mass below the threshold), e_solved [E].
@@ -288,7 +289,7 @@ class AndOrTree:
     edge: torch.Tensor
     n_edges: torch.Tensor
     n_allowed: torch.Tensor
-    prior: torch.Tensor
+    ln_heuristic: torch.Tensor
     e_node: torch.Tensor
     e_action: torch.Tensor
     G1: torch.Tensor
@@ -298,13 +299,13 @@ class AndOrTree:
     n_child: torch.Tensor
     dropped: torch.Tensor
     e_solved: torch.Tensor
-    bval: list[torch.Tensor]
-    bidx: list[Optional[torch.Tensor]]
+    belief_val: list[torch.Tensor]
+    belief_idx: list[Optional[torch.Tensor]]
     num_nodes: int = 0
     num_edges: int = 0
 
     _NODE_FIELDS = ("parent_edge", "depth", "prob", "outcome", "visits", "V", "V0", "terminal", "solved", "edge",
-                    "n_edges", "n_allowed", "prior")
+                    "n_edges", "n_allowed", "ln_heuristic")
     _EDGE_FIELDS = ("e_node", "e_action", "G1", "Q", "e_visits", "child_start", "n_child", "dropped", "e_solved")
 
     @classmethod
@@ -312,14 +313,14 @@ class AndOrTree:
         U = model.num_actions
         z = lambda *s, dt=torch.float64: torch.zeros(*s, dtype=dt)  # noqa: E731
         L, B = torch.long, torch.bool
-        bval, bidx = alloc_beliefs(model, nodes)
+        belief_val, belief_idx = alloc_beliefs(model, nodes)
         return cls(parent_edge=torch.full((nodes,), NO_PARENT, dtype=L), depth=z(nodes, dt=L), prob=z(nodes),
                    outcome=z(nodes, n_obs, dt=L), visits=z(nodes), V=z(nodes), V0=z(nodes),
                    terminal=z(nodes, dt=B), solved=z(nodes, dt=B), edge=torch.full((nodes, U), UNVISITED, dtype=L),
-                   n_edges=z(nodes, dt=L), n_allowed=torch.full((nodes,), U, dtype=L), prior=z(nodes, U),
+                   n_edges=z(nodes, dt=L), n_allowed=torch.full((nodes,), U, dtype=L), ln_heuristic=z(nodes, U),
                    e_node=z(edges, dt=L), e_action=z(edges, dt=L), G1=z(edges), Q=z(edges), e_visits=z(edges),
                    child_start=z(edges, dt=L), n_child=z(edges, dt=L), dropped=z(edges), e_solved=z(edges, dt=B),
-                   bval=bval, bidx=bidx)
+                   belief_val=belief_val, belief_idx=belief_idx)
 
     @property
     def node_capacity(self) -> int:
@@ -335,15 +336,15 @@ class AndOrTree:
             new = max(nodes, 2 * self.node_capacity)
             _grow_fields(self, self._NODE_FIELDS, new,
                          {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1]})
-            grow_beliefs(self.bval, self.bidx, new)
+            grow_beliefs(self.belief_val, self.belief_idx, new)
         if edges > self.edge_capacity:
             _grow_fields(self, self._EDGE_FIELDS, max(edges, 2 * self.edge_capacity), {})
 
     def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
-        write_beliefs(self.bval, self.bidx, nodes, belief)
+        write_beliefs(self.belief_val, self.belief_idx, nodes, belief)
 
     def read_beliefs(self, nodes: torch.Tensor) -> Belief:
-        return read_beliefs(self.bval, self.bidx, nodes)
+        return read_beliefs(self.belief_val, self.belief_idx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's edge per action (0 where not expanded)."""

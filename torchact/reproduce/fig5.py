@@ -79,9 +79,9 @@ class IdentityEFE:
 
 def node_state(tree: Tree, node: int) -> int:
     """The most probable state of factor 0 at a node of an AcT tree (the state, for a point mass)."""
-    v = tree.bval[0][node]
+    v = tree.belief_val[0][node]
     k = int(torch.argmax(v))
-    return k if tree.bidx[0] is None else int(tree.bidx[0][node, k])
+    return k if tree.belief_idx[0] is None else int(tree.belief_idx[0][node, k])
 
 
 def act_occupied_node(tree: Tree, rule: str = "efe") -> int:

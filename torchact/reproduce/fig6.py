@@ -51,8 +51,8 @@ def visited_nodes(problem, planner: str, *, kappa: float, sims: int, seed: int, 
     res = search(problem.model, problem.model.initial_belief(), config=cfg, generator=gen,
                  evaluator=IdentityEFE(problem.model))
     t, n = res.tree, res.tree.num_nodes
-    k = torch.argmax(t.bval[0][1:n], dim=1, keepdim=True)
-    states = t.bidx[0][1:n].gather(1, k).squeeze(1) if t.bidx[0] is not None else k.squeeze(1)
+    k = torch.argmax(t.belief_val[0][1:n], dim=1, keepdim=True)
+    states = t.belief_idx[0][1:n].gather(1, k).squeeze(1) if t.belief_idx[0] is not None else k.squeeze(1)
     return t.depth[1:n].numpy(), states.numpy()
 
 
