@@ -41,12 +41,19 @@ MAX_STEPS = 20
 @register("pomdp", options=(
     Option("file", str, None, "a .pomdp file (Cassandra's format); default examples/tiger.pomdp"),
     Option("reward_scale", float, 1.0, "C = reward_scale * reward over the reward modality's outcomes"),
+    Option("absorbing_states", str, None, "the states that end an episode, comma-separated names or indices, or "
+           "'none' (default: derived from T, the states every action keeps with probability 1; none when T is the "
+           "identity for every action)"),
 ))
-def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0) -> Problem:
+def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0, absorbing_states: Optional[str] = None) -> Problem:
     """Any POMDP from a Cassandra .pomdp file (--file FILE, or --pomdp FILE as a shorthand)."""
     path = file or DEFAULT_FILE
     spec = load_pomdp(path)
-    model = build_model(spec, reward_scale=reward_scale)
+    absorbing = None
+    if absorbing_states is not None:
+        absorbing = [] if absorbing_states.strip().lower() == "none" else \
+            [x.strip() for x in absorbing_states.split(",") if x.strip()]
+    model = build_model(spec, reward_scale=reward_scale, absorbing=absorbing)
     defaults = {"simulations": 100, "search": "sophisticated"}  # Tiger: 2.72 vs -47.27 (benchmarks/tiger.py)
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
@@ -116,15 +123,26 @@ def _action_independent(a: np.ndarray, rest: Sequence[np.ndarray], p: np.ndarray
 
 
 def build_model(spec: PomdpSpec, *, reward_scale: float = 1.0, dtype: torch.dtype = torch.float64,
-                name: Optional[str] = None) -> GenerativeModel:
+                name: Optional[str] = None, absorbing: Optional[Sequence] = None) -> GenerativeModel:
     """The agent's :class:`GenerativeModel` for a parsed file (module docstring; docs/pomdp.md).
 
     Factors: one, ``state`` (``S``). Modalities: ``observation`` (``O``, from O; action-dependent unless
     every action has the same O) and ``reward`` (pre-action, outcomes = the distinct reward values,
     ``C = reward_scale * value``). B from T (action-independent when every action has the same T).
+    ``absorbing``: the states (names or indices) that end an episode, ``[]`` for none; ``None`` derives them
+    from T (:class:`~torchact.model.GenerativeModel`'s rule: kept by every action with probability 1).
     """
     if not math.isfinite(reward_scale) or reward_scale < 0:
         raise ValueError(f"reward_scale must be a finite number >= 0, got {reward_scale}")
+    mask = None
+    if absorbing is not None:
+        mask = [False] * spec.num_states
+        for x in absorbing:
+            k = spec.states.index(x) if x in spec.states else (int(x) if str(x).isdigit() else None)
+            if k is None or not 0 <= k < spec.num_states:
+                raise ValueError(f"{spec.filename}: absorbing state {x!r} is not a state of the file "
+                                 f"(states: {', '.join(spec.states)})")
+            mask[k] = True
     U, S, Ob = spec.num_actions, spec.num_states, spec.num_observations
     ta, ts, ts2, tp = spec.T
     if _action_independent(ta, (ts, ts2), tp, U):
@@ -161,6 +179,7 @@ def build_model(spec: PomdpSpec, *, reward_scale: float = 1.0, dtype: torch.dtyp
     ]
     model = GenerativeModel(factors=[Factor("state", S, list(spec.states))], actions=list(spec.actions),
                             transitions=[Transition(0, Btab)], modalities=mods, D=[spec.start], dtype=dtype,
+                            absorbing=None if mask is None else [mask],
                             name=name or os.path.splitext(os.path.basename(spec.filename))[0])
     return model
 

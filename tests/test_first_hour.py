@@ -324,3 +324,18 @@ def test_the_cli_refuses_a_terminal_start_in_one_line(tmp_path, capsys):
         main(["--pomdp", str(f), "--episodes", "1"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "already terminal" in err and "['over']" in err and "Traceback" not in err
+
+
+def test_pomdp_absorbing_states_can_be_declared(tmp_path, capsys):
+    """A .pomdp file's absorbing states: derived from T by default, declared with --absorbing-states."""
+    from torchact.run import main
+    f = tmp_path / "over.pomdp"
+    f.write_text("discount: 0.9\nvalues: reward\nstates: play over\nactions: x y\nobservations: o1 o2\n"
+                 "start: 0 1\nT: * : * : over 1.0\nO: * uniform\nR: * : * : * : * 0\n")
+    assert problems.make("pomdp", file=str(f)).model.absorbing[0].tolist() == [False, True]
+    assert problems.make("pomdp", file=str(f), absorbing_states="none").model.absorbing[0] is None
+    assert problems.make("pomdp", file=str(f), absorbing_states="play").model.absorbing[0].tolist() == [True, False]
+    with pytest.raises(ValueError, match="absorbing state 'gone' is not a state"):
+        problems.make("pomdp", file=str(f), absorbing_states="gone")
+    main(["--pomdp", str(f), "--absorbing-states", "none", "--episodes", "1", "--max-steps", "3", "--quiet"])
+    assert "steps 3.00" in capsys.readouterr().out  # the refused terminal start now plans

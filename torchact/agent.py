@@ -95,7 +95,7 @@ def check_initial_belief(model: GenerativeModel, belief: Belief) -> None:
         "the initial belief (D, after the first observation) is already terminal, so the episode would end "
         f"before any plan: {'; '.join(parts)}. Start D off those states, or, if they are not meant to end the "
         "episode, pass GenerativeModel(..., absorbing=[mask or None per factor]) with a False mask for that "
-        "factor (from_pymdp takes the same absorbing=; in a .pomdp file, let some action leave those states); a factor whose B is the identity for every action is "
+        "factor (from_pymdp takes the same absorbing=; in a .pomdp file, let some action leave those states or declare them: --absorbing-states none or NAMES); a factor whose B is the identity for every action is "
         "never absorbing")
 
 
