@@ -67,7 +67,7 @@ from torchact.types import StepResult
 from . import Option, Problem, register
 
 __all__ = ["Layout", "standard_layout", "random_layout", "RockSampleEnv", "build_unfactorised",
-           "build_factorised", "build_appendix_2_1", "RockSampleHeuristic", "HEURISTIC_RULES", "action_names",
+           "build_factorised", "build_per_rock", "PerRockEnv", "build_appendix_2_1", "RockSampleHeuristic", "HEURISTIC_RULES", "action_names",
            "efficiency", "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
 
 NORTH, SOUTH, EAST, WEST, SAMPLE = range(5)
@@ -363,6 +363,25 @@ def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool 
         D=[D], absorbing=[absorbing], dtype=dtype, name=f"rocksample({n},{k})-unfactorised")
 
 
+def _factorised_parts(layout: Layout):
+    """Factors, transitions, ``D`` and absorbing masks of the factored models (position x k rocks)."""
+    n, k = layout.n, layout.k
+    cells = n * n
+    P = cells + 1
+    # position transition: evaluated with every rock bad (position does not depend on the rocks)
+    npos, _ = _joint_dynamics(layout, np.arange(P), np.zeros(P, dtype=np.int64))
+    npos[:, cells] = cells
+    trans = [Transition(0, torch.as_tensor(npos), deterministic=True)]
+    for i, (rx, ry) in enumerate(layout.rocks):               # B[rock-i]: parents (rock-i, position)
+        m = np.repeat(np.repeat(np.arange(2)[:, None], P, 1)[None], 5 + k, 0).copy()  # [U, 2, P]
+        m[SAMPLE, :, ry * n + rx] = 0
+        trans.append(Transition(1 + i, torch.as_tensor(m), parents=(1 + i, 0), deterministic=True))
+    factors = [Factor("position", P)] + [Factor(f"rock-{i}", 2, ["bad", "good"]) for i in range(k)]
+    D = [np.eye(P)[layout.cell(*layout.start)]] + [np.array([0.5, 0.5])] * k
+    absorbing = [np.arange(P) == cells] + [None] * k
+    return factors, trans, D, absorbing
+
+
 def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
                      sparse_position: bool = True) -> GenerativeModel:
     """Position x k rocks (module docstring); the same A/B/C/D as :func:`build_unfactorised`.
@@ -373,23 +392,14 @@ def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = tor
     n, k = layout.n, layout.k
     Q, cells = 2 ** k, n * n
     P = cells + 1
-    # position transition: evaluated with every rock bad (position does not depend on the rocks)
-    npos, _ = _joint_dynamics(layout, np.arange(P), np.zeros(P, dtype=np.int64))
-    npos[:, cells] = cells
-    trans = [Transition(0, torch.as_tensor(npos), deterministic=True)]
-    for i, (rx, ry) in enumerate(layout.rocks):               # B[rock-i]: parents (rock-i, position)
-        m = np.repeat(np.repeat(np.arange(2)[:, None], P, 1)[None], 5 + k, 0).copy()  # [U, 2, P]
-        m[SAMPLE, :, ry * n + rx] = 0
-        trans.append(Transition(1 + i, torch.as_tensor(m), parents=(1 + i, 0), deterministic=True))
+    factors, trans, D, absorbing = _factorised_parts(layout)
     J = P * Q
     j = np.arange(J)
     pos, q = j // Q, j % Q
     sensor, reward = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)
     everything = tuple(range(k + 1))
-    D = [np.eye(P)[layout.cell(*layout.start)]] + [np.array([0.5, 0.5])] * k
-    absorbing = [np.arange(P) == cells] + [None] * k
     return GenerativeModel(
-        factors=[Factor("position", P)] + [Factor(f"rock-{i}", 2, ["bad", "good"]) for i in range(k)],
+        factors=factors,
         actions=action_names(k), transitions=trans,
         modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True),
                     Modality("sensor", 3, sensor, everything, labels=["none", "good", "bad"]),
@@ -397,6 +407,77 @@ def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = tor
                              labels=["reward", "penalty"])],
         D=D, absorbing=absorbing, dtype=dtype, dense_limit=(cells if sparse_position else 4096),
         name=f"rocksample({n},{k})-factorised")
+
+
+def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64) -> GenerativeModel:
+    """Position x k rocks with one sensor modality per rock: the same beliefs, EFE and outcome
+    probabilities as :func:`build_factorised` (``tests/test_rocksample_per_rock.py``), other modalities.
+
+    Factors and transitions are :func:`build_factorised`'s. Modalities: ``position``; ``sensor-0 ..
+    sensor-(k-1)``, sensor ``i`` on ``(position, rock-i)`` (``none, good, bad``: under ``check-i`` the
+    standard distance-dependent reading of rock ``i``, under every other action ``none``); ``reward`` as in
+    the factorised model, on every factor (below). Observations are ``[position, sensor-0 .. sensor-(k-1),
+    None]``: :class:`PerRockEnv` spreads the world's one reading onto the checked rock's modality.
+
+    *Exactness.* Sensor ``i``'s ``o = A x`` is the factorised sensor's restricted to rock ``i`` when
+    ``check-i`` is the action and ``[1, 0, 0]`` otherwise, so the entropies and ambiguities agree term by
+    term. The constant of the "no preference" ``ln C = -ln 3`` would not: ``k`` uniform modalities add
+    ``-o . ln C = k ln 3`` to every node's risk, the factorised sensor ``ln 3``, a per-node offset of
+    ``(k - 1) ln 3`` that the search would accumulate with depth. Each sensor ``i`` therefore gets the
+    unnormalised ``ln C_i = -ln(3) / k`` on every outcome (set on the built model, since
+    ``Modality.C`` is always normalised): the sum over the ``k`` modalities is ``-ln 3`` whatever the
+    outcome, exactly the factorised risk. ``reward`` keeps every factor as parents: its exit term
+    ("rewarded only with no good rock left", ``east`` from the east column) is ``P(all rocks bad)``, a
+    product of all ``k`` marginals, which a :class:`~torchact.model.Modality` can only evaluate through
+    the mean-field joint of its parents; splitting the sampling terms into per-rock modalities would leave
+    that one in place (docs/performance.md §7).
+    """
+    n, k = layout.n, layout.k
+    Q, cells = 2 ** k, n * n
+    P = cells + 1
+    factors, trans, D, absorbing = _factorised_parts(layout)
+    reward = _sensor_reward_tables(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
+                                   (P,) + (2,) * k)[1]                 # the factorised model's A^3
+    pos = np.repeat(np.arange(P), 2)                          # joint (position, rock-i): rock fastest
+    bit = np.tile(np.arange(2), P)
+    U = 5 + k
+    cols = np.arange(2 * P)
+    sensors = []
+    for i in range(k):
+        # rock i's reading: the standard sensor of a one-rock layout (row 5 = its check), moved to check-i
+        one_good, one_bad, _ = _joint_likelihoods(Layout(n, layout.start, (layout.rocks[i],)), pos, bit)
+        p_good, p_bad = np.zeros((U, 2 * P)), np.zeros((U, 2 * P))
+        p_good[5 + i], p_bad[5 + i] = one_good[5], one_bad[5]
+        table = _coo(U, [(NONE, 1 - p_good - p_bad), (GOOD, p_good), (BAD, p_bad)], cols, (P, 2), 3)
+        sensors.append(Modality(f"sensor-{i}", 3, table, (0, 1 + i), labels=["none", "good", "bad"]))
+    m = GenerativeModel(
+        factors=factors, actions=action_names(k), transitions=trans,
+        modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True)] + sensors
+        + [Modality("reward", 2, reward, tuple(range(k + 1)), C=_utilities(c), pre_action=True,
+                    labels=["reward", "penalty"])],
+        D=D, absorbing=absorbing, dtype=dtype, dense_limit=cells,
+        name=f"rocksample({n},{k})-per-rock")
+    for i in range(k):                                         # sum over the k sensors: ln C = -ln 3 (above)
+        m.lnC[1 + i] = torch.full((3,), -math.log(3.0) / k, dtype=dtype)
+    return m
+
+
+class PerRockEnv(RockSampleEnv):
+    """The RockSample world with the observations of :func:`build_per_rock`: ``[position, sensor-0 ..
+    sensor-(k-1), None]`` (the checked rock's modality holds the reading, every other one ``none``)."""
+
+    def _spread(self, obs: list, action: Optional[int]) -> list:
+        s = [NONE] * self.layout.k
+        if action is not None and action >= 5:
+            s[action - 5] = obs[1]
+        return [obs[0]] + s + [obs[2]]
+
+    def reset(self, seed: int) -> list:
+        return self._spread(super().reset(seed), None)
+
+    def step(self, action: int) -> StepResult:
+        r = super().step(action)
+        return StepResult(self._spread(r.observation, action), r.reward, r.done, r.info)
 
 
 #: The appendix's RockSample(2,1) (Fig. A.1/A.2): rock at the bottom-right cell, start at the top-left.
@@ -595,7 +676,8 @@ MAX_JOINT_STATES = 1_000_000
     Option("k", int, 8, "number of rocks"),
     Option("layout", str, "standard", "rock layout", ("standard", "random")),
     Option("layout_seed", int, 0, "seed of a random layout"),
-    Option("model", str, "unfactorised", "agent's model", ("unfactorised", "factorised")),
+    Option("model", str, "unfactorised", "agent's model (per-rock: factorised, one sensor modality per rock)",
+           ("unfactorised", "factorised", "per-rock")),
     Option("heuristic", bool, False, "use the heuristic policy of section 4.3 as a prior over actions"),
     Option("heuristic_strength", float, 3.0, "log-prior penalty of non-preferred actions in the heuristic"),
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
@@ -626,11 +708,14 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         m = build_unfactorised(lay, c)
     elif model == "factorised":
         m = build_factorised(lay, c)
+    elif model == "per-rock":
+        m = build_per_rock(lay, c)
     else:
-        raise ValueError(f"model must be 'unfactorised' or 'factorised', got {model!r}")
-    prior = (RockSampleHeuristic(lay, model == "factorised", heuristic_strength, rule=heuristic_rule)
+        raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
+    prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
-    return Problem(name="rocksample", env=RockSampleEnv(lay), model=m, defaults=defaults,
+    env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
+    return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()})

@@ -388,9 +388,13 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
     w = jv[rr, jj]                                                       # [E]
     st = js[rr, :, jj]                                                   # [E, n]
     slot = (cols - offs.view(-1, 1))[:, jj].T                            # [E, n] local slot per factor
-    # joint outcome code and weight of every (support state, outcome combination): [E, C]
-    code = torch.zeros(w.shape[0], 1, dtype=torch.long)
-    wt = w.unsqueeze(1)
+    # joint outcome code and weight of every (support state, outcome combination) with non-zero weight,
+    # modality by modality: the zero-probability combinations are dropped after each modality (in the
+    # same order as dropping them at the end, so the entries and their products are the same), so that
+    # many modalities that are deterministic under an action (one sensor per rock) do not multiply out
+    e_idx = torch.arange(w.shape[0])                                     # [E2] support entry
+    code = torch.zeros(w.shape[0], dtype=torch.long)
+    wk = w
     for m in obs:
         cond = model.A[m]
         pos = [fo.index(p) for p in cond.parents]
@@ -400,15 +404,14 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         tab = cond.table
         Up, P, R = tab.index.shape
         flat = p if Up == 1 else u[rr] * P + p
-        oi = tab.index.view(-1, R).index_select(0, flat)                 # [E, R]
-        op = tab.prob.view(-1, R).index_select(0, flat)
-        code = (code.unsqueeze(2) * model.modalities[m].size + oi.unsqueeze(1)).flatten(1)
-        wt = (wt.unsqueeze(2) * op.unsqueeze(1)).flatten(1)
-    C = code.shape[1]
-    keep = wt > 0
-    e_idx = torch.arange(w.shape[0]).unsqueeze(1).expand(-1, C)[keep]   # [E2] support entry
-    key = rr[e_idx] * n_codes + code[keep]
-    wk = wt[keep]
+        oi = tab.index.view(-1, R).index_select(0, flat)[e_idx]          # [E2, R]
+        op = tab.prob.view(-1, R).index_select(0, flat)[e_idx]
+        wt = wk.unsqueeze(1) * op
+        keep = wt > 0
+        code = (code.unsqueeze(1) * model.modalities[m].size + oi)[keep]
+        e_idx = e_idx.unsqueeze(1).expand(-1, R)[keep]
+        wk = wt[keep]
+    key = rr[e_idx] * n_codes + code
     uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
     P_o = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, wk.to(torch.float64))
     orow = uniq // n_codes
