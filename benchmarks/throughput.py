@@ -37,6 +37,8 @@ PROBLEMS = {
     "rs78f": ("rocksample", {"n": 7, "k": 8, "model": "factorised"}),
     "rs1111u": ("rocksample", {"n": 11, "k": 11, "model": "unfactorised"}),
     "rs1111f": ("rocksample", {"n": 11, "k": 11, "model": "factorised"}),
+    "rs78p": ("rocksample", {"n": 7, "k": 8, "model": "per-rock"}),
+    "rs1111p": ("rocksample", {"n": 11, "k": 11, "model": "per-rock"}),
 }
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -9,6 +9,8 @@ import problems
 from problems.rocksample import (NONE, PerRockEnv, RockSampleEnv, build_factorised, build_per_rock,
                                  random_layout, standard_layout)
 from torchact.efe import efe_terms, outcome_branches, perceive, propagate
+from torchact import efe as efe_mod
+from torchact import sophisticated as soph_mod
 from torchact.search import SearchConfig, search
 
 REL = 1e-10
@@ -81,8 +83,13 @@ def test_perceive_matches(pair):
     lay, f, p = pair
     rng = np.random.default_rng(2)
     n, k = lay.n, lay.k
-    for b0 in beliefs(f, lay, rng)[:12]:                       # not from the exit
-        for u in [0, 2, 4] + list(range(5, 5 + k)):
+    bs = beliefs(f, lay, rng)[:12]                             # not from the exit
+    if k > 3:   # RS(7,8): perceive's mean-field iteration on the factorised model's 2^8 joint is slow
+        bs, acts = bs[1::4] + bs[2::4], [2, 4, 5, 5 + k - 1]
+    else:
+        acts = [0, 2, 4] + list(range(5, 5 + k))
+    for b0 in bs:
+        for u in acts:
             pf = propagate(f, b0, torch.tensor([u]))
             pos = int(pf.dense(f.sizes)[0][0].argmax())
             readings = [1, 2] if u >= 5 and pos < n * n else [NONE]
@@ -120,20 +127,60 @@ def test_outcome_branches_match(pair):
                 close(y, x)
 
 
-@pytest.mark.parametrize("kind", ["paper", "sophisticated"])
-def test_root_q_matches(pair, kind):
-    lay, f, p = pair
-    sims = 120 if lay.k > 3 else 200
+def _root_q(model, env, kind, sims):
     cfg = SearchConfig(simulations=sims, batch=16, search=kind, delta=0.95, epsilon=0.4, kappa=1.0,
                        root_action="efe", greedy=True, expand="one")
-    ef, ep = RockSampleEnv(lay), PerRockEnv(lay)
-    obs_f, obs_p = ef.reset(0), ep.reset(0)
-    rf = search(f, perceive(f, f.initial_belief(), None, obs_f), config=cfg,
-                generator=torch.Generator().manual_seed(0))
-    rp = search(p, perceive(p, p.initial_belief(), None, obs_p), config=cfg,
-                generator=torch.Generator().manual_seed(0))
-    close(rp.q, rf.q)
-    assert int(rp.action) == int(rf.action)
+    root = perceive(model, model.initial_belief(), None, env.reset(0))
+    r = search(model, root, config=cfg, generator=torch.Generator().manual_seed(0))
+    return r.q, int(r.action)
+
+
+@pytest.mark.parametrize("kind", ["paper", "sophisticated"])
+def test_root_q_matches(pair, kind, monkeypatch):
+    """The search's root q: the same to 1e-10. For the sophisticated search with the joint outcome
+    enumeration (the separable shortcut off): its probabilities are the factorised model's sums in the same
+    order, so the tree is the same. The shortcut's own agreement is the next test's (it computes the
+    probabilities from 2 terms, not 2^k, and so keeps exact ties that the 2^k-term sums break by rounding:
+    the search's outcome selection, argmax of P(o) / (1 + visits), may then take another child first)."""
+    lay, f, p = pair
+    if kind == "sophisticated":
+        monkeypatch.setattr(efe_mod, "_separable", lambda *a: None)
+    qf, af = _root_q(f, RockSampleEnv(lay), kind, 400)
+    qp, ap = _root_q(p, PerRockEnv(lay), kind, 400)
+    close(qp, qf)
+    assert ap == af
+
+
+def test_separable_outcome_branches_in_a_search(pair, monkeypatch):
+    """Every outcome_branches call of a sophisticated search on the per-rock model: the separable shortcut
+    (used) and the joint enumeration give the same children, probabilities and posteriors to 1e-10."""
+    lay, f, p = pair
+    orig = efe_mod.outcome_branches
+    calls = []
+
+    def both(model, pred, u, thr):
+        a = orig(model, pred, u, thr)
+        assert efe_mod._separable(model, pred, efe_mod.observed_modalities(model)) is not None
+        with monkeypatch.context() as mp:
+            mp.setattr(efe_mod, "_separable", lambda *x: None)
+            b = orig(model, pred, u, thr)
+        assert torch.equal(a.row, b.row) and torch.equal(a.outcome, b.outcome) and torch.equal(a.count, b.count)
+        close(a.prob, b.prob)
+        close(a.dropped + 1, b.dropped + 1)
+        for x, y in zip(a.posterior.val, b.posterior.val):
+            close(x, y)
+        calls.append(1)
+        return a
+
+    monkeypatch.setattr(soph_mod, "outcome_branches", both)
+    _root_q(p, PerRockEnv(lay), "sophisticated", 400)
+    assert len(calls) > 3
+
+
+def test_factorised_takes_the_joint_path(pair):
+    lay, f, p = pair
+    b = propagate(f, f.initial_belief(), torch.tensor([5]))
+    assert efe_mod._separable(f, b, efe_mod.observed_modalities(f)) is None
 
 
 def test_problem_option_and_env():

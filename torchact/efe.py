@@ -379,6 +379,9 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         raise ModelError(f"the joint outcome space of the observed modalities "
                          f"{[model.modalities[m].name for m in obs]} has {n_codes} outcomes: too large to "
                          f"enumerate (limit {MAX_OUTCOME_CODES // max(M, 1)} for a batch of {M})")
+    reads = _separable(model, predicted, obs)
+    if reads is not None:
+        return _outcome_branches_separable(model, predicted, u, threshold, obs, reads)
     # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry)
     cols, _, v, js = _joint_entries(predicted, fo, [model.sizes[f] for f in fo])   # js: [M, n, J] states
     widths = [predicted.val[f].shape[1] for f in fo]
@@ -456,3 +459,87 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row]
     count = torch.bincount(row, minlength=M)
     return OutcomeBranches(row, prob, outcome, Belief(out_val, out_idx), count, dropped)
+
+
+def _separable(model: GenerativeModel, predicted: Belief, obs: list[int]) -> Optional[list]:
+    """Per observed modality, its parents that are uncertain (more than one support entry) in ``predicted``,
+    when no uncertain factor is read by two observed modalities and at least two modalities read an
+    uncertain factor (e.g. RockSample's per-rock sensors, the position being known); else ``None``.
+
+    Then the observed modalities are independent given the prediction (the mean-field joint is a product
+    over disjoint factor sets and the known factors are single states), so ``P(o | b, u) = prod_m
+    P(o_m | b, u)`` and each factor's posterior depends only on its modality's outcome: the joint outcome
+    space need not be enumerated against the joint state space.
+    """
+    reads, seen = [], set()
+    for m in obs:
+        unc = [f for f in model.A[m].parents if predicted.val[f].shape[1] > 1]
+        if seen.intersection(unc):
+            return None
+        seen.update(unc)
+        reads.append(unc)
+    return reads if sum(1 for r in reads if r) >= 2 else None
+
+
+def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: torch.Tensor, threshold: float,
+                                obs: list[int], reads: list) -> OutcomeBranches:
+    """:func:`outcome_branches` for independent observed modalities (:func:`_separable`): each modality's
+    ``P(o_m | b, u)`` and Bayes posterior over its own parents' joint (eq. 9's ``o = A x``, eq. 5), then the
+    joint outcomes as products, enumerated edge by edge in increasing joint-outcome order. The numbers are
+    those of the joint enumeration up to the order of the float sums (``tests/test_rocksample_per_rock.py``)."""
+    M = predicted.batch
+    F = len(model.sizes)
+    dt = torch.float64
+    p_mod, post = [], {}                  # per modality [M, O_m]; per uncertain factor (m, [M, O_m, width])
+    for mi, m in enumerate(obs):
+        cond, O = model.A[m], model.modalities[m].size
+        cols, _, v, js = _joint_entries(predicted, cond.parents, cond.sizes)   # [M, n, J]
+        jv = v.prod(1).to(dt)                                                 # [M, J]
+        code = js[:, 0]
+        for k in range(1, len(cond.parents)):
+            code = code * cond.sizes[k] + js[:, k]
+        oi, op = _gather(cond, u, code)                                       # [M, J, R]
+        w = jv.unsqueeze(-1) * op.to(dt)                                      # [M, J, R]
+        pm = torch.zeros(M, O, dtype=dt).scatter_add_(1, oi.flatten(1), w.flatten(1))
+        p_mod.append(pm)
+        widths = [predicted.val[f].shape[1] for f in cond.parents]
+        offs = [0] + list(np.cumsum(widths[:-1]))
+        for k, f in enumerate(cond.parents):
+            if f not in reads[mi]:
+                continue
+            slot = (cols[k] - int(offs[k])).view(1, -1, 1).expand_as(oi)    # [M, J, R] local slot
+            cell = (oi * widths[k] + slot).flatten(1)
+            q = torch.zeros(M, O * widths[k], dtype=dt).scatter_add_(1, cell, w.flatten(1)).view(M, O, widths[k])
+            post[f] = (mi, q / pm.unsqueeze(-1).clamp_min(1e-300))
+    # joint outcomes: every combination of outcomes with P_m > 0, edge by edge, last modality fastest
+    row = torch.arange(M)
+    code = torch.zeros(M, dtype=torch.long)
+    P_o = torch.ones(M, dtype=dt)
+    choice = torch.zeros(M, 0, dtype=torch.long)
+    for mi, m in enumerate(obs):
+        pm = p_mod[mi][row]                                                   # [N, O]
+        O = pm.shape[1]
+        keep = pm > 0
+        row = row.unsqueeze(1).expand(-1, O)[keep]
+        o = torch.arange(O).expand(keep.shape[0], O)[keep]
+        code = (code.unsqueeze(1) * O + torch.arange(O))[keep]
+        P_o = (P_o.unsqueeze(1) * pm)[keep]
+        choice = torch.cat([choice.unsqueeze(1).expand(-1, O, -1)[keep], o.unsqueeze(1)], 1)
+    best = torch.full((M,), -1.0, dtype=dt).scatter_reduce_(0, row, P_o, "amax")
+    kept = (P_o >= threshold) | (P_o >= best[row])
+    total = torch.zeros(M, dtype=dt).index_add_(0, row, P_o)
+    kept_mass = torch.zeros(M, dtype=dt).index_add_(0, row[kept], P_o[kept])
+    dropped = (total - kept_mass).clamp_min(0) / total
+    orow, outcome = row[kept], choice[kept]
+    prob = P_o[kept] / kept_mass[orow]
+    out_val: list = [None] * F
+    out_idx: list = [None] * F
+    for f in range(F):
+        if f in post:
+            mi, q = post[f]
+            out_val[f] = q[orow, outcome[:, mi]].to(predicted.val[f].dtype)
+        else:
+            out_val[f] = predicted.val[f][orow]
+        out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][orow]
+    count = torch.bincount(orow, minlength=M)
+    return OutcomeBranches(orow, prob, outcome, Belief(out_val, out_idx), count, dropped)

@@ -1,0 +1,22 @@
+"""Interleave the RockSample models (arms) in one process with benchmarks.throughput's Bench/run_arms."""
+import json, os, sys, torch
+from benchmarks.throughput import Bench, run_arms
+torch.set_num_threads(1)
+n_k, sims, repeat, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+b = Bench()
+load0 = os.getloadavg()
+rows = []
+for kind in ("paper", "sophisticated"):
+    arms = {m: (lambda m=m, **r: b.decision(name=f"{n_k}{m}", **r)) for m in ("p", "f", "u")}
+    res = run_arms(arms, {"search_kind": kind, "batch": 16, "sims": sims, "threads": 1}, repeat)
+    row = {"problem": n_k, "search": kind, "batch": 16, "simulations": res["p"]["simulations"],
+           "arms": {f"{n_k}{m}": v for m, v in res.items()},
+           "per_rock_over_factorised": res["p"]["sims_per_s"] / res["f"]["sims_per_s"],
+           "per_rock_over_unfactorised": res["p"]["sims_per_s"] / res["u"]["sims_per_s"],
+           "same_q_per_rock_factorised": max(abs(a - c) for a, c in zip(res["p"]["q"], res["f"]["q"])),
+           "same_action": res["p"]["action"] == res["f"]["action"]}
+    print(kind, {m: round(res[m]["sims_per_s"]) for m in res}, "p/f %.2fx p/u %.2fx" % (
+        row["per_rock_over_factorised"], row["per_rock_over_unfactorised"]), "max|dq| p-f", row["same_q_per_rock_factorised"], flush=True)
+    rows.append(row)
+json.dump({"argv": sys.argv[1:], "script": "docs/results/throughput_per_rock_script.py", "load_at_start": load0,
+           "load_at_end": os.getloadavg(), "results": rows}, open(out, "w"), indent=1)
