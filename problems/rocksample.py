@@ -40,6 +40,9 @@ random layouts build one problem per episode (``torchact/reproduce/rocksample.py
   0 bad, 1 good); ``B[rock-i]`` has parents ``(rock-i, position)`` (a rock turns bad when sampled at its
   cell). The joint index of ``(position, rock-0, ..., rock-(k-1))`` in C order is exactly the unfactorised
   state index, so both models share one table builder.
+* ``per-rock``: the factorised model with one sensor modality per rock on ``(position, rock-i)``
+  (:func:`build_per_rock`; observations ``[position, sensor-0 .. sensor-(k-1), None]``, :class:`PerRockEnv`);
+  the same EFE, posteriors and outcome probabilities as ``factorised`` (docs/performance.md §7).
 
 Modalities (the paper's three, section 4.3 and appendix A.1):
 
