@@ -1,4 +1,7 @@
-"""Interleave the RockSample models (arms) in one process with benchmarks.throughput's Bench/run_arms."""
+"""RockSample's three agent models (per-rock, factorised, unfactorised) as arms interleaved in one process
+(benchmarks.throughput's Bench/run_arms), both searches, K = 16, 1 thread (docs/performance.md §7).
+
+usage: python -m benchmarks.throughput_models rs78|rs1111 SIMS(0: the problem's budget) ROUNDS OUT.json"""
 import json, os, sys, torch
 from benchmarks.throughput import Bench, run_arms
 torch.set_num_threads(1)
@@ -18,5 +21,5 @@ for kind in ("paper", "sophisticated"):
     print(kind, {m: round(res[m]["sims_per_s"]) for m in res}, "p/f %.2fx p/u %.2fx" % (
         row["per_rock_over_factorised"], row["per_rock_over_unfactorised"]), "max|dq| p-f", row["same_q_per_rock_factorised"], flush=True)
     rows.append(row)
-json.dump({"argv": sys.argv[1:], "script": "docs/results/throughput_per_rock_script.py", "load_at_start": load0,
+json.dump({"argv": sys.argv[1:], "script": "benchmarks/throughput_models.py", "load_at_start": load0,
            "load_at_end": os.getloadavg(), "results": rows}, open(out, "w"), indent=1)
