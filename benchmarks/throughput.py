@@ -21,14 +21,13 @@ simulations, unfactorised), in a fresh subprocess. Results go to stdout and, wit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
-import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 PROBLEMS = {
@@ -200,16 +199,14 @@ def main(argv=None) -> int:
     for name in args.problems.split(","):
         if name not in PROBLEMS:
             ap.error(f"unknown problem {name!r}; known: {', '.join(PROBLEMS)}")
-    tmp = None
+    from benchmarks._git import checkout  # here, not at the top: the workers run this file in the other tree
+
+    revs = contextlib.ExitStack()  # the --compare checkout, removed after its worker has stopped
     workers: dict = {}
     try:
         workers["current"] = Worker(HERE)
         if args.compare:
-            tmp = tempfile.mkdtemp(prefix="torchact-compare-")
-            rev_dir = os.path.join(tmp, "rev")
-            subprocess.run(["git", "-C", HERE, "worktree", "add", "--detach", rev_dir, args.compare], check=True,
-                           capture_output=True)
-            workers[args.compare] = Worker(rev_dir)
+            workers[args.compare] = Worker(revs.enter_context(checkout(args.compare)))
         results = []
         for name in args.problems.split(","):
             for kind in args.searches.split(","):
@@ -243,10 +240,7 @@ def main(argv=None) -> int:
     finally:
         for w in workers.values():
             w.close()
-        if tmp is not None:
-            subprocess.run(["git", "-C", HERE, "worktree", "remove", "--force", os.path.join(tmp, "rev")],
-                           capture_output=True)
-            shutil.rmtree(tmp, ignore_errors=True)
+        revs.close()
     rss = None
     if args.rss:
         cp = subprocess.run([sys.executable, "-m", "benchmarks.throughput", "--_rss_child", str(threads[0])],
