@@ -32,7 +32,6 @@ import random
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np

@@ -21,7 +21,6 @@ Environment reward: +1 for a reward outcome, -1 for a penalty, 0 otherwise; disc
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from torchact.model import Factor, GenerativeModel, Modality, Transition
 from torchact.types import StepResult

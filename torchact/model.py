@@ -19,7 +19,7 @@ large, so that a node of RockSample(11,11) keeps at most 2^11 numbers instead of
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
 import numpy as np

@@ -19,7 +19,7 @@ from typing import Optional, Sequence
 import torch
 
 import problems
-from problems.tmaze import CONTEXTS, CUE, LEFT, LOCATIONS, RIGHT, state
+from problems.tmaze import LEFT, LOCATIONS, RIGHT, state
 
 from ..neuronal import EpisodeRaster, branch_probabilities, record_episode
 from ..search import SearchConfig

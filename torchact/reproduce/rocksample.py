@@ -25,7 +25,6 @@ episode and prints the root's children after one decision.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import json
 import math
