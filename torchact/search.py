@@ -42,7 +42,7 @@ from .action_selection import choose, exploration_log_prior, ln_action_prior, ro
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
 from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
-from .tree import ROOT, UNVISITED, Tree, root_values
+from .tree import ROOT, UNVISITED, Tree
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["SearchConfig", "SearchResult", "SearchStats", "search", "default_threads", "ActPlanner", "max_depth", "exploration_log_prior",
@@ -470,9 +470,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
             on_iteration(tree)
 
     q = tree.root_q()
-    ch = tree.children[ROOT]
-    policy = root_policy(root_values(ch, tree.G_sum, math.nan), tree.visits[ch.clamp_min(0)],
-                         rule=config.root_action, gamma=config.gamma, per_visit=config.root_action == "efe")
+    policy = tree.policy(config.root_action, config.gamma)
     if policy.sum() <= 0:
         raise RuntimeError("the search expanded no child of the root (budget too small?)")
     action = choose(policy, q, config.greedy, generator)

@@ -45,7 +45,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 import torch
 
-from .action_selection import choose, ln_action_prior, root_policy, selection_logits
+from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
@@ -310,7 +310,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
             on_iteration(t)
 
     q = t.root_q()
-    policy = root_policy(q, t.root_visits(), rule=config.root_action, gamma=config.gamma)
+    policy = t.policy(config.root_action, config.gamma)
     if policy.sum() <= 0:
         raise RuntimeError("the search expanded no action of the root (budget too small?)")
     action = choose(policy, q, config.greedy, generator, tol=1e-12)

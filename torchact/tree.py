@@ -81,8 +81,20 @@ def write_beliefs(belief_val: list, belief_idx: list, nodes, belief: Belief) -> 
         belief_idx[f][nodes, :K] = i
 
 
+class _BeliefStore:
+    """The node beliefs of a tree (``belief_val`` / ``belief_idx``, :func:`alloc_beliefs`), by node id."""
+
+    def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
+        """Store ``belief`` (batch ``[len(nodes)]``) at ``nodes``."""
+        write_beliefs(self.belief_val, self.belief_idx, nodes, belief)
+
+    def read_beliefs(self, nodes: torch.Tensor) -> Belief:
+        """The beliefs at ``nodes`` as a :class:`Belief` batch."""
+        return read_beliefs(self.belief_val, self.belief_idx, nodes)
+
+
 @dataclass
-class Tree:
+class Tree(_BeliefStore):
     """A search tree of at most ``capacity`` nodes (it grows by doubling when needed).
 
     Fields (``N`` = capacity, ``U`` = actions):
@@ -141,24 +153,11 @@ class Tree:
         if n <= self.capacity:
             return
         new = max(n, 2 * self.capacity)
-        for name in ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node",
-                     "G_delta", "terminal", "ln_heuristic", "n_allowed"):
-            old = getattr(self, name)
-            fill = NO_PARENT if name == "parent" else (UNVISITED if name in ("children", "action") else 0)
-            if name == "n_allowed":
-                fill = self.children.shape[1]
-            t = torch.full((new, *old.shape[1:]), fill, dtype=old.dtype)
-            t[: old.shape[0]] = old
-            setattr(self, name, t)
+        _grow_fields(self, ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node",
+                            "G_delta", "terminal", "ln_heuristic", "n_allowed"), new,
+                     {"parent": NO_PARENT, "action": UNVISITED, "children": UNVISITED,
+                      "n_allowed": self.children.shape[1]})
         grow_beliefs(self.belief_val, self.belief_idx, new)
-
-    def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
-        """Store ``belief`` (batch ``[len(nodes)]``) at ``nodes``."""
-        write_beliefs(self.belief_val, self.belief_idx, nodes, belief)
-
-    def read_beliefs(self, nodes: torch.Tensor) -> Belief:
-        """The beliefs at ``nodes`` as a :class:`Belief` batch."""
-        return read_beliefs(self.belief_val, self.belief_idx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's child per action (0 where not expanded)."""
@@ -170,14 +169,18 @@ class Tree:
         ch = self.children[ROOT]
         return root_values(ch, self.G_sum, math.nan) / root_values(ch, self.visits, math.nan)
 
+    def policy(self, rule: str = "efe", gamma: float = 1.0) -> torch.Tensor:
+        """``[U]`` the paper search's root policy: ``"efe"``: ``softmax(-gamma G_sum / N)`` of the root's
+        children (in that order of operations, the golden tree's), or ``"visits"``: their visit counts."""
+        ch = self.children[ROOT]
+        return root_policy(root_values(ch, self.G_sum, math.nan), self.visits[ch.clamp_min(0)], rule=rule,
+                           gamma=gamma, per_visit=rule == "efe")
+
     def summary(self, rule: str = "efe", gamma: float = 1.0) -> dict:
         """The root at a glance, per action ``[U]``: ``visits`` (0 where not expanded), ``value`` (the
-        children's path-integrated ``G``, ``None`` where not expanded) and ``policy`` (the root rule of the
-        search, ``"efe"``: ``softmax(-gamma G)``, or ``"visits"``), with the tree's size."""
-        ch = self.children[ROOT]
-        policy = root_policy(root_values(ch, self.G_sum, math.nan), self.visits[ch.clamp_min(0)], rule=rule,
-                             gamma=gamma, per_visit=rule == "efe")
-        return _summary(self.root_visits(), self.root_q(), policy, nodes=self.num_nodes)
+        children's path-integrated ``G``, ``None`` where not expanded) and ``policy`` (:meth:`policy`), with
+        the tree's size."""
+        return _summary(self.root_visits(), self.root_q(), self.policy(rule, gamma), nodes=self.num_nodes)
 
     def branch_probabilities(self, rule: str = "efe", gamma: float = 1.0, kappa: float = 1.0) -> torch.Tensor:
         """Probability of the edge into each node from its parent, ``[num_nodes]`` (1 at the root).
@@ -258,7 +261,7 @@ def _grow_fields(obj, names: tuple, new: int, fills: dict) -> None:
 
 
 @dataclass
-class AndOrTree:
+class AndOrTree(_BeliefStore):
     """The sophisticated search's AND-OR tree (DESIGN §5c): OR nodes hold beliefs, AND nodes (edges) actions.
 
     An edge ``(b, a)`` holds the one-step ``G1(b, a)`` (eq. 8-9) and one child per joint outcome ``o`` of the
@@ -340,11 +343,6 @@ class AndOrTree:
         if edges > self.edge_capacity:
             _grow_fields(self, self._EDGE_FIELDS, max(edges, 2 * self.edge_capacity), {})
 
-    def write_beliefs(self, nodes: torch.Tensor, belief: Belief) -> None:
-        write_beliefs(self.belief_val, self.belief_idx, nodes, belief)
-
-    def read_beliefs(self, nodes: torch.Tensor) -> Belief:
-        return read_beliefs(self.belief_val, self.belief_idx, nodes)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's edge per action (0 where not expanded)."""
@@ -354,13 +352,16 @@ class AndOrTree:
         """``[U]`` ``Q(b0, a)`` of the root's edges (NaN where not expanded)."""
         return root_values(self.edge[ROOT], self.Q, math.nan)
 
+    def policy(self, rule: str = "efe", gamma: float = 1.0) -> torch.Tensor:
+        """``[U]`` the sophisticated search's root policy: ``"efe"``: ``softmax(-gamma Q(b0, .))``, or
+        ``"visits"``: the root edges' visit counts."""
+        return root_policy(self.root_q(), self.root_visits(), rule=rule, gamma=gamma)
+
     def summary(self, rule: str = "efe", gamma: float = 1.0) -> dict:
         """The root at a glance, per action ``[U]``: ``visits`` of the root's edges, ``value`` ``Q(b0, a)``
-        (``None`` where not expanded) and ``policy`` (``"efe"``: ``softmax(-gamma Q)``, or ``"visits"``),
-        with the tree's size."""
-        q = self.root_q()
-        policy = root_policy(q, self.root_visits(), rule=rule, gamma=gamma)
-        return {**_summary(self.root_visits(), q, policy, nodes=self.num_nodes), "edges": self.num_edges}
+        (``None`` where not expanded) and ``policy`` (:meth:`policy`), with the tree's size."""
+        return {**_summary(self.root_visits(), self.root_q(), self.policy(rule, gamma), nodes=self.num_nodes),
+                "edges": self.num_edges}
 
     def to_dict(self) -> dict:
         """A JSON-able snapshot of the structure and values (for tests and pictures)."""
