@@ -142,7 +142,7 @@ def config_from_args(args: argparse.Namespace, *, demo: bool = False) -> RunConf
 # argv -> config
 # ---------------------------------------------------------------------------------------------------
 def _pre_parse(argv: Sequence[str]) -> argparse.Namespace:
-    """The problem name and --config from argv, ignoring everything else (errors are left to the full parse)."""
+    """The problem name, --config and --problem-module from argv, ignoring everything else (errors are left to the full parse)."""
     pre = build_parser(None)
     pre.raise_errors = True
     try:
@@ -164,18 +164,17 @@ def _pomdp_shorthand(argv: list[str]) -> list[str]:
     return argv
 
 
-def _load_problem_modules(argv: Sequence[str], raise_errors: bool) -> None:
+def _load_problem_module(path: Optional[str], raise_errors: bool) -> None:
     """``--problem-module FILE.py``: import the file before the problem name is resolved, so its ``@register``
     problems are known here and in ``NAME --help`` (worker processes: ``workers.build``)."""
-    for k, a in enumerate(argv):
-        if a == "--problem-module" or a.startswith("--problem-module="):
-            path = a.split("=", 1)[1] if "=" in a else (argv[k + 1] if k + 1 < len(argv) else "")
-            try:
-                problem_registry.load_problem_module(path)
-            except (OSError, ImportError, ValueError) as e:
-                parser = build_parser(None)
-                parser.raise_errors = raise_errors
-                parser.error(f"--problem-module: {e}")
+    if path is None:
+        return
+    try:
+        problem_registry.load_problem_module(path)
+    except (OSError, ImportError, ValueError) as e:
+        parser = build_parser(None)
+        parser.raise_errors = raise_errors
+        parser.error(f"--problem-module: {e}")
 
 
 def parse_args(argv: Sequence[str], *, raise_errors: bool = False,
@@ -184,8 +183,8 @@ def parse_args(argv: Sequence[str], *, raise_errors: bool = False,
     :class:`RunConfig`; returns the parser too (for errors found later). A config file that cannot be used
     raises :class:`~torchact.config.ConfigError`. ``demo``: whether this is the demo (default: no arguments)."""
     argv = _pomdp_shorthand(list(argv))
-    _load_problem_modules(argv, raise_errors)
     known = _pre_parse(argv)
+    _load_problem_module(getattr(known, "problem_module", None), raise_errors)
     cfg, source = {}, None
     if known.config:
         source = known.config
