@@ -142,7 +142,8 @@ def config_from_args(args: argparse.Namespace, *, demo: bool = False) -> RunConf
 # argv -> config
 # ---------------------------------------------------------------------------------------------------
 def _pre_parse(argv: Sequence[str]) -> argparse.Namespace:
-    """The problem name, --config and --problem-module from argv, ignoring everything else (errors are left to the full parse)."""
+    """The problem name, --config and --problem-module from argv, ignoring everything else (errors are left
+    to the full parse)."""
     pre = build_parser(None)
     pre.raise_errors = True
     try:
