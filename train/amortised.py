@@ -235,10 +235,11 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     return p
 
 
-def search_config(problem, args) -> SearchConfig:
+def search_config(problem, args, search: str = "paper") -> SearchConfig:
     """The data searches' config: the search flags, then the problem's defaults (200 simulations where it has
-    none); the paper search with the mean backup, whose tree the node targets are read from (train/data.py)."""
-    opts = dataclasses.replace(search_options(args), backup="mean", search="paper")
+    none), the mean backup; the paper search, whose tree the node targets are read from (train/data.py), or
+    the sophisticated one for the leaf targets (its absorbing rule resolved for it)."""
+    opts = dataclasses.replace(search_options(args), backup="mean", search=search)
     return opts.resolve({"simulations": 200, **problem.defaults, "seconds": None})
 
 
@@ -350,9 +351,7 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
         parser.error("--random-layouts is for --problem rocksample")
     if args.per_decision < 1 or args.label_sims < 1:
         parser.error("--per-decision and --label-sims must be positive integers")
-    # the paper-search config of the other targets, as the sophisticated search (its absorbing rule resolved anew)
-    config = SearchConfig(**{**search_config(problem, args).to_dict(), "search": "sophisticated",
-                             "absorbing": problem.defaults.get("absorbing")})
+    config = search_config(problem, args, search="sophisticated")
     label_cfg = dataclasses.replace(config, simulations=args.label_sims)
 
     def make_problem(ep: int):
