@@ -38,7 +38,14 @@ PROBLEMS = {
     "rs1111f": ("rocksample", {"n": 11, "k": 11, "model": "factorised"}),
     "rs78p": ("rocksample", {"n": 7, "k": 8, "model": "per-rock"}),
     "rs1111p": ("rocksample", {"n": 11, "k": 11, "model": "per-rock"}),
+    "rs1515f": ("rocksample", {"n": 15, "k": 15, "model": "factorised"}),
+    "rs1515p": ("rocksample", {"n": 15, "k": 15, "model": "per-rock"}),
 }
+#: issue 23's figures: (problem, search) -> the current/REV ratio of simulations per second to reach
+FIGURES = {("rs78f", "sophisticated"): 5.0, ("rs1111f", "sophisticated"): 5.0, ("rs1111u", "sophisticated"): 5.0,
+           ("rs78f", "paper"): 3.0, ("rs1111u", "paper"): 3.0}
+#: and RS(15,15)'s decision time at most this multiple of RS(11,11)'s at the same simulations
+RS15_OVER_RS11 = 2.0
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -98,7 +105,11 @@ def _worker(root: str) -> None:
     b = Bench()
     for line in sys.stdin:
         req = json.loads(line)
-        print(json.dumps(b.decision(**req)), flush=True)
+        try:
+            out = b.decision(**req)
+        except Exception as e:  # e.g. an older tree that refuses the problem: reported, not fatal
+            out = {"error": f"{type(e).__name__}: {e}".splitlines()[0]}
+        print(json.dumps(out), flush=True)
 
 
 class Worker:
@@ -139,12 +150,16 @@ def run_arms(arms: dict, request: dict, repeat: int) -> dict:
     """Interleave ``arms`` (label -> callable(**request)) for ``repeat`` rounds, alternating the order."""
     labels = list(arms)
     runs: dict = {lab: [] for lab in labels}
+    failed = {}
     for lab in labels:  # warm-up: first-call costs (imports, cached index tables) are not throughput
-        arms[lab](**request)
+        w = arms[lab](**request)
+        if "error" in w:
+            failed[lab] = w
+    labels = [lab for lab in labels if lab not in failed]
     for r in range(repeat):
         for lab in (labels if r % 2 == 0 else labels[::-1]):
             runs[lab].append(arms[lab](**request))
-    out = {}
+    out = dict(failed)
     for lab in labels:
         rs = runs[lab]
         out[lab] = {**rs[0], "sims_per_s": statistics.median(x["sims_per_s"] for x in rs),
@@ -167,6 +182,32 @@ def _rss_child(threads: int) -> None:
     r = b.decision("rs1111u", "paper", kw["batch"], kw["simulations"], threads)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(json.dumps({"rss_after_build_GiB": after_build, "rss_peak_GiB": peak, **r}))
+
+
+def _figures(results: list, rev, threads: int) -> list:
+    """Issue 23's figures from the rows (printed, and kept in the JSON): current/REV per (problem, search) of
+    :data:`FIGURES`, and RS(15,15)'s decision time against RS(11,11)'s at the same simulations."""
+    out = []
+    load = os.getloadavg()[0]
+    for row in results:
+        target = FIGURES.get((row["problem"], row["search"]))
+        if rev and target and "compare" in row:
+            r = row["compare"][str(threads)]
+            out.append({"figure": f"{row['problem']} {row['search']} current/{rev}", "value": r, "target": target,
+                        "reached": r >= target})
+    for r15 in (r for r in results if r["problem"].startswith("rs1515")):
+        for r11 in (r for r in results if r["problem"] in ("rs1111f", "rs1111u", "rs1111p")
+                    and r["search"] == r15["search"] and r["simulations"] == r15["simulations"]):
+            v = r15["seconds"] / r11["seconds"]
+            out.append({"figure": f"{r15['problem']} / {r11['problem']} {r15['search']} seconds per decision at "
+                        f"{r15['simulations']} simulations", "value": v, "target": RS15_OVER_RS11,
+                        "reached": v <= RS15_OVER_RS11})
+    if out:
+        print(f"figures (1 thread{'' if threads == 1 else f'; {threads} threads'}, load average {load:.1f}):")
+        for f in out:
+            print(f"  {f['figure']}: {f['value']:.2f} (target {'>=' if 'current/' in f['figure'] else '<='} "
+                  f"{f['target']:g}: {'reached' if f['reached'] else 'not reached'})")
+    return out
 
 
 def _ints(s: str) -> list:
@@ -216,8 +257,12 @@ def main(argv=None) -> int:
                             for w in workers for t in threads}
                     req = {"name": name, "search_kind": kind, "batch": K, "sims": args.sims}
                     res = run_arms(arms, req, args.repeat)
-                    row = {"problem": name, "search": kind, "batch": res[next(iter(res))]["batch"],
-                           "simulations": res[next(iter(res))]["simulations"],
+                    if "error" in res[("current", threads[0])]:
+                        print(f"{name:8s} {kind:13s}: {res[('current', threads[0])]['error']}", flush=True)
+                        continue
+                    first = res[("current", threads[0])]
+                    row = {"problem": name, "search": kind, "batch": first["batch"],
+                           "simulations": first["simulations"], "seconds": first["seconds"],
                            "arms": {f"{w}@{t}": v for (w, t), v in res.items()}}
                     cur = {t: res[("current", t)]["sims_per_s"] for t in threads}
                     line = (f"{name:8s} {kind:13s} K={row['batch']:<3d} sims {row['simulations']:5d}: "
@@ -225,7 +270,9 @@ def main(argv=None) -> int:
                     if len(threads) > 1:
                         row["thread_ratio"] = cur[threads[-1]] / cur[threads[0]]
                         line += f" | {threads[-1]}/{threads[0]} thr {row['thread_ratio']:.2f}x"
-                    if args.compare:
+                    if args.compare and "error" in res[(args.compare, threads[0])]:
+                        line += f" | {args.compare}: {res[(args.compare, threads[0])]['error']}"
+                    elif args.compare:
                         old = {t: res[(args.compare, t)]["sims_per_s"] for t in threads}
                         row["compare"] = {str(t): cur[t] / old[t] for t in threads}
                         same = all(res[("current", t)]["q"] == res[(args.compare, t)]["q"]
@@ -241,6 +288,7 @@ def main(argv=None) -> int:
         for w in workers.values():
             w.close()
         revs.close()
+    figures = _figures(results, args.compare, threads[0])
     rss = None
     if args.rss:
         cp = subprocess.run([sys.executable, "-m", "benchmarks.throughput", "--_rss_child", str(threads[0])],
@@ -252,7 +300,7 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:
             json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load_at_start,
                        "load_at_end": os.getloadavg(),
-                       "results": results, "rss": rss}, f, indent=1)
+                       "results": results, "figures": figures, "rss": rss}, f, indent=1)
     return 0
 
 

@@ -24,6 +24,9 @@ RockSample_7_8.pomdpx"), which DESPOT and SARSOP's benchmark files share, cells 
 * RockSample(7, 8): start ``(0, 3)``; rocks ``(2,0) (0,1) (3,1) (6,3) (2,4) (3,4) (5,5) (1,6)``.
 * RockSample(11, 11): start ``(0, 5)``; rocks ``(0,3) (0,7) (1,8) (2,4) (3,3) (3,8) (4,3) (5,8) (6,1)
   (9,3) (9,9)``.
+* RockSample(15, 15): start ``(0, 7)``; rocks ``(0,4) (0,11) (1,8) (2,4) (2,12) (3,9) (4,3) (5,14) (6,0)
+  (6,8) (9,3) (10,2) (11,7) (12,12) (14,9)`` (``Init_15_15`` of a POMCP-derived ``rocksample.cpp``; the
+  DESPOT sources we could read generate (15,15) with ``InitGeneral``). Only the factored models reach it.
 
 ``layout="random"`` (the paper's "different (random) arrangements of rocks"): ``k`` distinct rock cells
 drawn uniformly from ``layout_seed``, start ``(0, n // 2)`` (as POMCP's ``InitGeneral``). The agent's
@@ -64,12 +67,12 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from torchact.model import Belief, Factor, GenerativeModel, Modality, Transition
+from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition
 from torchact.types import StepResult
 
 from . import Option, Problem, register
 
-__all__ = ["Layout", "standard_layout", "random_layout", "RockSampleEnv", "build_unfactorised",
+__all__ = ["Layout", "standard_layout", "gated_outcomes", "random_layout", "RockSampleEnv", "build_unfactorised",
            "build_factorised", "build_per_rock", "PerRockEnv", "build_appendix_2_1", "RockSampleHeuristic", "HEURISTIC_RULES", "action_names",
            "efficiency", "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
 
@@ -83,6 +86,8 @@ _STANDARD = {
     (7, 8): ((0, 3), ((2, 0), (0, 1), (3, 1), (6, 3), (2, 4), (3, 4), (5, 5), (1, 6))),
     (11, 11): ((0, 5), ((0, 3), (0, 7), (1, 8), (2, 4), (3, 3), (3, 8), (4, 3), (5, 8), (6, 1), (9, 3),
                         (9, 9))),
+    (15, 15): ((0, 7), ((0, 4), (0, 11), (1, 8), (2, 4), (2, 12), (3, 9), (4, 3), (5, 14), (6, 0), (6, 8),
+                        (9, 3), (10, 2), (11, 7), (12, 12), (14, 9))),
 }
 
 
@@ -380,26 +385,87 @@ def _factorised_parts(layout: Layout):
         m[SAMPLE, :, ry * n + rx] = 0
         trans.append(Transition(1 + i, torch.as_tensor(m), parents=(1 + i, 0), deterministic=True))
     factors = [Factor("position", P)] + [Factor(f"rock-{i}", 2, ["bad", "good"]) for i in range(k)]
-    D = [np.eye(P)[layout.cell(*layout.start)]] + [np.array([0.5, 0.5])] * k
+    D = [np.zeros(P)] + [np.array([0.5, 0.5])] * k
+    D[0][layout.cell(*layout.start)] = 1.0
     absorbing = [np.arange(P) == cells] + [None] * k
     return factors, trans, D, absorbing
 
 
+def gated_outcomes(outcome: np.ndarray, select: np.ndarray, size: int) -> GatedLikelihood:
+    """A deterministic gated likelihood over ``(position, rock-0 .. rock-(k-1))`` from per-context outcomes:
+    ``outcome[u, position, s]`` (int, ``[U, n^2 + 1, 2]``) the outcome emitted in context ``(u, position)``
+    when the rock the context reads (``select[u, position]``, ``-1``: none; then both columns must agree) is
+    bad (``s = 0``) or good (``1``). E.g. a reward that depends on (position, the rock there) only."""
+    outcome, select = np.asarray(outcome), np.asarray(select)
+    local = np.zeros(outcome.shape[:2] + (size,) + outcome.shape[2:])
+    np.put_along_axis(local, outcome[:, :, None, :], 1.0, axis=2)
+    return GatedLikelihood(select, local)
+
+
+def _gated_sensor_reward(layout: Layout):
+    """The sensor (A^2) and reward (A^3) of the factored models as :class:`~torchact.model.GatedLikelihood`
+    over ``(position, rock-0 .. rock-(k-1))``: the same numbers as :func:`_joint_likelihoods`' tables, stated
+    per (action, position) context on the one rock a context reads (``check-i``: rock ``i``; ``sample`` on
+    rock ``i``'s cell: rock ``i``), and the exit's "no good rock left" as the product ``prod_i P(rock i bad)``.
+    ``O(U n^2)`` numbers whatever ``k`` (the joint tables have ``U n^2 2^k``)."""
+    n, k = layout.n, layout.k
+    U, cells = 5 + k, n * n
+    P = cells + 1
+    eta = efficiency(layout)                                   # [n^2, k]
+    # sensor: under check-i from a cell, rock i's reading; everything else (and the exit) reads "none"
+    s_sel = np.full((U, P), -1)
+    s_loc = np.zeros((U, P, 3, 2))
+    s_loc[:, :, NONE, :] = 1.0
+    for i in range(k):
+        acc = (1 + eta[:, i]) / 2                              # P(correct reading) per cell
+        pg = np.stack([1 - acc, acc], 1)                       # [cells, rock bad/good]
+        pb = np.stack([acc, 1 - acc], 1)
+        s_sel[5 + i, :cells] = i
+        s_loc[5 + i, :cells, GOOD] = pg
+        s_loc[5 + i, :cells, BAD] = pb
+        s_loc[5 + i, :cells, NONE] = 1 - pg - pb               # as the joint tables compute it
+    sensor = GatedLikelihood(s_sel, s_loc)
+    # reward: 0.5/0.5 by default; sampling reads the rock on the cell; exiting: every rock bad; bumps
+    r_sel = np.full((U, P), -1)
+    p_rew = np.full((U, P, 2), 0.5)                            # P(reward) per context and rock state
+    x, y = np.arange(cells) % n, np.arange(cells) // n
+    p_rew[SAMPLE, :cells] = 0.0                                # no rock here: penalty
+    for i, (rx, ry) in enumerate(layout.rocks):
+        c = ry * n + rx
+        r_sel[SAMPLE, c] = i
+        p_rew[SAMPLE, c] = [0.0, 1.0]                          # good -> reward, bad -> penalty
+    product = np.zeros((U, P), dtype=bool)
+    product[EAST, :cells][x == n - 1] = True                   # the exit: rewarded only with no good rock left
+    allow = np.ones((U, P, 2))
+    allow[product] = [1.0, 0.0]                                # the allowed rock state: bad
+    for u, edge in ((NORTH, y == n - 1), (SOUTH, y == 0), (WEST, x == 0)):   # bumps (the appendix's border)
+        p_rew[u, :cells][edge] = 0.0
+    r_loc = np.stack([p_rew, 1 - p_rew], 2)                    # [U, P, (reward, penalty), rock state]
+    reward = GatedLikelihood(r_sel, r_loc, product=product, allow=allow, hit=REWARD, miss=PENALTY)
+    return sensor, reward
+
+
 def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
-                     sparse_position: bool = True) -> GenerativeModel:
+                     sparse_position: bool = True, joint: bool = False) -> GenerativeModel:
     """Position x k rocks (module docstring); the same A/B/C/D as :func:`build_unfactorised`.
 
-    ``sparse_position``: hold the position factor sparse at the nodes (its belief has one non-zero), so the
-    mean-field joint of the sensor and reward modalities has ``2^k`` entries per node, not ``(n^2+1) 2^k``.
+    ``sparse_position``: hold the position factor sparse at the nodes (its belief has one non-zero).
+    The sensor and the reward are gated likelihoods (:func:`_gated_sensor_reward`): a node's EFE, perception
+    and outcome branches cost ``O(k)``. ``joint=True`` builds them as tables over the mean-field joint of
+    all ``1 + k`` factors instead (``2^k`` entries per node; the former form, kept to test against).
     """
     n, k = layout.n, layout.k
     Q, cells = 2 ** k, n * n
     P = cells + 1
     factors, trans, D, absorbing = _factorised_parts(layout)
-    J = P * Q
-    j = np.arange(J)
-    pos, q = j // Q, j % Q
-    sensor, reward = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)
+    if joint:
+        _check_joint_states(n, k)
+        J = P * Q
+        j = np.arange(J)
+        pos, q = j // Q, j % Q
+        sensor, reward = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)
+    else:
+        sensor, reward = _gated_sensor_reward(layout)
     everything = tuple(range(k + 1))
     return GenerativeModel(
         factors=factors,
@@ -412,7 +478,8 @@ def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = tor
         name=f"rocksample({n},{k})-factorised")
 
 
-def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64) -> GenerativeModel:
+def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
+                   joint: bool = False) -> GenerativeModel:
     """Position x k rocks with one sensor modality per rock: the same beliefs, EFE and outcome
     probabilities as :func:`build_factorised` (``tests/test_rocksample_per_rock.py``), other modalities.
 
@@ -429,18 +496,20 @@ def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch
     ``(k - 1) ln 3`` that the search would accumulate with depth. Each sensor ``i`` therefore gets the
     unnormalised ``ln C_i = -ln(3) / k`` on every outcome (set on the built model, since
     ``Modality.C`` is always normalised): the sum over the ``k`` modalities is ``-ln 3`` whatever the
-    outcome, exactly the factorised risk. ``reward`` keeps every factor as parents: its exit term
-    ("rewarded only with no good rock left", ``east`` from the east column) is ``P(all rocks bad)``, a
-    product of all ``k`` marginals, which a :class:`~torchact.model.Modality` can only evaluate through
-    the mean-field joint of its parents; splitting the sampling terms into per-rock modalities would leave
-    that one in place (docs/performance.md §7).
+    outcome, exactly the factorised risk. ``reward`` is the factorised model's gated likelihood (its exit
+    term, "rewarded only with no good rock left", is the product ``prod_i P(rock i bad)`` of the marginals);
+    ``joint=True``: its table over the mean-field joint of every factor instead (docs/performance.md §7).
     """
     n, k = layout.n, layout.k
     Q, cells = 2 ** k, n * n
     P = cells + 1
     factors, trans, D, absorbing = _factorised_parts(layout)
-    reward = _sensor_reward_tables(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
-                                   (P,) + (2,) * k)[1]                 # the factorised model's A^3
+    if joint:
+        _check_joint_states(n, k)
+        reward = _sensor_reward_tables(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
+                                       (P,) + (2,) * k)[1]             # the factorised model's joint A^3
+    else:
+        reward = _gated_sensor_reward(layout)[1]                       # the factorised model's A^3, gated
     pos = np.repeat(np.arange(P), 2)                          # joint (position, rock-i): rock fastest
     bit = np.tile(np.arange(2), P)
     U = 5 + k
@@ -670,8 +739,27 @@ def paper_budget(n: int, k: int) -> int:
     return 1350
 
 
-#: Largest n^2 * 2^k accepted (the models' tables grow with it: about 8 kB of peak memory per joint state).
+#: Largest n^2 * 2^k accepted by the models that hold joint tables (the unfactorised model, and the factored
+#: ones built with ``joint=True``): about 8 kB of peak memory per joint state.
 MAX_JOINT_STATES = 1_000_000
+#: Largest estimated size of a factored model's tables (bytes): ``O(k U n^2)``, linear in the rocks.
+MAX_FACTORED_BYTES = 2 ** 30
+
+
+def _check_joint_states(n: int, k: int) -> None:
+    if k > 62 or n * n * 2 ** k > MAX_JOINT_STATES:  # before any allocation
+        size = n * n * 2 ** k if k <= 62 else f"{n * n} * 2^{k}"
+        raise ValueError(f"RockSample({n},{k}) has n^2 * 2^k = {size} joint states (position x rock "
+                         f"qualities), more than the budget of {MAX_JOINT_STATES} for a model with joint tables "
+                         f"(problems.rocksample.MAX_JOINT_STATES): use --model factorised or per-rock")
+
+
+def _check_factored(n: int, k: int) -> None:
+    est = (k + 2) * (5 + k) * 2 * (n * n + 1) * 16                  # B[rock-i] [U, 2P] + the gated A, index + prob
+    if k > 62 or est > MAX_FACTORED_BYTES:
+        raise ValueError(f"RockSample({n},{k}): the factored model's tables would take about {est / 2**30:.1f} GiB, "
+                         f"more than the budget of {MAX_FACTORED_BYTES / 2**30:.0f} GiB (problems.rocksample."
+                         f"MAX_FACTORED_BYTES) or k > 62: choose a smaller n or k")
 
 
 @register("rocksample", options=(
@@ -686,21 +774,21 @@ MAX_JOINT_STATES = 1_000_000
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
            "(legacy: trusts one distant reading, never checks on a rock's cell)", HEURISTIC_RULES),
     Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty)"),
+    Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
+           "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
-                    heuristic_rule: str = "paper", c: float = 1.0) -> Problem:
+                    heuristic_rule: str = "paper", c: float = 1.0, joint_tables: bool = False) -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
-    if k > 64 or n * n * 2 ** k > MAX_JOINT_STATES:  # before any allocation; both models' tables scale with it
-        size = n * n * 2 ** k if k <= 64 else f"{n * n} * 2^{k}"
-        raise ValueError(f"RockSample({n},{k}) has n^2 * 2^k = {size} joint states (position x rock "
-                         f"qualities), more than the budget of {MAX_JOINT_STATES} (problems.rocksample."
-                         f"MAX_JOINT_STATES; RS(11,11), 247,808, takes about 2 GB to build): choose a smaller n or k")
-    if model == "unfactorised" and k > 14:
-        raise ValueError(f"an unfactorised RockSample with k={k} has {n * n * 2 ** k + 1} states: use the "
-                         f"factorised model")
+    if model not in ("unfactorised", "factorised", "per-rock"):
+        raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
+    if model == "unfactorised" or joint_tables:
+        _check_joint_states(n, k)
+    if model != "unfactorised":
+        _check_factored(n, k)
     if layout == "standard":
         lay = standard_layout(n, k)
     elif layout == "random":
@@ -710,9 +798,9 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     if model == "unfactorised":
         m = build_unfactorised(lay, c)
     elif model == "factorised":
-        m = build_factorised(lay, c)
+        m = build_factorised(lay, c, joint=joint_tables)
     elif model == "per-rock":
-        m = build_per_rock(lay, c)
+        m = build_per_rock(lay, c, joint=joint_tables)
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)

@@ -1,6 +1,7 @@
-"""The per-rock RockSample model (one sensor modality per rock) against the factorised one: the same
-one-step EFE (risk and ambiguity), posteriors, outcome-branch probabilities and root ``q``, to 1e-10
-relative (problems.rocksample.build_per_rock; docs/performance.md §7)."""
+"""The per-rock RockSample model (one sensor modality per rock) against the factorised one with joint tables
+(``joint=True``: the sensor and reward enumerated over the mean-field joint): the same one-step EFE (risk and
+ambiguity), posteriors, outcome-branch probabilities and root ``q``, to 1e-10 relative
+(problems.rocksample.build_per_rock; docs/performance.md §7). The gated forms: tests/test_gated.py."""
 import numpy as np
 import pytest
 import torch
@@ -47,7 +48,7 @@ def dense(model, b):
 @pytest.fixture(scope="module", params=sorted(LAYOUTS))
 def pair(request):
     lay = LAYOUTS[request.param]
-    return lay, build_factorised(lay), build_per_rock(lay)
+    return lay, build_factorised(lay, joint=True), build_per_rock(lay)
 
 
 def test_shapes(pair):

@@ -231,7 +231,15 @@ def model_fingerprint(model: GenerativeModel) -> str:
     """sha256 of the model's tables (B, A, ln C, D): equal sizes with other tables or preferences differ."""
     h = hashlib.sha256()
     h.update(json.dumps(model_signature(model), sort_keys=True).encode())
-    for t in [c.table for c in model.B] + [c.table for c in model.A]:
+    for c in model.B + model.A:
+        if c.gated is not None:   # a gated likelihood: its own tables (its joint table may not fit in memory)
+            g = c.gated
+            h.update(g.select.contiguous().numpy().tobytes())
+            h.update(g.product.contiguous().numpy().tobytes())
+            for t in (g.local, g.allow):
+                h.update(t.to(torch.float64).contiguous().numpy().round(12).tobytes())
+            continue
+        t = c.table
         h.update(t.index.contiguous().numpy().tobytes())
         h.update(t.prob.to(torch.float64).contiguous().numpy().round(12).tobytes())
     for x in list(model.lnC) + list(model.D):

@@ -15,7 +15,7 @@ import torch
 
 from .model import LN_FLOOR, LN_FLOOR_OUTCOME, LN_IMPOSSIBLE, Belief, Cond, GenerativeModel, ModelError, safe_log
 
-__all__ = ["efe", "efe_terms", "propagate", "perceive", "is_terminal", "joint", "observed_modalities",
+__all__ = ["efe", "efe_terms", "modality_terms", "gated_outcome", "propagate", "perceive", "is_terminal", "joint", "observed_modalities",
            "outcome_branches", "OutcomeBranches"]
 
 #: Floor inside ``ln o`` so that ``0 ln 0 = 0`` (DESIGN §3); the model's :data:`~torchact.model.LN_FLOOR_OUTCOME`.
@@ -214,30 +214,117 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
     return Belief(vals, idxs)
 
 
-def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Risk and ambiguity of each child node, summed over modalities: two ``[B]`` tensors.
+def _gated_contexts(cond: Cond, x: Belief, u: torch.Tensor):
+    """The contexts of a gated modality at every (row, gate support entry): ``(gate value [B, Kg], context
+    [B, Kg], member marginals [B, k, S], the selected member's marginal [B, Kg, S])``."""
+    g = cond.gated
+    gate, members = cond.parents[0], cond.parents[1:]
+    gv, gi = x.val[gate], x.idx[gate]
+    if gi is None:
+        gi = _arange(g.gate_size).expand(gv.shape[0], -1)
+    ctx = gi if g.select.shape[0] == 1 else u.unsqueeze(1) * g.gate_size + gi
+    X = torch.stack([x.val[f] for f in members], 1)                              # [B, k, S]
+    sel = g.select.view(-1)[ctx].clamp_min(0)                                    # [B, Kg] (-1 reads none: any)
+    xs = X.gather(1, sel.unsqueeze(-1).expand(-1, -1, g.member_size))            # [B, Kg, S]
+    return gv, ctx, X, xs
 
-    eq. (8): ``G = sum_m o_m . (ln o_m - ln C_m) + x . H_m``, with ``o_m = A_m x`` and
-    ``H_m = -diag(A_m . ln A_m)`` (eq. 9). ``x`` is the child's belief, or the parent's for a
-    pre-action (reward-like) modality; an action-dependent ``A_m`` uses the action ``u`` that led to the child.
+
+def gated_outcome(cond: Cond, x: Belief, u: torch.Tensor, ambiguity: bool = True
+                  ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """``o_m = A_m x`` ``[B, O]`` (eq. 9) and ``x . H_m`` ``[B]`` (eq. 8; ``None`` without ``ambiguity``) of a
+    gated modality (:class:`~torchact.model.GatedLikelihood`), on the factor marginals: per gate entry
+    ``g``, ``sum_s A(o | u, g, s) x_sel(s)`` for the one member the context reads, or in a product context
+    ``P(hit) = prod_j (allow . x_j)`` (a product of marginals, e.g. RockSample's ``prod_i (1 - P_i)``); then
+    weighted by the gate's marginal. Equal to the mean-field joint's ``A x`` up to the order of the sums."""
+    g = cond.gated
+    gv, ctx, X, xs = _gated_contexts(cond, x, u)
+    B, Kg = ctx.shape
+    O, S = g.child_size, g.member_size
+    L = g.local.view(-1, O, S).index_select(0, ctx.reshape(-1)).view(B, Kg, O, S)
+    oc = (L * xs.unsqueeze(2)).sum(-1)                                           # [B, Kg, O]
+    if g.has_product:
+        pm = g.product.view(-1)[ctx]                                             # [B, Kg]
+        allow = g.allow.view(-1, S).index_select(0, ctx.reshape(-1)).view(B, Kg, 1, S)
+        hit = (X.unsqueeze(1) * allow).sum(-1).prod(-1)                          # prod_j allow . x_j   [B, Kg]
+        po = torch.zeros_like(oc)
+        po[..., g.hit] = hit
+        po[..., g.miss] = 1 - hit
+        oc = torch.where(pm.unsqueeze(-1), po, oc)
+    o = (gv.unsqueeze(-1) * oc).sum(1)                                           # [B, O]
+    if not ambiguity:
+        return o, None
+    H = g.H.view(-1, S).index_select(0, ctx.reshape(-1)).view(B, Kg, S)          # 0 in product contexts
+    return o, (gv * (H * xs).sum(-1)).sum(1)
+
+
+def _gated_loglik(cond: Cond, u: int, o: int, q: list) -> dict:
+    """Perception with a gated modality (eq. 5): ``E[ln A(o | u, .)]`` over the other parents' current
+    marginals ``q`` (dense), for each parent factor: ``{factor: [S_f]}``; and ``P(o)`` under ``q``."""
+    g = cond.gated
+    gate, members = cond.parents[0], cond.parents[1:]
+    uu = u if g.action_dependent else 0
+    lik = g.local[uu, :, o, :]                                                   # [G, S]
+    ll = safe_log(lik, LN_FLOOR, LN_IMPOSSIBLE)
+    sel = g.select[uu]                                                           # [G]
+    X = torch.stack([q[f] for f in members], 0)                                  # [k, S]
+    xs = X[sel.clamp_min(0)]                                                     # [G, S]
+    e_gate = (ll * xs).sum(-1)                                                   # [G]
+    qg = q[gate]
+    out = {gate: e_gate}
+    for j, f in enumerate(members):
+        mine = (sel == j).unsqueeze(-1)                                          # [G, 1]
+        out[f] = (qg.unsqueeze(-1) * torch.where(mine, ll, e_gate.unsqueeze(-1))).sum(0)
+    return out
+
+
+def _gated_prob(cond: Cond, u: int, o: int, q: list) -> torch.Tensor:
+    """``P(o | u)`` of a gated modality under the marginals ``q`` (the perception's impossibility check)."""
+    g = cond.gated
+    uu = u if g.action_dependent else 0
+    X = torch.stack([q[f] for f in cond.parents[1:]], 0)
+    xs = X[g.select[uu].clamp_min(0)]
+    return (q[cond.parents[0]] * (g.local[uu, :, o, :] * xs).sum(-1)).sum()
+
+
+def modality_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Risk and ambiguity of each child node per modality: two ``[B, M]`` tensors (eq. 8, read per ``m``).
+
+    ``risk_m = o_m . (ln o_m - ln C_m)`` with ``o_m = A_m x`` (eq. 9) and ``ambiguity_m = x . H_m``,
+    ``H_m = -diag(A_m . ln A_m)`` (eq. 9). ``x`` is the child's belief, or the parent's for a pre-action
+    (reward-like) modality; an action-dependent ``A_m`` uses the action ``u`` that led to the child. A gated
+    modality is evaluated on the marginals (:func:`gated_outcome`), any other on its parents' mean-field joint.
     """
-    risk = torch.zeros(child.batch, dtype=model.dtype)
-    amb = torch.zeros(child.batch, dtype=model.dtype)
+    M = len(model.A)
+    risk = torch.zeros(child.batch, M, dtype=model.dtype)
+    amb = torch.zeros(child.batch, M, dtype=model.dtype)
     for m, cond in enumerate(model.A):
         x = parent if model.modalities[m].pre_action else child
+        if cond.gated is not None:   # context-specific: on the marginals, O(k) per node
+            o, amb_m = gated_outcome(cond, x, u, ambiguity=not model.unambiguous[m])
+            risk[:, m] = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)          # eq. (8), risk
+            if amb_m is not None:
+                amb[:, m] = amb_m                                                # eq. (8), x . H
+            continue
         jidx, jval = joint(x, cond.parents, cond.sizes)
         flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
         oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
         o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
         o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
-        lnC = model.lnC[m]
-        risk += (o * (safe_log(o, EPS) - lnC)).sum(1)                           # eq. (8), risk
+        risk[:, m] = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)            # eq. (8), risk
         if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
             continue
         Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
-        amb += (jval * Hx).sum(1)                                                # eq. (8), x . H
+        amb[:, m] = (jval * Hx).sum(1)                                           # eq. (8), x . H
     return risk, amb
+
+
+def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Risk and ambiguity of each child node, summed over modalities: two ``[B]`` tensors (eq. 8,
+    :func:`modality_terms` summed over ``m``)."""
+    risk, amb = modality_terms(model, parent, u, child)
+    return risk.sum(1), amb.sum(1)
 
 
 def efe(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief) -> torch.Tensor:
@@ -281,11 +368,14 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
     loglik = []  # (modality, ln P(o_m | joint parents) reshaped to the parents' sizes)
     for m, (mod, cond) in enumerate(zip(model.modalities, model.A)):
         o = obs[m]
-        if o is None or mod.pre_action or (u is None and cond.table.action_dependent):
+        if o is None or mod.pre_action or (u is None and cond.action_dependent):
             continue
         o = int(o)
         if not 0 <= o < mod.size:
             raise ModelError(f"observation for modality {mod.name!r}: outcome {o} outside [0, {mod.size})")
+        if cond.gated is not None:    # evaluated on the marginals (below), never as a joint table
+            loglik.append((m, None, (0 if u is None else int(u), o)))
+            continue
         lik = cond.table.likelihood(0 if u is None else int(u), o).view(cond.sizes)
         # ln A . o_t; an impossible outcome gets LN_IMPOSSIBLE (exp gives exactly 0, 0 * it stays finite)
         loglik.append((m, safe_log(lik, LN_FLOOR, LN_IMPOSSIBLE), lik))
@@ -295,9 +385,12 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
     for _ in range(n_iter):
         for f in range(len(q)):
             ln = lnprior[f].clone()
-            for m, ll, _ in loglik:
+            for m, ll, lik in loglik:
                 parents = model.A[m].parents
                 if f not in parents:
+                    continue
+                if ll is None:
+                    ln = ln + _gated_loglik(model.A[m], *lik, q)[f]
                     continue
                 t = ll
                 # expectation of ln A under the other parents' current marginals
@@ -307,8 +400,14 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
                 ln = ln + t
             q[f] = torch.softmax(ln, 0)
     # an observation impossible under the prediction is an error, not a silent renormalisation
-    for m, _, lik in loglik:
+    for m, ll, lik in loglik:
         parents = model.A[m].parents
+        if ll is None:
+            p = _gated_prob(model.A[m], *lik, prior)
+            if float(p) <= 0:
+                raise ModelError(f"observation {obs[m]} of modality {model.modalities[m].name!r} has probability "
+                                 f"0 under the model's prediction")
+            continue
         p = lik
         for ax in reversed(range(len(parents))):
             p = torch.tensordot(p, prior[parents[ax]], dims=([ax], [0]))
@@ -371,6 +470,13 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         ar = torch.arange(M)
         return OutcomeBranches(ar, torch.ones(M, dtype=torch.float64), torch.zeros(M, 0, dtype=torch.long),
                                predicted, torch.ones(M, dtype=torch.long), torch.zeros(M, dtype=torch.float64))
+    reads = _separable(model, predicted, obs)
+    if reads is not None:
+        return _outcome_branches_separable(model, predicted, u, threshold, obs, reads)
+    gated = [model.modalities[m].name for m in obs if model.A[m].gated is not None]
+    if gated:
+        raise ModelError(f"outcome branching: the gated modalities {gated} need their gate factor known (one "
+                         f"support entry) and no member read by another observed modality")
     fo = sorted({p for m in obs for p in model.A[m].parents})            # factors the observations read
     n_codes = 1
     for m in obs:
@@ -379,9 +485,6 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         raise ModelError(f"the joint outcome space of the observed modalities "
                          f"{[model.modalities[m].name for m in obs]} has {n_codes} outcomes: too large to "
                          f"enumerate (limit {MAX_OUTCOME_CODES // max(M, 1)} for a batch of {M})")
-    reads = _separable(model, predicted, obs)
-    if reads is not None:
-        return _outcome_branches_separable(model, predicted, u, threshold, obs, reads)
     # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry)
     cols, _, v, js = _joint_entries(predicted, fo, [model.sizes[f] for f in fo])   # js: [M, n, J] states
     widths = [predicted.val[f].shape[1] for f in fo]
@@ -472,13 +575,19 @@ def _separable(model: GenerativeModel, predicted: Belief, obs: list[int]) -> Opt
     space need not be enumerated against the joint state space.
     """
     reads, seen = [], set()
+    any_gated = False
     for m in obs:
-        unc = [f for f in model.A[m].parents if predicted.val[f].shape[1] > 1]
+        cond = model.A[m]
+        unc = [f for f in cond.parents if predicted.val[f].shape[1] > 1]
+        if cond.gated is not None:   # a gated modality: its gate must be known; it may read any member
+            if cond.parents[0] in unc:
+                return None
+            any_gated = True
         if seen.intersection(unc):
             return None
         seen.update(unc)
         reads.append(unc)
-    return reads if sum(1 for r in reads if r) >= 2 else None
+    return reads if any_gated or sum(1 for r in reads if r) >= 2 else None
 
 
 def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: torch.Tensor, threshold: float,
@@ -491,8 +600,18 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
     F = len(model.sizes)
     dt = torch.float64
     p_mod, post = [], {}                  # per modality [M, O_m]; per uncertain factor (m, [M, O_m, width])
+    gated_post = {}                       # per gated modality: (selected member slot [M], its posterior [M, O, S])
     for mi, m in enumerate(obs):
         cond, O = model.A[m], model.modalities[m].size
+        if cond.gated is not None:        # the gate is one known state: the context reads one member
+            g = cond.gated
+            gv, ctx, _, xs = _gated_contexts(cond, predicted, u)                 # [M, 1], [M, 1, S]
+            L = g.local.view(-1, O, g.member_size).index_select(0, ctx[:, 0])    # [M, O, S]
+            w = gv[:, :1].unsqueeze(-1).to(dt) * L.to(dt) * xs.to(dt)            # [M, O, S]
+            pm = w.sum(-1)                                                       # P(o_m | b, u), eq. 9
+            p_mod.append(pm)
+            gated_post[mi] = (g.select.view(-1)[ctx[:, 0]], w / pm.unsqueeze(-1).clamp_min(1e-300))  # eq. 5
+            continue
         cols, _, v, js = _joint_entries(predicted, cond.parents, cond.sizes)   # [M, n, J]
         jv = v.prod(1).to(dt)                                                 # [M, J]
         code = js[:, 0]
@@ -541,5 +660,13 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
         else:
             out_val[f] = predicted.val[f][orow]
         out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][orow]
+    for mi, (sel, q) in gated_post.items():   # the member each row's context read gets its Bayes posterior
+        members = model.A[obs[mi]].parents[1:]
+        s_row = sel[orow]
+        q_row = q[orow, outcome[:, mi]]                                          # [R, S]
+        for j, f in enumerate(members):
+            hit = s_row == j
+            if bool(hit.any()):
+                out_val[f] = torch.where(hit.unsqueeze(1), q_row.to(out_val[f].dtype), out_val[f])
     count = torch.bincount(orow, minlength=M)
     return OutcomeBranches(orow, prob, outcome, Belief(out_val, out_idx), count, dropped)

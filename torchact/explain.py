@@ -25,7 +25,7 @@ from typing import Any, Optional, Sequence
 
 import torch
 
-from .efe import EPS, joint, propagate
+from .efe import modality_terms, propagate
 from .model import Belief, GenerativeModel
 
 __all__ = ["Explanation", "explain", "one_step_terms", "main"]
@@ -37,23 +37,11 @@ def one_step_terms(model: GenerativeModel, belief: Belief) -> tuple[torch.Tensor
     if belief.batch != 1:
         raise ValueError(f"one_step_terms takes one belief, got a batch of {belief.batch}")
     model.check_belief(belief, what="belief")
-    U, M = model.num_actions, len(model.modalities)
-    risk = torch.zeros(U, M, dtype=model.dtype)
-    amb = torch.zeros(U, M, dtype=model.dtype)
-    for u in range(U):
-        child = propagate(model, belief, torch.tensor([u]))          # x = B(u) b  (eq. 9, first line)
-        for m, cond in enumerate(model.A):
-            x = belief if model.modalities[m].pre_action else child
-            jidx, jval = joint(x, cond.parents, cond.sizes)          # [1, J]
-            tab = cond.table
-            uu = u if tab.action_dependent else 0
-            rows = jidx[0]
-            oi, op = tab.index[uu].index_select(0, rows), tab.prob[uu].index_select(0, rows)   # [J, R]
-            o = torch.zeros(tab.child_size, dtype=model.dtype)
-            o.scatter_add_(0, oi.reshape(-1), (jval[0].unsqueeze(-1) * op).reshape(-1))        # o_m = A_m x
-            risk[u, m] = (o * (torch.log(o.clamp_min(EPS)) - model.lnC[m])).sum()              # eq. (8) risk
-            H = model.H[m][uu if model.H[m].shape[0] > 1 else 0].index_select(0, rows)         # eq. (9) H_m
-            amb[u, m] = (jval[0] * H).sum()                                                    # eq. (8) x.H
+    U = model.num_actions
+    u = torch.arange(U)
+    parent = belief.select(torch.zeros(U, dtype=torch.long))
+    child = propagate(model, parent, u)                              # x = B(u) b  (eq. 9, first line)
+    risk, amb = modality_terms(model, parent, u, child)              # eq. (8) per modality
     return risk, amb
 
 

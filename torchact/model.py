@@ -35,6 +35,11 @@ __all__ = [
     "ModelError",
     "Cond",
     "TransitionGroup",
+    "GatedLikelihood",
+    "GatedTable",
+    "GatedCond",
+    "DerivedTables",
+    "MAX_MATERIALISED_COLUMNS",
     "safe_log",
     "LN_FLOOR",
     "LN_FLOOR_OUTCOME",
@@ -306,6 +311,162 @@ class Modality:
 
 
 @dataclass
+class GatedLikelihood:
+    """A context-specific likelihood ``A_m`` (pass it as :attr:`Modality.table`): given the action ``u`` and
+    the value ``g`` of a *gate* factor (the modality's first parent), the outcome reads at most one of the
+    other parents, the *members* (dense factors of one size ``S``), or, in a *product* context, all of
+    them through a product of indicators. The shape of RockSample's sensor (``check-i`` reads rock ``i``),
+    its reward (``sample`` on a rock's cell reads that rock; the exit is rewarded only when every rock is
+    bad: ``prod_i P(rock i bad)``) and of any "one rock per cell" dependency. A node's ``o = A x`` is then
+    computed on the marginals (``O(k)``), never on the members' ``S^k`` joint states.
+
+    With ``U'`` = 1 (action-independent) or the model's ``U`` and ``G`` the gate's size:
+
+    select: ``[U', G]`` int, the member slot (0-based, into ``parents[1:]``) read in context ``(u, g)``, or
+        ``-1``: the context reads no member (then ``local[u, g, :, s]`` must not depend on ``s``).
+    local: ``[U', G, O, S]``, ``P(o | u, g, s_select)`` (columns sum to 1).
+    product: optional ``[U', G]`` bool, the product contexts: ``P(hit | u, g, s) = prod_j allow[u, g, s_j]``
+        over every member and ``P(miss) = 1 - P(hit)`` (``local`` is unused there). Only for a
+        ``pre_action`` (reward-like, never observed) modality, with ``allow`` in {0, 1} (so ``H = 0``).
+    allow: ``[U', G, S]`` 0/1, the member states allowed by a product context. hit, miss: two outcomes.
+    """
+
+    select: TensorLike
+    local: TensorLike
+    product: Optional[TensorLike] = None
+    allow: Optional[TensorLike] = None
+    hit: int = 0
+    miss: int = 1
+
+
+@dataclass
+class GatedTable:
+    """A validated :class:`GatedLikelihood` as the model holds it (``model.A[m].gated``): ``select [U', G]``,
+    ``local [U', G, O, S]``, ``product [U', G]`` bool (all False when none), ``allow [U', G, S]``,
+    ``H [U', G, S]`` the entropy of each local column (eq. 9's ``H``; 0 in product contexts), ``hit``/``miss``,
+    ``gate_size`` G, ``member_size`` S, ``child_size`` O."""
+
+    select: torch.Tensor
+    local: torch.Tensor
+    product: torch.Tensor
+    allow: torch.Tensor
+    H: torch.Tensor
+    hit: int
+    miss: int
+    gate_size: int
+    member_size: int
+    child_size: int
+
+    @property
+    def action_dependent(self) -> bool:
+        return self.select.shape[0] > 1
+
+    @property
+    def has_product(self) -> bool:
+        return bool(self.product.any())
+
+    def columns(self, n_members: int) -> int:
+        return self.gate_size * self.member_size ** n_members
+
+    def to_ell(self, n_members: int) -> ELLTable:
+        """The same likelihood over the joint ``(gate, member_0, ..)`` in C order, as an :class:`ELLTable`
+        (for planners that read joint tables, e.g. POMCP; ``O(G S^k)``: refused beyond
+        :data:`MAX_MATERIALISED_COLUMNS` columns)."""
+        G, S, k, O = self.gate_size, self.member_size, n_members, self.child_size
+        P = self.columns(k)
+        Up = self.select.shape[0]
+        if P * Up > MAX_MATERIALISED_COLUMNS:
+            raise ModelError(f"a gated likelihood over {G} x {S}^{k} = {P} joint columns is too large to "
+                             f"materialise as a joint table (limit {MAX_MATERIALISED_COLUMNS} columns x actions)")
+        j = torch.arange(P)
+        g = j // (S ** k)
+        states = torch.stack([(j // S ** (k - 1 - i)) % S for i in range(k)], 1)      # [P, k]
+        sel = self.select[:, g]                                                      # [U', P]
+        s_sel = states.gather(1, sel.clamp_min(0).T.contiguous()).T if k else torch.zeros_like(sel)  # [U', P]
+        u = torch.arange(Up).view(-1, 1).expand(Up, P)
+        col = self.local[u, g.expand(Up, P), :, s_sel]                                # [U', P, O]
+        ok = self.allow[u.unsqueeze(-1), g.view(1, P, 1).expand(Up, P, k), states.unsqueeze(0).expand(Up, P, k)]
+        hit = ok.prod(-1)                                                             # [U', P]
+        prod_col = torch.zeros(Up, P, O, dtype=col.dtype)
+        prod_col[..., self.hit] = hit
+        prod_col[..., self.miss] = 1 - hit
+        col = torch.where(self.product[:, g].unsqueeze(-1), prod_col, col)
+        R = O
+        prob, index = torch.topk(col, R, dim=-1)
+        nz = int((prob > 0).sum(-1).max())
+        prob, index = prob[..., :max(nz, 1)], index[..., :max(nz, 1)]
+        index = torch.where(prob > 0, index, torch.zeros_like(index))
+        return ELLTable(index.contiguous(), prob.contiguous(), O)
+
+
+#: Largest joint table (columns x actions) a :class:`GatedTable` is materialised to on request.
+MAX_MATERIALISED_COLUMNS = 2 ** 24
+
+
+def build_gated(what: str, spec: GatedLikelihood, size: int, parent_sizes: Sequence[int], dense: Sequence[bool],
+                n_actions: int, dtype: torch.dtype, pre_action: bool) -> GatedTable:
+    """Validate a :class:`GatedLikelihood` (``what`` names it in errors) and build its :class:`GatedTable`."""
+    if len(parent_sizes) < 2:
+        raise ModelError(f"{what}: a gated likelihood needs the gate and at least one member as parents")
+    G, members = int(parent_sizes[0]), [int(s) for s in parent_sizes[1:]]
+    if len(set(members)) > 1 or not all(dense[1:]):
+        raise ModelError(f"{what}: the members (parents after the gate) must be dense factors of one size, got "
+                         f"sizes {members}")
+    S = members[0] if members else 1
+    k, O = len(members), int(size)
+    select = torch.as_tensor(np.asarray(spec.select) if not isinstance(spec.select, torch.Tensor) else spec.select)
+    if select.is_floating_point():
+        raise ModelError(f"{what}: select must hold integers, got {select.dtype}")
+    select = select.long()
+    if select.dim() == 1:
+        select = select.unsqueeze(0)
+    Up = select.shape[0]
+    if tuple(select.shape) not in ((1, G), (n_actions, G)):
+        raise ModelError(f"{what}: select: expected shape ({G},) or ({n_actions}, {G}), got {tuple(select.shape)}")
+    if bool(((select < -1) | (select >= k)).any()):
+        raise ModelError(f"{what}: select holds {int(select[(select < -1) | (select >= k)][0])}, outside "
+                         f"[-1, {k}) (member slots)")
+    local = _as_tensor(spec.local, dtype)
+    if local.dim() == 3:
+        local = local.unsqueeze(0)
+    if tuple(local.shape) != (Up, G, O, S):
+        raise ModelError(f"{what}: local: expected shape {(Up, G, O, S)}, got {tuple(local.shape)}")
+    if not bool(torch.isfinite(local).all()) or bool((local < 0).any()):
+        raise ModelError(f"{what}: local: entries must be finite and non-negative")
+    if spec.product is None:
+        product = torch.zeros(Up, G, dtype=torch.bool)
+        allow = torch.ones(Up, G, S, dtype=dtype)
+    else:
+        product = torch.as_tensor(np.asarray(spec.product)).to(torch.bool).reshape(Up, G)
+        if spec.allow is None:
+            raise ModelError(f"{what}: product contexts need allow [U', G, S]")
+        allow = _as_tensor(spec.allow, dtype).reshape(Up, G, S)
+        if bool(((allow != 0) & (allow != 1)).any()):
+            raise ModelError(f"{what}: allow must hold 0 or 1 (a product of indicators)")
+        if bool(product.any()) and not pre_action:
+            raise ModelError(f"{what}: product contexts are only supported on a pre_action (never observed) "
+                             f"modality")
+    if not (0 <= spec.hit < O and 0 <= spec.miss < O and spec.hit != spec.miss):
+        raise ModelError(f"{what}: hit and miss must be two distinct outcomes in [0, {O})")
+    sums = local.sum(2)                                                              # [U', G, S]
+    bad = ((sums - 1).abs() > PROB_TOL) & ~product.unsqueeze(-1)
+    if bool(bad.any()):
+        u, g, s = (int(v) for v in bad.nonzero()[0])
+        raise ModelError(f"{what}: local column (action {u}, gate {g}, member state {s}) sums to "
+                         f"{float(sums[u, g, s]):.6g}, expected 1 (tolerance {PROB_TOL})")
+    local = torch.where(product.view(Up, G, 1, 1), torch.full_like(local, 1.0 / O), local / sums.unsqueeze(2))
+    flat = (local[..., :1] - local).abs().amax((2, 3))                               # [U', G]
+    if bool(((select < 0) & (flat > 1e-12) & ~product).any()):
+        u, g = (int(v) for v in ((select < 0) & (flat > 1e-12) & ~product).nonzero()[0])
+        raise ModelError(f"{what}: context (action {u}, gate {g}) reads no member (select -1) but its local "
+                         f"columns differ by member state")
+    H = -(local * torch.where(local > 0, local.log(), torch.zeros_like(local))).sum(2)   # [U', G, S], eq. (9)
+    H = torch.where(product.unsqueeze(-1), torch.zeros_like(H), H)
+    return GatedTable(select.contiguous(), local.contiguous(), product, allow.contiguous(), H.contiguous(),
+                      int(spec.hit), int(spec.miss), G, S, O)
+
+
+@dataclass
 class Cond:
     """One conditional of a built model, as the planners read it: ``model.B[f]`` (a factor's transition)
     and ``model.A[m]`` (a modality's likelihood) are ``Cond`` objects.
@@ -317,6 +478,32 @@ class Cond:
     parents: tuple[int, ...]
     sizes: tuple[int, ...]
     table: ELLTable
+    #: a context-specific likelihood (:class:`GatedTable`), else None
+    gated: Optional[GatedTable] = None
+
+    @property
+    def action_dependent(self) -> bool:
+        """Whether the conditional depends on the action."""
+        return (self.gated if self.gated is not None else self.table).action_dependent
+
+
+class GatedCond(Cond):
+    """``model.A[m]`` of a gated modality: ``gated`` is its :class:`GatedTable`; ``table``, the joint ELL
+    table, is materialised on first use (POMCP and exports read it; refused on models too large for it)."""
+
+    def __init__(self, parents: tuple[int, ...], sizes: tuple[int, ...], gated: GatedTable):
+        self.parents, self.sizes, self.gated = parents, sizes, gated
+        self._table: Optional[ELLTable] = None
+
+    def __repr__(self) -> str:
+        return f"GatedCond(parents={self.parents}, sizes={self.sizes}, gated={self.gated.gate_size}x" \
+               f"{self.gated.member_size}^{len(self.parents) - 1})"
+
+    @property
+    def table(self) -> ELLTable:  # type: ignore[override]
+        if self._table is None:
+            self._table = self.gated.to_ell(len(self.parents) - 1)
+        return self._table
 
 
 #: the former private name of :class:`Cond` (kept so that existing imports keep working)
@@ -333,6 +520,54 @@ class TransitionGroup:
     members: list
     index: Optional[torch.Tensor] = None
     prob: Optional[torch.Tensor] = None
+
+
+@dataclass
+class DerivedTables:
+    """What the planners derive from a model's A and B, built once by the model (``model.derived``; the
+    model's ``transition_groups``/``unambiguous``/``injective`` read it):
+
+    * ``transition_groups``: a list of :class:`TransitionGroup`. Dense factors of the same size whose
+      transitions have parents of the same sizes and storage and tables of the same shape (e.g.
+      RockSample's k rocks) are propagated together as one stacked batch (``torchact.efe.propagate``).
+    * ``unambiguous``: per modality, whether ``H_m = 0`` everywhere (a deterministic ``A_m``, e.g. a
+      position readout), so that its ambiguity term ``x . H_m`` of eq. (8) is exactly 0 and is skipped.
+    * ``injective``: per factor, ``None``, or for a factor whose transition is a deterministic map of
+      itself, a ``[U']`` bool tensor: under which actions the map sends distinct states to distinct
+      states (a sparse belief then needs no coalescing after ``x' = B(u) x``).
+    """
+
+    transition_groups: list
+    unambiguous: list
+    injective: list
+
+    @classmethod
+    def build(cls, model: "GenerativeModel") -> "DerivedTables":
+        groups: dict = {}
+        for f, cond in enumerate(model.B):
+            if model.dense[f]:
+                key = (model.sizes[f], cond.sizes, tuple(model.dense[p] for p in cond.parents),
+                       tuple(cond.table.index.shape))
+            else:
+                key = ("alone", f)
+            groups.setdefault(key, []).append(f)
+        transition_groups: list[TransitionGroup] = []
+        for members in groups.values():
+            if len(members) == 1:
+                transition_groups.append(TransitionGroup(members))
+            else:
+                transition_groups.append(TransitionGroup(
+                    members, torch.cat([model.B[f].table.index for f in members], 0),
+                    torch.cat([model.B[f].table.prob for f in members], 0)))
+        unambiguous = [bool((H == 0).all()) for H in model.H]
+        injective: list[Optional[torch.Tensor]] = []
+        for f, cond in enumerate(model.B):
+            if model.dense[f] or cond.table.index.shape[-1] != 1 or cond.parents != (f,):
+                injective.append(None)
+                continue
+            ix = cond.table.index[..., 0]
+            injective.append(torch.tensor([torch.unique(row).numel() == row.numel() for row in ix]))
+        return cls(transition_groups, unambiguous, injective)
 
 
 class GenerativeModel:
@@ -406,9 +641,16 @@ class GenerativeModel:
             parents = tuple(m.parents)
             self._check_parents(f"A[{m.name}]", parents)
             sizes = tuple(self.sizes[p] for p in parents)
-            tab = build_table(f"A[{m.name}]", m.table, int(m.size), sizes, U, dtype, deterministic=m.deterministic)
-            self.A.append(Cond(parents, sizes, tab))
-            self.H.append(tab.entropy())  # eq. (9): H = -diag(A . ln A), [U', P]
+            if isinstance(m.table, GatedLikelihood):
+                gt = build_gated(f"A[{m.name}]", m.table, int(m.size), sizes, [self.dense[p] for p in parents],
+                                 U, dtype, m.pre_action)
+                self.A.append(GatedCond(parents, sizes, gt))
+                self.H.append(gt.H)       # eq. (9) per context and member state, [U', G, S]
+            else:
+                tab = build_table(f"A[{m.name}]", m.table, int(m.size), sizes, U, dtype,
+                                  deterministic=m.deterministic)
+                self.A.append(Cond(parents, sizes, tab))
+                self.H.append(tab.entropy())  # eq. (9): H = -diag(A . ln A), [U', P]
             if m.C is None:
                 c = torch.zeros(int(m.size), dtype=dtype)
             else:
@@ -458,42 +700,24 @@ class GenerativeModel:
 
     # ------------------------------------------------------------------------------------------
     def derive_tables(self) -> None:
-        """Build the tables the planners derive from A and B, once (called by the constructor; call it again
-        after editing ``A``/``B`` in place):
+        """Build :attr:`derived` (a :class:`DerivedTables`) from A and B, once (called by the constructor; call
+        it again after editing ``A``/``B`` in place)."""
+        self.derived = DerivedTables.build(self)
 
-        * ``transition_groups``: a list of :class:`TransitionGroup`. Dense factors of the same size whose
-          transitions have parents of the same sizes and storage and tables of the same shape (e.g.
-          RockSample's k rocks) are propagated together as one stacked batch (``torchact.efe.propagate``).
-        * ``unambiguous``: per modality, whether ``H_m = 0`` everywhere (a deterministic ``A_m``, e.g. a
-          position readout), so that its ambiguity term ``x . H_m`` of eq. (8) is exactly 0 and is skipped.
-        * ``injective``: per factor, ``None``, or for a factor whose transition is a deterministic map of
-          itself, a ``[U']`` bool tensor: under which actions the map sends distinct states to distinct
-          states (a sparse belief then needs no coalescing after ``x' = B(u) x``).
-        """
-        groups: dict = {}
-        for f, cond in enumerate(self.B):
-            if self.dense[f]:
-                key = (self.sizes[f], cond.sizes, tuple(self.dense[p] for p in cond.parents),
-                       tuple(cond.table.index.shape))
-            else:
-                key = ("alone", f)
-            groups.setdefault(key, []).append(f)
-        self.transition_groups: list[TransitionGroup] = []
-        for members in groups.values():
-            if len(members) == 1:
-                self.transition_groups.append(TransitionGroup(members))
-            else:
-                self.transition_groups.append(TransitionGroup(
-                    members, torch.cat([self.B[f].table.index for f in members], 0),
-                    torch.cat([self.B[f].table.prob for f in members], 0)))
-        self.unambiguous: list[bool] = [bool((H == 0).all()) for H in self.H]
-        self.injective: list[Optional[torch.Tensor]] = []
-        for f, cond in enumerate(self.B):
-            if self.dense[f] or cond.table.index.shape[-1] != 1 or cond.parents != (f,):
-                self.injective.append(None)
-                continue
-            ix = cond.table.index[..., 0]
-            self.injective.append(torch.tensor([torch.unique(row).numel() == row.numel() for row in ix]))
+    @property
+    def transition_groups(self) -> list:
+        """:attr:`DerivedTables.transition_groups`."""
+        return self.derived.transition_groups
+
+    @property
+    def unambiguous(self) -> list:
+        """:attr:`DerivedTables.unambiguous`."""
+        return self.derived.unambiguous
+
+    @property
+    def injective(self) -> list:
+        """:attr:`DerivedTables.injective`."""
+        return self.derived.injective
 
     # ------------------------------------------------------------------------------------------
     def _check_parents(self, what: str, parents: tuple[int, ...]) -> None:
@@ -622,7 +846,12 @@ class GenerativeModel:
 
     def nbytes(self) -> int:
         """Memory held by the A and B tables, in bytes."""
-        return sum(c.table.nbytes() for c in self.B + self.A)
+        def size(c: Cond) -> int:
+            if c.gated is None:
+                return c.table.nbytes()
+            g = c.gated
+            return sum(t.numel() * t.element_size() for t in (g.select, g.local, g.product, g.allow, g.H))
+        return sum(size(c) for c in self.B + self.A)
 
     def describe(self) -> str:
         fs = ", ".join(f"{f.name}:{f.size}" for f in self.factors)
