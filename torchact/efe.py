@@ -286,6 +286,27 @@ def _gated_prob(cond: Cond, u: int, o: int, q: list) -> torch.Tensor:
     return (q[cond.parents[0]] * (g.local[uu, :, o, :] * xs).sum(-1)).sum()
 
 
+def _terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief):
+    """Per modality ``m``: ``(m, risk_m [B], ambiguity_m [B] or None)`` (eq. 8; ``None``: ``H_m = 0``)."""
+    for m, cond in enumerate(model.A):
+        x = parent if model.modalities[m].pre_action else child
+        if cond.gated is not None:   # context-specific: on the marginals, O(k) per node
+            o, amb_m = gated_outcome(cond, x, u, ambiguity=not model.unambiguous[m])
+            yield m, (o * (safe_log(o, EPS) - model.lnC[m])).sum(1), amb_m      # eq. (8): risk, x . H
+            continue
+        jidx, jval = joint(x, cond.parents, cond.sizes)
+        flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
+        oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
+        o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
+        o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
+        risk = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)                   # eq. (8), risk
+        if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
+            yield m, risk, None
+            continue
+        Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
+        yield m, risk, (jval * Hx).sum(1)                                        # eq. (8), x . H
+
+
 def modality_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Risk and ambiguity of each child node per modality: two ``[B, M]`` tensors (eq. 8, read per ``m``).
@@ -295,36 +316,26 @@ def modality_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, chil
     (reward-like) modality; an action-dependent ``A_m`` uses the action ``u`` that led to the child. A gated
     modality is evaluated on the marginals (:func:`gated_outcome`), any other on its parents' mean-field joint.
     """
-    M = len(model.A)
-    risk = torch.zeros(child.batch, M, dtype=model.dtype)
-    amb = torch.zeros(child.batch, M, dtype=model.dtype)
-    for m, cond in enumerate(model.A):
-        x = parent if model.modalities[m].pre_action else child
-        if cond.gated is not None:   # context-specific: on the marginals, O(k) per node
-            o, amb_m = gated_outcome(cond, x, u, ambiguity=not model.unambiguous[m])
-            risk[:, m] = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)          # eq. (8), risk
-            if amb_m is not None:
-                amb[:, m] = amb_m                                                # eq. (8), x . H
-            continue
-        jidx, jval = joint(x, cond.parents, cond.sizes)
-        flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
-        oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
-        o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
-        o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
-        risk[:, m] = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)            # eq. (8), risk
-        if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
-            continue
-        Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
-        amb[:, m] = (jval * Hx).sum(1)                                           # eq. (8), x . H
+    risk = torch.zeros(child.batch, len(model.A), dtype=model.dtype)
+    amb = torch.zeros(child.batch, len(model.A), dtype=model.dtype)
+    for m, r, a in _terms(model, parent, u, child):
+        risk[:, m] = r
+        if a is not None:
+            amb[:, m] = a
     return risk, amb
 
 
 def efe_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
               ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Risk and ambiguity of each child node, summed over modalities: two ``[B]`` tensors (eq. 8,
-    :func:`modality_terms` summed over ``m``)."""
-    risk, amb = modality_terms(model, parent, u, child)
-    return risk.sum(1), amb.sum(1)
+    """Risk and ambiguity of each child node, summed over modalities: two ``[B]`` tensors (eq. 8, the sum
+    over ``m`` of :func:`modality_terms`, accumulated modality by modality)."""
+    risk = torch.zeros(child.batch, dtype=model.dtype)
+    amb = torch.zeros(child.batch, dtype=model.dtype)
+    for _, r, a in _terms(model, parent, u, child):
+        risk += r
+        if a is not None:
+            amb += a
+    return risk, amb
 
 
 def efe(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief) -> torch.Tensor:
