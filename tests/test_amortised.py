@@ -196,9 +196,10 @@ def test_tmaze_python_api_swap(ckpt, tmaze):
 
 
 def test_swapped_through_the_protocol_only(ckpt, tmaze):
-    """search.py never names the amortised evaluator; it calls whatever it is given, once per iteration."""
-    src = inspect.getsource(search_mod).lower()
-    assert "amortis" not in src and "valuenet" not in src
+    """No search module names the amortised evaluator; a search calls whatever it is given, once per iteration."""
+    for name in ("search", "search_base", "paper_search", "sophisticated"):
+        src = inspect.getsource(importlib.import_module(f"torchact.{name}")).lower()
+        assert "amortis" not in src and "valuenet" not in src, name
     ev = load_checkpoint(ckpt, tmaze)
     calls = []
 

@@ -146,7 +146,7 @@ def test_row_coalesce_is_bit_identical_to_the_global_unique(seed):
 
 
 def test_default_threads_follows_the_measured_crossover(monkeypatch):
-    S = importlib.import_module("torchact.search")
+    S = importlib.import_module("torchact.search_base")
     m = problems.make("tmaze").model
     monkeypatch.setattr(S, "TWO_THREADS_FROM_BATCH", None)
     assert S.default_threads(m, 16) == 1 and S.default_threads(m, 4096) == 1

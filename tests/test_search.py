@@ -9,7 +9,8 @@ import torch
 import problems
 from torchact import SearchConfig, is_terminal, propagate, search
 from torchact.efe import efe
-from torchact.search import _gumbel, exploration_log_prior, max_depth
+from torchact.search import exploration_log_prior, max_depth
+from torchact.search_base import gumbel_noise
 from torchact.tree import UNVISITED
 
 from test_efe import random_model
@@ -27,7 +28,7 @@ def reference_algorithm1(model, root, sims, *, kappa, gamma, delta, epsilon, gen
     nodes = [dict(parent=None, action=-1, depth=0, belief=root, children={}, N=0, G=0.0, Gd=0.0, term=False)]
     for _ in range(sims):
         v, level = 0, 0
-        noise = _gumbel((dmax + 2, 1, U), gen)[:, 0]  # the library draws one block per iteration
+        noise = gumbel_noise((dmax + 2, 1, U), gen)[:, 0]  # the library draws one block per iteration
         while True:  # TREEPOLICY
             n = nodes[v]
             if n["term"]:

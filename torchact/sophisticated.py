@@ -49,8 +49,8 @@ from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search import (SearchConfig, SearchResult, SearchStats, _checked_prior, _checked_values, _gumbel,
-                     _walker_ranks, check_root, expansion_actions)
+from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
+                          expansion_actions, gumbel_noise, walker_ranks)
 from .tree import ROOT, UNVISITED, AndOrTree
 from .types import Evaluator, HeuristicPrior
 
@@ -71,7 +71,7 @@ def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief
     acts = torch.arange(U).repeat(n)
     pb = belief.select(rows)
     g = evaluator(model, pb, acts, propagate(model, pb, acts), depth[rows] + 1)
-    return _checked_values(evaluator, g, n * U).view(n, U)
+    return checked_values(evaluator, g, n * U).view(n, U)
 
 
 class _Search:
@@ -92,7 +92,7 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
         if prior is not None:
-            t.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
+            t.ln_heuristic[ROOT] = checked_prior(prior, model, root)[0]
             t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
 
     # -- stage 1: selection --------------------------------------------------------------------------
@@ -142,7 +142,7 @@ class _Search:
             valid &= ~solved[cand]
             score = np.where(valid, prob[cand] / (1.0 + visits[cand]), -np.inf)
             order = np.argsort(-score, axis=1, kind="stable")
-            _, _, rank = _walker_ranks(e)
+            _, _, rank = walker_ranks(e)
             rank = rank % np.maximum(valid.sum(1), 1)
             cur[live] = cand[np.arange(live.size), order[np.arange(live.size), rank]]
             level += 1
@@ -159,7 +159,7 @@ class _Search:
         pb = t.read_beliefs(parents)
         x = propagate(model, pb, acts)                                       # x' = B(a) b
         cdepth = t.depth[parents] + 1
-        g1 = _checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+        g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
         self.evaluations += M
         if set_floor:
             self.floor = float(g1.min())
@@ -185,7 +185,7 @@ class _Search:
             t.outcome[ns] = ob.outcome
         t.write_beliefs(ns, ob.posterior)
         if self.prior is not None:
-            lp = _checked_prior(self.prior, model, ob.posterior)
+            lp = checked_prior(self.prior, model, ob.posterior)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
         at_horizon = depth >= self.dmax
@@ -204,7 +204,7 @@ class _Search:
             lv = getattr(self.evaluator, "leaf_value", None)
             li = leaf.nonzero().flatten()
             if lv is not None:                                               # a learned V at the leaves
-                V0[li] = _checked_values(self.evaluator, lv(model, ob.posterior.select(li), depth[li]), li.numel())
+                V0[li] = checked_values(self.evaluator, lv(model, ob.posterior.select(li), depth[li]), li.numel())
             elif cfg.leaf == "horizon":
                 V0[li] = self.floor * h[li]
         t.terminal[nids] = ~leaf
@@ -287,7 +287,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
         if bool(t.solved[ROOT]):  # the whole tree is expanded: q is exact
             break
         k = K if budget is None else min(K, budget - sims)
-        noise = _gumbel((s.dmax + 2, k, U), generator).numpy()
+        noise = gumbel_noise((s.dmax + 2, k, U), generator).numpy()
         if iters == 0:  # the root's every allowed action first (its G1 also sets the "horizon" leaf rule)
             exp_nodes, passed_nodes, passed_edges = np.zeros(1, dtype=np.int64), [np.zeros(1, np.int64)], []
             expand = "all"
@@ -341,7 +341,7 @@ def exhaustive_q(model: GenerativeModel, root: Belief, config: SearchConfig, *,
     def allowed(b: Belief) -> torch.Tensor:
         if prior is None:
             return torch.ones(U, dtype=torch.bool)
-        return _checked_prior(prior, model, b)[0] > -math.inf
+        return checked_prior(prior, model, b)[0] > -math.inf
 
     def q_of(b: Belief, d: int) -> torch.Tensor:
         q = torch.full((U,), math.nan, dtype=torch.float64)

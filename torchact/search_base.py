@@ -1,0 +1,294 @@
+"""What both AcT searches share: the configuration, the result and its stats, and the checks and random
+draws that Algorithm 1 (:mod:`torchact.paper_search`) and the sophisticated search
+(:mod:`torchact.sophisticated`) both make.
+
+Both searches import from here and from the layers below (model, efe, tree, action_selection, evaluators),
+never from each other or from :mod:`torchact.search`, the front door above both that dispatches on
+``SearchConfig.search`` and re-exports these names.
+"""
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Literal, Optional
+
+import numpy as np
+import torch
+
+from .efe import is_terminal
+from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
+from .tree import UNVISITED
+from .types import Evaluator, HeuristicPrior
+
+__all__ = ["SEARCHES", "SearchConfig", "SearchResult", "SearchStats", "max_depth", "check_root", "checked_prior",
+           "checked_values", "gumbel_noise", "walker_ranks", "expansion_actions", "default_threads",
+           "TWO_THREADS_FROM_BATCH"]
+
+#: the searches :func:`torchact.search.search` dispatches to (``SearchConfig.search``)
+SEARCHES = ("paper", "sophisticated")
+
+
+def max_depth(delta: float, epsilon: float) -> int:
+    """``d_max = ceil(ln eps / ln delta)``: the first depth with ``delta^d <= eps`` (δ=0.95, ε=0.4 → 18)."""
+    if not 0 < delta < 1:
+        raise ValueError(f"delta must be in (0, 1), got {delta}")
+    if not 0 < epsilon < 1:
+        raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
+    return max(1, math.ceil(math.log(epsilon) / math.log(delta) - 1e-12))
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Hyperparameters of one AcT decision (kept apart from the planner's runtime state).
+
+    search: ``"paper"`` (Algorithm 1, the reproduction) or ``"sophisticated"`` (the AND-OR tree over
+        beliefs of :mod:`torchact.sophisticated`, DESIGN §5c).
+    simulations: simulations per decision (one = one evaluated new node or one terminal visit; in the
+        sophisticated search one expanded edge); ``None`` for a time budget only.
+    seconds: optional wall-clock budget per decision (checked between iterations).
+    batch: ``K``, walkers per iteration; all their new nodes are evaluated in one call.
+    expand: ``"one"`` (a random unused action per walker, Algorithm 1) or ``"all"`` (every unused action).
+    kappa: ``kappa_p``, weight of the exploration prior ``ln E``; 0 gives the paper's "FE" variant.
+    gamma: precision ``gamma`` on ``-G`` (``-Q``) in selection and in the ``"efe"`` root rule.
+    delta: discount ``delta`` (``G_Delta = delta^tau G``; ``Q = G1 + delta * E[V]``).
+    epsilon: discount horizon ``eps``: nodes at depth ``d_max = ceil(ln eps / ln delta)`` are terminal.
+    root_action: ``"efe"``: ``softmax(-gamma G)`` over the root's children (literal reading of "the
+        distribution of control states inferred at the root"; ``softmax(-gamma Q)`` in the sophisticated
+        search); ``"visits"``: ``N(child) / N(root)``.
+    greedy: take the most probable root action instead of sampling it.
+    backup: paper search only. ``"mean"``: path integration of Algorithm 1 (running mean of ``G_Delta``);
+        ``"sum"``: each node backs up the sum of the ``G_Delta`` from itself down to the leaf.
+    absorbing: ``"terminal"``: a node whose belief is entirely on absorbing states is not expanded (in the
+        sophisticated search its value is 0); ``"continue"``: the paper search expands it like any other
+        node, the sophisticated search values it ``min_a G1(b, a) * sum_{j < d_max - d} delta^j`` (it goes
+        on producing the same outcomes to the horizon). ``None`` (the default) means ``"terminal"`` for
+        the paper search and ``"continue"`` for the sophisticated one.
+    outcome_threshold: sophisticated only: joint outcomes with ``P(o | b, a)`` below it are dropped and
+        the rest renormalised (the dropped mass is reported).
+    value: sophisticated only: ``V(b)`` from the ``Q`` of b's expanded actions, ``"min"`` (the best plan)
+        or ``"expected"`` (``sum_a softmax(-gamma Q)_a Q_a``, the expected form of Friston et al. 2021).
+    leaf: sophisticated only: the value of a leaf that is not yet expanded: ``"zero"`` (admissible, as every
+        ``G1 >= 0``) or ``"horizon"`` (the root's cheapest one-step ``G1`` for each remaining step,
+        ``min_a G1(b0, a) * sum_{j < d_max - d} delta^j``: not admissible, but it shifts with ``G``, so a
+        constant added to every ``G1`` changes no decision). An evaluator with a ``leaf_value`` method
+        overrides both.
+    widen: sophisticated only: progressive widening; a node gets a new edge only while it has fewer than
+        ``1 + widen * sqrt(N(b))`` (or all its edges are solved), in the order of the heuristic prior plus
+        Gumbel noise. 0 (the default) expands every allowed action before descending.
+    """
+
+    simulations: Optional[int] = 200
+    seconds: Optional[float] = None
+    batch: int = 16
+    expand: Literal["one", "all"] = "one"
+    kappa: float = 1.0
+    gamma: float = 1.0
+    delta: float = 0.95
+    epsilon: float = 0.4
+    root_action: Literal["efe", "visits"] = "efe"
+    greedy: bool = False
+    backup: Literal["mean", "sum"] = "mean"
+    absorbing: Optional[Literal["terminal", "continue"]] = None
+    search: Literal["paper", "sophisticated"] = "paper"
+    outcome_threshold: float = 1e-3
+    value: Literal["min", "expected"] = "min"
+    leaf: Literal["zero", "horizon"] = "horizon"
+    widen: float = 0.0
+
+    def __post_init__(self):
+        if self.search not in SEARCHES:
+            raise ValueError(f"search must be one of {SEARCHES}, got {self.search!r}")
+        if self.absorbing is None:  # each search's own default (see the class docstring)
+            object.__setattr__(self, "absorbing", "terminal" if self.search == "paper" else "continue")
+        if self.simulations is None and self.seconds is None:
+            raise ValueError("SearchConfig: give a simulation budget, a time budget, or both")
+        if self.simulations is not None and (not isinstance(self.simulations, int) or self.simulations < 1):
+            raise ValueError(f"simulations must be a positive integer, got {self.simulations!r}")
+        if self.seconds is not None and not self.seconds > 0:
+            raise ValueError(f"seconds must be positive, got {self.seconds!r}")
+        if not isinstance(self.batch, int) or self.batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {self.batch!r}")
+        for name, allowed in (("expand", ("one", "all")), ("root_action", ("efe", "visits")),
+                              ("backup", ("mean", "sum")), ("absorbing", ("terminal", "continue")),
+                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not math.isfinite(self.kappa) or self.kappa < 0:
+            raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
+        if not math.isfinite(self.gamma) or self.gamma < 0:
+            raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
+        if not (isinstance(self.widen, (int, float)) and math.isfinite(self.widen) and self.widen >= 0):
+            raise ValueError(f"widen must be a finite number >= 0, got {self.widen!r}")
+        if not (isinstance(self.outcome_threshold, (int, float)) and 0 < self.outcome_threshold < 1):
+            raise ValueError(f"outcome_threshold must be in (0, 1), got {self.outcome_threshold!r}")
+        max_depth(self.delta, self.epsilon)  # validates delta and epsilon
+
+    @property
+    def max_depth(self) -> int:
+        return max_depth(self.delta, self.epsilon)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SearchStats(Mapping):
+    """What a decision measured (both searches), typed; it also reads as a mapping (``stats["simulations"]``,
+    ``stats.get(...)``, ``"solved" in stats``), where the fields that a search does not fill (``None``) are
+    absent, so that code written for the former ``dict`` keeps working. :meth:`as_dict` gives a plain dict.
+
+    simulations: simulations run (paper: evaluated new nodes and terminal visits; sophisticated: expanded
+    edges); evaluations: nodes (edges) the evaluator scored; iterations: batched iterations; seconds: wall
+    time; tree_nodes; max_depth: the deepest node; root_G: the root's path-integrated ``G`` (paper) or
+    ``V(b0)`` (sophisticated); threads: torch intra-op threads. Sophisticated only: tree_edges, root_q
+    (``Q(b0, a)``, ``None`` where unexpanded), outcomes_per_edge, dropped_mass (the largest outcome mass
+    dropped by the threshold), solved (the root's value is exact).
+    """
+
+    simulations: int
+    evaluations: int
+    iterations: int
+    seconds: float
+    tree_nodes: int
+    max_depth: int
+    root_G: float
+    threads: int
+    tree_edges: Optional[int] = None
+    root_q: Optional[list] = None
+    outcomes_per_edge: Optional[float] = None
+    dropped_mass: Optional[float] = None
+    solved: Optional[bool] = None
+
+    def _keys(self) -> list:
+        return [f.name for f in fields(self) if getattr(self, f.name) is not None]
+
+    def __getitem__(self, key: str):
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self) -> int:
+        return len(self._keys())
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self._keys()}
+
+
+@dataclass
+class SearchResult:
+    """What one decision returns: the action, the root's distribution over actions, the tree and stats.
+
+    q: ``[U]`` the root's value per action, lower is better (NaN for unexpanded actions): ``Q(b0, a)`` in
+    the sophisticated search, the children's path-integrated ``G`` (Algorithm 1's running mean) in the
+    paper's. tree: a :class:`~torchact.tree.Tree` (paper) or :class:`~torchact.tree.AndOrTree`.
+    """
+
+    action: int
+    policy: torch.Tensor  # [U]
+    tree: Any
+    stats: Mapping = field(default_factory=dict)  # a SearchStats from both searches
+    q: Optional[torch.Tensor] = None  # [U]
+
+
+def checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief) -> torch.Tensor:
+    """``prior(model, belief)`` (the heuristic ``ln E_h``, DESIGN §4) as float64 ``[B, U]``, or a one-line
+    ``ValueError`` for a wrong shape, NaN / +inf, or a node where every action is forbidden."""
+    lp = prior(model, belief)
+    if not isinstance(lp, torch.Tensor) or lp.shape != (belief.batch, model.num_actions):
+        raise ValueError(f"heuristic prior {prior!r} must return a [{belief.batch}, {model.num_actions}] tensor, "
+                         f"got {getattr(lp, 'shape', type(lp))}")
+    lp = lp.to(torch.float64)
+    if torch.isnan(lp).any() or (lp == math.inf).any():
+        raise ValueError(f"heuristic prior {prior!r} returned NaN or +inf")
+    if (lp == -math.inf).all(1).any():
+        raise ValueError(f"heuristic prior {prior!r} forbids every action at some node")
+    return lp
+
+
+#: The smallest batch ``K`` at which two torch threads were measured faster than one
+#: (``python -m benchmarks.throughput --threads 1,2 --batch 16,256``, docs/performance.md §3); ``None``: no
+#: batch size measured so far (K <= 256 on RS(7,8) and RS(11,11), both searches) was faster with 2 threads.
+TWO_THREADS_FROM_BATCH: Optional[int] = None
+
+
+def default_threads(model: GenerativeModel, batch: int) -> int:
+    """The torch intra-op threads a decision of ``model`` with ``K = batch`` should use by default (the runner's
+    ``--threads`` default): 2 from :data:`TWO_THREADS_FROM_BATCH` on (and only with at least 2 cores), else 1.
+
+    Every op of the search works on a batch of at most ``K`` beliefs, so the batch decides whether an op is
+    large enough to split; the measurement found no such size (docs/performance.md §3), so this is 1.
+    """
+    if TWO_THREADS_FROM_BATCH is not None and batch >= TWO_THREADS_FROM_BATCH and (os.cpu_count() or 1) >= 2:
+        return 2
+    return 1
+
+
+def check_root(model: GenerativeModel, root: Belief) -> None:
+    """A search starts from one valid belief that is not entirely on absorbing states (both searches)."""
+    if root.batch != 1:
+        raise ValueError(f"search takes one root belief, got a batch of {root.batch}")
+    model.check_belief(root, what="root belief")
+    if bool(is_terminal(model, root)[0]):
+        raise ValueError("the root belief lies entirely on absorbing states: there is nothing to plan")
+
+
+def checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tensor:
+    """An evaluator's ``G`` for ``M`` nodes as float64 ``[M]``, or a one-line ``ValueError`` for a wrong
+    shape or a non-finite value."""
+    g = g.to(torch.float64)
+    if g.shape != (M,):
+        raise ValueError(f"evaluator {evaluator!r} returned shape {tuple(g.shape)}, expected ({M},)")
+    if not torch.isfinite(g).all():
+        raise ValueError(f"evaluator {evaluator!r} returned a non-finite G")
+    return g
+
+
+def gumbel_noise(shape, generator: torch.Generator) -> torch.Tensor:
+    """Standard Gumbel noise of ``shape`` (float64) from ``generator``: ``argmax(logits + noise)`` samples
+    ``softmax(logits)`` (the Gumbel-max trick), so one draw per iteration serves every walker and level."""
+    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(LN_FLOOR, 1 - LN_FLOOR_OUTCOME)
+    return -torch.log(-torch.log(u))
+
+
+def walker_ranks(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For walkers grouped by ``groups`` (e.g. the node each one reached): the unique groups, each walker's
+    group, and each walker's rank within its group (0, 1, ...), so that walkers meeting at one place take
+    distinct choices."""
+    uniq, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
+    srt = np.argsort(inv, kind="stable")
+    starts = np.cumsum(counts) - counts
+    rank = np.empty_like(inv)
+    rank[srt] = np.arange(inv.size) - starts[inv[srt]]
+    return uniq, inv, rank
+
+
+def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_heuristic: np.ndarray, noise: np.ndarray,
+                      expand: str) -> tuple[np.ndarray, np.ndarray]:
+    """EXPANSION's "draw randomly an unused action" for walkers at ``nodes`` (one per walker): ``(parents,
+    actions)`` of the new edges.
+
+    Unused actions are ranked by ``ln E_h + Gumbel noise`` (random, prior-weighted); with ``expand="one"``
+    walker j at a node takes that node's rank-th unused action (a walker left without one is dropped), with
+    ``"all"`` every unused action of every reached node is taken. ``children`` ``[N, U]`` (``UNVISITED``
+    where unused), ``ln_heuristic`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
+    """
+    U = children.shape[1]
+    uniq, inv, rank = walker_ranks(nodes)
+    unused = (children[uniq] == UNVISITED) & (ln_heuristic[uniq] > -np.inf)   # [n_u, U]
+    score = np.where(unused, ln_heuristic[uniq] + noise[:uniq.size], -np.inf)
+    order = np.argsort(-score, axis=1, kind="stable")
+    n_unused = unused.sum(1)
+    if expand == "one":
+        ok = rank < n_unused[inv]
+        par_u, rnk = inv[ok], rank[ok]
+    else:
+        rnk_all = np.broadcast_to(np.arange(U), (uniq.size, U))
+        ok = rnk_all < n_unused[:, None]
+        par_u = np.broadcast_to(np.arange(uniq.size)[:, None], (uniq.size, U))[ok]
+        rnk = rnk_all[ok]
+    return uniq[par_u], order[par_u, rnk]
