@@ -30,7 +30,7 @@ from torchact.amortised import load_checkpoint
 from torchact.evaluators import ExactEFE
 from torchact.planners import make_planner
 from torchact.run import summarise
-from torchact.search import SearchConfig
+from torchact.search_base import SearchConfig
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 
 __all__ = ["main", "compare"]

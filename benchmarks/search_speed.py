@@ -15,7 +15,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
 
 import problems  # noqa: E402
-from torchact.search import SearchConfig, search  # noqa: E402
+from torchact.search import search  # noqa: E402
+from torchact.search_base import SearchConfig  # noqa: E402
 
 
 def main() -> int:

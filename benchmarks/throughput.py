@@ -65,7 +65,7 @@ class Bench:
         return self.cache[name]
 
     def config(self, name: str, search_kind: str, batch: int | None, sims: int | None):
-        from torchact.search import SearchConfig
+        from torchact.search_base import SearchConfig
         p, _, _ = self.problem(name)
         kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
         default = 200 if PROBLEMS[name][0] == "tmaze" else kw.get("simulations", 200)
@@ -157,7 +157,7 @@ def _rss_child(threads: int) -> None:
     import torch
 
     import problems
-    from torchact.search import SearchConfig
+    from torchact.search_base import SearchConfig
     torch.set_num_threads(threads)
     p = problems.make("rocksample", n=11, k=11, model="unfactorised", heuristic=True)
     after_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

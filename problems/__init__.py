@@ -49,7 +49,7 @@ class Problem:
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        from torchact.search import SearchConfig
+        from torchact.search_base import SearchConfig
 
         bad = sorted(set(self.defaults) - set(SearchConfig.__dataclass_fields__))
         if bad:

@@ -256,3 +256,57 @@ def test_evaluator_protocol_is_the_only_path():
     with pytest.raises(ValueError, match="returned shape"):
         search(m, m.initial_belief(), config=cfg, generator=torch.Generator(),
                evaluator=lambda *a: torch.zeros(1, dtype=torch.float64))
+
+
+def _imports(module_path):
+    """(module, name) of every ``from X import name`` in a file; X relative to torchact is written ``.X``."""
+    import ast
+    tree = ast.parse(open(module_path).read())
+    return [("." * n.level + (n.module or ""), a.name) for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+            for a in n.names]
+
+
+def test_the_searches_import_one_way():
+    """search_base under both searches, both under the front door: neither search imports the other or
+    search.py, and search_base imports neither (issue 26)."""
+    import torchact
+    here = os.path.dirname(torchact.__file__)
+    below = {"search_base": {".search", ".paper_search", ".sophisticated"},
+             "paper_search": {".search", ".sophisticated"}, "sophisticated": {".search", ".paper_search"}}
+    for mod, banned in below.items():
+        got = {m for m, _ in _imports(os.path.join(here, mod + ".py"))}
+        assert not got & banned, (mod, got & banned)
+
+
+def test_no_private_name_crosses_a_module():
+    """No ``from X import _name`` anywhere in the library, the problems, train/ or benchmarks/ (tests may)."""
+    import torchact
+    root = os.path.dirname(os.path.dirname(torchact.__file__))
+    bad = []
+    for top in ("torchact", "problems", "train", "benchmarks"):
+        for dirpath, _, files in os.walk(os.path.join(root, top)):
+            for f in files:
+                if f.endswith(".py"):
+                    p = os.path.join(dirpath, f)
+                    bad += [(p, m, n) for m, n in _imports(p) if n.startswith("_") and not n.startswith("__")]
+    assert bad == []
+
+
+def test_the_front_door_re_exports_the_shared_names():
+    """Imports written before the split keep working and name the same objects."""
+    import importlib
+    import torchact
+    front, base = importlib.import_module("torchact.search"), importlib.import_module("torchact.search_base")
+    for name in ("SearchConfig", "SearchResult", "SearchStats", "max_depth", "check_root", "default_threads",
+                 "expansion_actions", "SEARCHES"):
+        assert getattr(front, name) is getattr(base, name), name
+    assert torchact.SearchConfig is base.SearchConfig and torchact.SearchResult is base.SearchResult
+    assert front.search_paper is importlib.import_module("torchact.paper_search").search_paper
+
+
+def test_search_paper_refuses_a_sophisticated_config():
+    from torchact.paper_search import search_paper
+    m = tmaze()
+    with pytest.raises(ValueError, match="search_paper runs config.search='paper'"):
+        search_paper(m, m.initial_belief(), config=SearchConfig(search="sophisticated"),
+                     generator=torch.Generator().manual_seed(0))

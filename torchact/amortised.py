@@ -280,7 +280,7 @@ _META_KEYS = {"format": (), "target": (), "architecture": ("class", "hidden", "e
               "problem": ("name", "params"), "model": (), "model_fingerprint": (), "search": ()}
 
 
-def _load_failure(e: BaseException) -> str:
+def load_failure(e: BaseException) -> str:
     """What went wrong in ``torch.load``, without torch's advice to retry with ``weights_only=False`` (which
     would execute whatever the file holds: never the right advice for a file that is not ours)."""
     text = str(e)
@@ -299,7 +299,7 @@ def _read(path: Union[str, Path], fmt: str = FORMAT, keys: Optional[dict] = None
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise CheckpointError(f"{str(path)!r} is not a loadable torchact checkpoint ({_load_failure(e)}); "
+        raise CheckpointError(f"{str(path)!r} is not a loadable torchact checkpoint ({load_failure(e)}); "
                               f"checkpoints are written by python -m train.amortised") from None
     if not isinstance(blob, dict) or "state_dict" not in blob or "meta_json" not in blob:
         raise CheckpointError(f"{str(path)!r} is not a torchact amortised checkpoint (no state_dict/meta_json)")

@@ -128,7 +128,7 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
         policy = res.policy.detach().to(torch.float64)
         cfg = getattr(planner, "config", config)
         if cfg is not None:
-            from .search import max_depth
+            from .search_base import max_depth
             settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
                         "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}
     return Explanation(list(model.actions), [m.name for m in model.modalities], risk, amb, q, policy, settings,

@@ -32,7 +32,8 @@ import torch
 
 from .efe import is_terminal, perceive, propagate
 from .model import Belief, GenerativeModel
-from .search import SearchConfig, SearchResult, search
+from .search import search
+from .search_base import SearchConfig, SearchResult
 from .tree import Tree
 
 __all__ = ["branch_probabilities", "reach_probabilities", "predictive_belief", "smooth", "transition_matrices",

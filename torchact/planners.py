@@ -14,7 +14,8 @@ import dataclasses
 import importlib
 from typing import Any, Callable, ClassVar, Optional, Protocol, runtime_checkable
 
-from .search import ActPlanner, SearchConfig
+from .search import ActPlanner
+from .search_base import SearchConfig
 
 __all__ = ["register_planner", "make_planner", "planner_names", "reports_progress", "ProgressPlanner"]
 

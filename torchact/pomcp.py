@@ -54,7 +54,7 @@ import torch
 
 from .model import Belief, GenerativeModel
 from .planners import register_planner
-from .search import SearchConfig
+from .search_base import SearchConfig
 
 __all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree", "POMCPResult", "pomcp_search",
            "POMCPPlanner", "update_particles", "preferred_rollout", "exploration_constant"]

@@ -240,7 +240,7 @@ class Runner:
                 pool = None
         except KeyboardInterrupt:
             interrupted = True
-            restore = _ignore_sigint()  # the first Ctrl-C stops the run; a second must not lose the summary
+            restore = ignore_sigint()  # the first Ctrl-C stops the run; a second must not lose the summary
         except ResultsError as e:  # e.g. the disk filled up: what is in the file stays, whole
             failed = str(e)
         finally:
@@ -268,7 +268,7 @@ class Runner:
         return USAGE if failed else INTERRUPTED if interrupted else 0
 
 
-def _ignore_sigint() -> Callable[[], None]:
+def ignore_sigint() -> Callable[[], None]:
     """Ignore SIGINT from now on (main thread only); returns the function that restores the old handler."""
     import threading
 

@@ -459,7 +459,7 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
                 bar.update(1)
     except KeyboardInterrupt:
         interrupted = True
-        restore = runner._ignore_sigint()  # a second Ctrl-C must not lose the summary
+        restore = runner.ignore_sigint()  # a second Ctrl-C must not lose the summary
     except ResultsError as e:  # e.g. the disk filled up: the files hold whole records
         failed = str(e)
     finally:

@@ -51,7 +51,7 @@ import torch
 
 from .model import Belief, GenerativeModel
 from .planners import register_planner
-from .search import SearchConfig
+from .search_base import SearchConfig
 
 __all__ = ["UCTConfig", "UCTTree", "UCTResult", "UCTPlanner", "uct_search", "sample_state", "NO_CHILD"]
 

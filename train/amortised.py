@@ -29,7 +29,7 @@ import problems as problem_registry
 from torchact.amortised import TARGETS, ValueNet, save_checkpoint
 from torchact.config import check_search_budget
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
-from torchact.search import SearchConfig
+from torchact.search_base import SearchConfig
 
 from .data import NodeData, generate
 
@@ -245,14 +245,14 @@ def search_config(problem, args, search: str = "paper") -> SearchConfig:
 
 def _load_data(parser: argparse.ArgumentParser, path: str) -> NodeData:
     """A cached dataset, or one ``error:`` line naming the file (never torch's weights_only advice)."""
-    from torchact.amortised import _load_failure
+    from torchact.amortised import load_failure
 
     try:
         return NodeData.from_dict(torch.load(path, map_location="cpu", weights_only=True))
     except FileNotFoundError:
         parser.error(f"dataset {path!r} does not exist")
     except Exception as e:  # noqa: BLE001 - any unpickling or layout failure is a bad file
-        parser.error(f"dataset {path!r} is not a torchact dataset ({_load_failure(e)})")
+        parser.error(f"dataset {path!r} is not a torchact dataset ({load_failure(e)})")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

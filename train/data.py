@@ -22,7 +22,8 @@ from torchact.agent import run_episode
 from torchact.amortised import FeatureLayout, features
 from torchact.evaluators import ExactEFE
 from torchact.model import Belief
-from torchact.search import ActPlanner, SearchConfig, SearchResult
+from torchact.search import ActPlanner
+from torchact.search_base import SearchConfig, SearchResult
 from torchact.tree import Tree
 
 __all__ = ["NodeData", "generate", "tree_examples", "LeafData", "label_value", "generate_leaves"]

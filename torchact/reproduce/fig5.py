@@ -33,7 +33,8 @@ import torch
 
 import problems as problem_registry
 from torchact.model import Belief, GenerativeModel
-from torchact.search import SearchConfig, search
+from torchact.search import search
+from torchact.search_base import SearchConfig
 from torchact.tree import ROOT, UNVISITED, Tree
 from torchact.uct import NO_CHILD, UCTConfig, UCTPlanner, UCTTree
 

@@ -26,7 +26,8 @@ import torch
 import problems as problem_registry
 from problems.gx import IntervalTree
 from problems.gx import g as g_fn
-from torchact.search import SearchConfig, search
+from torchact.search import search
+from torchact.search_base import SearchConfig
 from torchact.uct import UCTConfig, UCTPlanner
 
 from .fig5 import IdentityEFE

@@ -36,7 +36,8 @@ import torch
 
 import problems
 from torchact.agent import run_episode
-from torchact.search import ActPlanner, SearchConfig
+from torchact.search import ActPlanner
+from torchact.search_base import SearchConfig
 
 EPSILONS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 KAPPAS = (1.0, 5.0, 10.0)
