@@ -15,6 +15,8 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
+from torchact.reward import RewardHook, RewardModel
+
 __all__ = ["Problem", "Option", "register", "make", "names", "spec", "ProblemSpec", "UnknownProblem",
            "load_problem_module", "load_entry_points", "ENTRY_POINT_GROUP", "MODULES_ENV"]
 
@@ -38,6 +40,10 @@ class Problem:
     max_steps: episode length cap.
     prior: optional heuristic log-prior over actions (``HeuristicPrior``).
     params: the options the problem was built with (recorded with results).
+    reward: the environment's reward, for reward-driven planners (POMCP): a
+        :class:`~torchact.reward.RewardModel` (``R(s, a)`` as ``[U, S]``, and/or per modality a list of
+        outcome rewards), or a function of nothing that builds one when a planner asks. ``None``: the
+        problem gives none (POMCP then plans for the preferences ``ln C``).
     """
 
     name: str
@@ -47,9 +53,14 @@ class Problem:
     max_steps: int = 100
     prior: Optional[Callable] = None
     params: dict = field(default_factory=dict)
+    reward: Optional[RewardHook] = None
 
     def __post_init__(self):
         from torchact.search import SearchConfig
+
+        if self.reward is not None and not (isinstance(self.reward, RewardModel) or callable(self.reward)):
+            raise TypeError(f"problem {self.name!r}: reward must be a torchact.reward.RewardModel or a function "
+                            f"of nothing returning one, got {type(self.reward).__name__}")
 
         bad = sorted(set(self.defaults) - set(SearchConfig.__dataclass_fields__))
         if bad:

@@ -26,6 +26,7 @@ import torch
 
 from torchact.model import Factor, GenerativeModel, Modality, Transition
 from torchact.pomdp_file import PomdpSpec, load_pomdp
+from torchact.reward import RewardModel
 from torchact.types import StepResult
 
 from . import Option, Problem, register
@@ -58,7 +59,18 @@ def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0, absorbing_
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
     return Problem(name="pomdp", env=PomdpEnv(spec, info={"file": path, "reward_scale": reward_scale}), model=model, defaults=defaults, max_steps=MAX_STEPS,
-                   params={"file": path, "discount": spec.discount})
+                   params={"file": path, "discount": spec.discount}, reward=lambda: expected_reward(spec, model))
+
+
+def expected_reward(spec: PomdpSpec, model: GenerativeModel) -> RewardModel:
+    """The file's reward as ``E[R | s, a] = sum_k P(v_k | s, a) v_k`` from the model's reward modality
+    (whose outcomes are the file's distinct reward values, :func:`build_model`)."""
+    k = next(i for i, mod in enumerate(model.modalities) if mod.name == "reward")
+    tab = model.A[k].table
+    vals = torch.as_tensor(reward_distribution(spec)[0], dtype=tab.prob.dtype)  # the file's values
+    ex = (tab.prob * vals[tab.index]).sum(-1)                        # [U', S]
+    ex = ex.expand(model.num_actions, -1) if ex.shape[0] == 1 else ex
+    return RewardModel(ex.tolist(), [None] * len(model.modalities), "pomdp: E[R(s, a, s', o) | s, a] of the file")
 
 
 # --------------------------------------------------------------------------------------------------

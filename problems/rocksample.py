@@ -65,6 +65,7 @@ import numpy as np
 import torch
 
 from torchact.model import Belief, Factor, GenerativeModel, Modality, Transition
+from torchact.reward import RewardModel
 from torchact.types import StepResult
 
 from . import Option, Problem, register
@@ -721,4 +722,28 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
-                   max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()})
+                   max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()},
+                   reward=lambda: RewardModel(reward_table(lay, m.num_states, m.num_actions).tolist(),
+                                              [None] * len(m.modalities), "rocksample: R(s, a) of the environment"))
+
+
+def reward_table(layout: Layout, num_states: int, num_actions: int) -> np.ndarray:
+    """The environment's reward ``R(s, a)`` as ``[U, S]`` over the joint states (C order: position, then the
+    rocks' bits, rock 0 the highest; states from ``n^2 2^k`` on are the exit): +10 for leaving east, +10 / -10
+    for sampling a good / bad rock on its cell, 0 otherwise (:meth:`RockSampleEnv.step`). The one definition
+    of RockSample's reward: the problem's reward hook (POMCP) reads it."""
+    n, k = layout.n, layout.k
+    Q, cells = 2 ** k, n * n
+    S = num_states
+    if S < cells * Q + 1:
+        raise ValueError(f"RockSample's reward R(s, a) expects the standard state space, got {S} joint states")
+    s = np.arange(S)
+    inside = s < cells * Q
+    pos, q = np.where(inside, s // Q, cells), np.where(inside, s % Q, 0)
+    R = np.zeros((num_actions, S))
+    R[EAST, inside & (pos % n == n - 1)] = 10.0
+    for i, (rx, ry) in enumerate(layout.rocks):
+        at = inside & (pos == ry * n + rx)
+        good = (q >> (k - 1 - i)) & 1
+        R[SAMPLE, at] = np.where(good[at] == 1, 10.0, -10.0)
+    return R

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from torchact.model import Factor, GenerativeModel, Modality, Transition
+from torchact.reward import RewardModel
 from torchact.types import StepResult
 
 from . import Option, Problem, register
@@ -132,4 +133,11 @@ def make_tmaze(reward_prob: float = 0.9, context: str = "random", utility: float
         raise ValueError(f"reward_prob must be in [0.5, 1], got {reward_prob}")
     return Problem(name="tmaze", env=TMazeEnv(reward_prob, context), model=build_model(reward_prob, utility),
                    defaults={"delta": 0.9, "simulations": 16, "root_action": "efe", "search": "sophisticated"},
-                   max_steps=4)
+                   max_steps=4, reward=environment_reward())
+
+
+def environment_reward() -> RewardModel:
+    """The environment's reward on the outcomes: +1 for a reward outcome, -1 for a penalty, 0 otherwise."""
+    r = [1.0 if o % len(KINDS) == REWARD else -1.0 if o % len(KINDS) == PENALTY else 0.0
+         for o in range(len(LOCATIONS) * len(KINDS))]
+    return RewardModel(None, [r], "tmaze: +1 reward outcome, -1 penalty outcome")

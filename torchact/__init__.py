@@ -16,7 +16,7 @@ from .search import ActPlanner, SearchConfig, SearchResult, max_depth, search
 from .tree import Tree
 from .types import Environment, Evaluator, HeuristicPrior, Planner, StepResult
 
-__version__ = "0.1.0"
+from .version import __version__
 
 __all__ = [
     "ActPlanner", "Belief", "Environment", "EpisodeRecord", "Evaluator", "ExactEFE", "Factor", "GenerativeModel",

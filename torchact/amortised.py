@@ -240,7 +240,7 @@ def model_fingerprint(model: GenerativeModel) -> str:
 
 
 def _version() -> str:
-    from . import __version__
+    from .version import __version__
     return __version__
 
 

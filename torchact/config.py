@@ -501,7 +501,7 @@ def environment_info() -> dict[str, Any]:
     """Versions and host facts recorded with every run."""
     import torch
 
-    from . import __version__
+    from .version import __version__
 
     return {"torchact_version": __version__, "torch_version": torch.__version__,
             "python": platform.python_version(), "host": platform.node(), "platform": sys.platform}

@@ -3,7 +3,7 @@
 ``--planner pomcp`` plans on the agent's :class:`~torchact.model.GenerativeModel` used as a simulator:
 ``s' ~ B_f(. | parents, a)`` factor by factor, ``o_m ~ A_m(. | s', a)`` for every *observed* modality
 (pre-action modalities are never perceived, :func:`torchact.efe.perceive`, so they are not simulated as
-observations either), and a reward ``r(s, a, o)`` from the problem's reward model (:func:`reward_model`;
+observations either), and a reward ``r(s, a, o)`` from the problem's reward hook (:func:`reward_model`;
 per problem in docs/peers.md). So it runs on every registered problem and every ``.pomdp`` file.
 
 One simulation (Silver & Veness's Algorithm 1, iteratively):
@@ -54,6 +54,7 @@ import torch
 
 from .model import Belief, GenerativeModel
 from .planners import register_planner
+from .reward import RewardModel, resolve_reward
 from .search import SearchConfig
 
 __all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree", "POMCPResult", "pomcp_search",
@@ -111,76 +112,8 @@ class POMCPConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# Rewards per problem
+# The reward: the problem's (its reward hook), else the preferences
 # --------------------------------------------------------------------------------------------------
-@dataclass
-class RewardModel:
-    """``r(s, a, o) = sa[a][flat(s)] + sum_m obs[m][o_m]`` (either part may be absent).
-
-    sa: ``[U][S_joint]`` reward of taking ``a`` in the joint state (C order over the factors), or None.
-    obs: per observed modality (in model order) a list ``[O_m]`` of outcome rewards, or None.
-    source: what the reward is, for records and docs.
-    """
-
-    sa: Optional[list]
-    obs: list
-    source: str
-
-    def bounds(self) -> tuple[float, float]:
-        """``(R_lo, R_hi)``: the smallest and largest one-step reward."""
-        lo = hi = 0.0
-        if self.sa is not None:
-            a = np.asarray(self.sa)
-            lo, hi = float(a.min()), float(a.max())
-        for o in self.obs:
-            if o is not None:
-                lo, hi = lo + min(o), hi + max(o)
-        return lo, hi
-
-
-def _rocksample_reward(problem) -> RewardModel:
-    """RockSample's environment reward as ``R(s, a)``: +10 for leaving east, +10 / -10 for sampling a good /
-    bad rock on its cell, 0 otherwise (problems/rocksample.py, ``RockSampleEnv.step``)."""
-    from problems.rocksample import EAST, SAMPLE
-    lay = problem.env.layout
-    n, k = lay.n, lay.k
-    Q, cells = 2 ** k, n * n
-    S = problem.model.num_states
-    if S < cells * Q + 1:
-        raise ValueError(f"POMCP's RockSample reward expects the standard state space, got {S} joint states")
-    s = np.arange(S)
-    inside = s < cells * Q
-    pos, q = np.where(inside, s // Q, cells), np.where(inside, s % Q, 0)
-    R = np.zeros((problem.model.num_actions, S))
-    R[EAST, inside & (pos % n == n - 1)] = 10.0
-    for i, (rx, ry) in enumerate(lay.rocks):
-        at = inside & (pos == ry * n + rx)
-        good = (q >> (k - 1 - i)) & 1
-        R[SAMPLE, at] = np.where(good[at] == 1, 10.0, -10.0)
-    return RewardModel(R.tolist(), [None] * len(problem.model.modalities), "rocksample: R(s, a) of the environment")
-
-
-def _tmaze_reward(problem) -> RewardModel:
-    """The T-maze environment's reward: +1 for a reward outcome, -1 for a penalty (problems/tmaze.py)."""
-    from problems.tmaze import PENALTY, REWARD
-    O = problem.model.modalities[0].size
-    r = [1.0 if o % 4 == REWARD else -1.0 if o % 4 == PENALTY else 0.0 for o in range(O)]
-    return RewardModel(None, [r], "tmaze: +1 reward outcome, -1 penalty outcome")
-
-
-def _pomdp_reward(problem) -> RewardModel:
-    """A .pomdp file's reward as ``E[R | s, a] = sum_k P(v_k | s, a) v_k`` from the model's reward modality
-    (whose outcomes are the file's distinct reward values, torchact.pomdp_file.build_model)."""
-    from problems.pomdp import reward_distribution
-    m = problem.model
-    k = next(i for i, mod in enumerate(m.modalities) if mod.name == "reward")
-    tab = m.A[k].table
-    vals = torch.as_tensor(reward_distribution(problem.env.spec)[0], dtype=tab.prob.dtype)  # the file's values
-    ex = (tab.prob * vals[tab.index]).sum(-1)                        # [U', S]
-    ex = ex.expand(m.num_actions, -1) if ex.shape[0] == 1 else ex
-    return RewardModel(ex.tolist(), [None] * len(m.modalities), "pomdp: E[R(s, a, s', o) | s, a] of the file")
-
-
 def _preference_reward(problem) -> RewardModel:
     """Fallback: the model's log-preferences ``ln C`` (the EFE's extrinsic term) as the reward: ``ln C_m(o_m)``
     of every observed modality, and ``E[ln C_m | s, a]`` of every pre-action one."""
@@ -202,13 +135,11 @@ def _preference_reward(problem) -> RewardModel:
     return RewardModel(None if sa is None else sa.tolist(), obs, "preferences: ln C of the outcomes")
 
 
-#: problem name -> reward model builder (the environment's reward where the problem has one)
-REWARDS: dict[str, Callable] = {"rocksample": _rocksample_reward, "tmaze": _tmaze_reward, "pomdp": _pomdp_reward}
-
-
 def reward_model(problem) -> RewardModel:
-    """The reward POMCP plans for on ``problem`` (the environment's where known, else ``ln C``)."""
-    return REWARDS.get(problem.name, _preference_reward)(problem)
+    """The reward POMCP plans for on ``problem``: the environment's, from the problem's reward hook
+    (``problem.reward``, :func:`torchact.reward.resolve_reward`), else ``ln C`` (:func:`_preference_reward`)."""
+    given = resolve_reward(getattr(problem, "reward", None), problem.model)
+    return given if given is not None else _preference_reward(problem)
 
 
 # --------------------------------------------------------------------------------------------------
