@@ -389,7 +389,8 @@ from pymdp.legacy.agent import Agent
 import problems
 H, kind = int(sys.argv[1]), sys.argv[2]
 m = problems.make("tmaze").model
-d = m.to_pymdp()
+from torchact.pymdp_io import to_pymdp
+d = to_pymdp(m)
 A = utils.obj_array_from_list([np.asarray(x) for x in d["A"]])
 B = utils.obj_array_from_list([np.asarray(x) for x in d["B"]])
 C = utils.obj_array_from_list([np.asarray(x) for x in d["C"]])

@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from hint_bandit import HintBanditEnv  # noqa: E402  the same generative process as the native encoding
 
 from problems import Problem, register  # noqa: E402
-from torchact import GenerativeModel  # noqa: E402
+from torchact import GenerativeModel, from_pymdp  # noqa: E402
 
 
 def pymdp_arrays(hint_accuracy: float = 0.9, win_prob: float = 0.8, utility: float = 2.0):
@@ -43,7 +43,7 @@ def pymdp_arrays(hint_accuracy: float = 0.9, win_prob: float = 0.8, utility: flo
 
 def build_model(hint_accuracy: float = 0.9, win_prob: float = 0.8, utility: float = 2.0) -> GenerativeModel:
     A, B, C, D = pymdp_arrays(hint_accuracy, win_prob, utility)
-    return GenerativeModel.from_pymdp(
+    return from_pymdp(
         A, B, C, D, A_dependencies=[[0, 1], [0, 1]], B_dependencies=[[0], [1]],
         factor_names=["location", "context"], modality_names=["hint", "reward"],
         control_names=[["go-hint", "go-left", "go-right"], ["none"]], name="hint-bandit-pymdp")

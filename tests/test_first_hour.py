@@ -17,7 +17,8 @@ import problems
 from torchact import ActPlanner, Factor, GenerativeModel, Modality, ModelError, SearchConfig, StepResult, Transition
 from torchact import efe_terms, propagate, run_episode
 from torchact.explain import explain, one_step_terms
-from torchact.pomdp_file import build_model as build_pomdp, load_pomdp, parse_pomdp
+from problems.pomdp import build_model as build_pomdp
+from torchact.pomdp_file import load_pomdp, parse_pomdp
 from torchact.pymdp_io import from_pymdp, to_pymdp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -262,12 +263,12 @@ def test_to_pymdp_round_trips_action_names(hb):
 
     two = from_pymdp([stoch(4, 2, 3)], [stoch(2, 2, 2), stoch(3, 3, 3)], factor_names=["a", "b"],
                      control_names=[["x", "y"], ["p", "q", "r"]])
-    assert from_pymdp(**two.to_pymdp()).actions == two.actions
+    assert from_pymdp(**to_pymdp(two)).actions == two.actions
     del two.pymdp_control                              # read back from the joint names "a=x,b=p"
     d = to_pymdp(two, control_sizes=[2, 3])
     assert d["control_names"] == [["x", "y"], ["p", "q", "r"]] and from_pymdp(**d).actions == two.actions
     from problems.tmaze import build_model as tmaze
-    assert from_pymdp(**tmaze().to_pymdp()).actions == ["go-centre", "go-left", "go-right", "go-cue"]
+    assert from_pymdp(**to_pymdp(tmaze())).actions == ["go-centre", "go-left", "go-right", "go-cue"]
 
 
 def test_native_and_pymdp_encodings_are_one_agent(hb):
@@ -284,7 +285,7 @@ def test_native_and_pymdp_encodings_are_one_agent(hb):
 def test_the_pomdp_encoding_never_hints_at_depth_one(hb, pomdp_models):
     """The tutorial's headline difference on 20 seeded episodes: at depth 1 (greedy) the native agent always
     takes the hint first, the .pomdp one that reads R off the observation never, the counted-once file always."""
-    from torchact.pomdp_file import PomdpEnv
+    from problems.pomdp import PomdpEnv
     cfg = SearchConfig(search="sophisticated", delta=0.9, epsilon=0.9, simulations=50, greedy=True)
     twice, once = pomdp_models
     native = hb.build_model()

@@ -87,7 +87,7 @@ def test_unfactorised_pymdp_layout():
     native = native_tmaze()
     A = native.A[0].table.to_dense()[0].numpy()                   # [16, 8]
     B = native.B[0].table.to_dense().numpy().transpose(1, 2, 0)   # [8, 8, 4]
-    model = GenerativeModel.from_pymdp([A], [B], [native.modalities[0].C], [native.D[0].numpy()])
+    model = from_pymdp([A], [B], [native.modalities[0].C], [native.D[0].numpy()])
     g1, g2 = _sequences(native, 2), _sequences(model, 2)
     for k in g1:
         assert g2[k] == pytest.approx(g1[k], abs=1e-12)
@@ -96,7 +96,7 @@ def test_unfactorised_pymdp_layout():
 def test_round_trip():
     A, B, C, D = pymdp_tmaze()
     model = from_pymdp(A, B, C, D)
-    out = model.to_pymdp()
+    out = to_pymdp(model)
     assert out["A_dependencies"] == [[0, 1]] and out["B_dependencies"] == [[0], [1]]
     np.testing.assert_allclose(out["A"][0], A[0])
     np.testing.assert_allclose(out["B"][0], B[0])
@@ -104,7 +104,7 @@ def test_round_trip():
     np.testing.assert_allclose(out["C"][0], torch.log_softmax(torch.tensor(C[0]), 0).numpy())  # ln C
     for d, d0 in zip(out["D"], D):
         np.testing.assert_allclose(d, d0)
-    again = GenerativeModel.from_pymdp(**out)
+    again = from_pymdp(**out)
     g1, g2 = _sequences(model, 2), _sequences(again, 2)
     for k in g1:
         assert g2[k] == pytest.approx(g1[k], abs=1e-12)
@@ -152,7 +152,8 @@ def test_dependencies_and_errors():
         from_pymdp([A], [B0], A_dependencies=[[3]])
     with pytest.raises(ModelError, match="sums to"):
         from_pymdp([A * 2], [B0])
-    from torchact.pomdp_file import build_model, load_pomdp
+    from problems.pomdp import build_model
+    from torchact.pomdp_file import load_pomdp
     tiger = build_model(load_pomdp("examples/tiger.pomdp"))
     with pytest.raises(ModelError, match="depends on the action|pre-action"):
-        tiger.to_pymdp()
+        to_pymdp(tiger)

@@ -12,6 +12,7 @@ from .efe import efe as expected_free_energy  # the function; ``torchact.efe`` s
 from .efe import efe_terms, is_terminal, perceive, propagate
 from .evaluators import ExactEFE, make_evaluator, register_evaluator
 from .model import Belief, Factor, GenerativeModel, Modality, ModelError, Transition
+from .pymdp_io import from_pymdp, to_pymdp
 from .search import ActPlanner, SearchConfig, SearchResult, max_depth, search
 from .tree import Tree
 from .types import Environment, Evaluator, HeuristicPrior, Planner, StepResult
@@ -21,7 +22,7 @@ from .version import __version__
 __all__ = [
     "ActPlanner", "Belief", "Environment", "EpisodeRecord", "Evaluator", "ExactEFE", "Factor", "GenerativeModel",
     "HeuristicPrior", "Modality", "ModelError", "Planner", "RunConfig", "SearchConfig", "SearchOptions",
-    "SearchResult", "StepResult", "Transition", "Tree", "efe_terms", "expected_free_energy", "is_terminal",
+    "SearchResult", "StepResult", "Transition", "Tree", "efe_terms", "expected_free_energy", "from_pymdp", "to_pymdp", "is_terminal",
     "make_evaluator", "max_depth", "perceive", "propagate", "register_evaluator", "run_episode", "search",
     "__version__",
 ]

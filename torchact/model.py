@@ -652,16 +652,3 @@ class GenerativeModel:
                                  C=None if C is None else C[m]))
         return cls(factors=[Factor("state", S, state_labels)], actions=actions,
                    transitions=[Transition(0, Bt)], modalities=mods, D=[D], E=E, **kw)
-
-    @classmethod
-    def from_pymdp(cls, A, B, C=None, D=None, A_dependencies=None, B_dependencies=None, **kw) -> "GenerativeModel":
-        """A model from pymdp-layout lists of arrays (``A[m]`` ``(O_m, S_1, ..., S_F)``, ``B[f]``
-        ``(S_f, S_f, U_f)``); the joint action set is the product of the ``U_f`` (see torchact.pymdp_io)."""
-        from .pymdp_io import from_pymdp
-        return from_pymdp(A, B, C, D, A_dependencies, B_dependencies, **kw)
-
-    def to_pymdp(self, control_sizes=None) -> dict:
-        """The model as pymdp-layout arrays ``{"A", "B", "C", "D", "A_dependencies", "B_dependencies"}``
-        (see torchact.pymdp_io.to_pymdp)."""
-        from .pymdp_io import to_pymdp
-        return to_pymdp(self, control_sizes)

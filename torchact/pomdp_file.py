@@ -696,16 +696,3 @@ def load_pomdp(path: str, *, tol: float = PROB_TOL) -> PomdpSpec:
     except UnicodeDecodeError as e:
         raise PomdpError(f"{path}: not a UTF-8 text file (byte {e.start})") from None
     return parse_pomdp(text, os.fspath(path), tol=tol)
-
-
-#: names that moved to :mod:`problems.pomdp` (the environment and the model builder live with the problems);
-#: ``from torchact.pomdp_file import build_model`` still works, read lazily so the core never imports problems
-_MOVED = ("build_model", "reward_distribution", "PomdpEnv")
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        import problems.pomdp
-
-        return getattr(problems.pomdp, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
