@@ -2,6 +2,7 @@
 simulator's tables, rewards per problem and the runner."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
@@ -14,6 +15,7 @@ import problems
 from torchact.efe import perceive
 from torchact.planners import make_planner
 from torchact.pomcp import (POMCPConfig, POMCPPlanner, Simulator, pomcp_search, reward_model, update_particles)
+from torchact.reward import RewardError, RewardModel
 from torchact.run import main
 from torchact.search import SearchConfig
 
@@ -219,3 +221,41 @@ def test_pomcp_particles_in_the_agent_loop():
             p_hat = planner.particles.count(0) / len(planner.particles)
             assert abs(p_hat - p_left) < 4 * math.sqrt(p_left * (1 - p_left) / len(planner.particles)) + 0.02
     assert listened_first >= 18
+
+
+def test_the_reward_comes_from_the_problem_hook():
+    """POMCP plans for ``Problem.reward`` (RockSample's is ``problems.rocksample.reward_table``, the T-maze's
+    +/-1 on outcomes) and for ``ln C`` only where a problem gives none (the binary tree)."""
+    from problems.rocksample import reward_table
+    rs = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=3)
+    assert callable(rs.reward)
+    assert reward_model(rs).sa == reward_table(rs.env.layout, rs.model.num_states, rs.model.num_actions).tolist()
+    tm = problems.make("tmaze")
+    r = reward_model(tm)
+    assert r.sa is None and r.obs[0][0] == 1.0 and r.obs[0][1] == -1.0 and sum(r.obs[0]) == 0.0
+    assert r.bounds() == (-1.0, 1.0)
+    bt = problems.make("binary_tree", depth=3)
+    assert bt.reward is None and reward_model(bt).source.startswith("preferences")
+    # a plugin's own reward replaces the problem's: the same T-maze, rewarded for the cue outcomes only
+    mine = RewardModel(None, [[1.0 if o % 4 >= 2 else 0.0 for o in range(16)]], "cue")
+    assert reward_model(dataclasses.replace(tm, reward=mine)) is mine
+
+
+def test_a_bad_reward_is_a_clear_error():
+    tm = problems.make("tmaze")
+    with pytest.raises(RewardError, match="non-finite"):
+        RewardModel(None, [[math.nan] * 16], "nan")
+    with pytest.raises(RewardError, match=r"sa must be \[U, S\]"):
+        RewardModel([1.0, 2.0], [None], "flat")
+    with pytest.raises(RewardError, match="non-finite"):
+        RewardModel([[0.0, math.inf]], [None], "inf")
+    with pytest.raises(RewardError, match=r"the model needs \[U, S\] = \[4, 8\]"):
+        reward_model(dataclasses.replace(tm, reward=RewardModel([[0.0] * 8] * 3, [None], "short")))
+    with pytest.raises(RewardError, match="16 outcomes"):
+        reward_model(dataclasses.replace(tm, reward=RewardModel(None, [[0.0] * 15], "few")))
+    with pytest.raises(RewardError, match="1 modalities"):
+        reward_model(dataclasses.replace(tm, reward=RewardModel(None, [None, None], "many")))
+    with pytest.raises(RewardError, match="must give a torchact.reward.RewardModel"):
+        reward_model(dataclasses.replace(tm, reward=lambda: [1.0]))
+    with pytest.raises(TypeError, match="reward must be a torchact.reward.RewardModel"):
+        dataclasses.replace(tm, reward=[1.0, -1.0])

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from torchact.flags import config_from_argv
 from torchact.run import main, read_records
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -241,7 +242,7 @@ def test_run_config_from_flags_and_from_toml_agree(tmp_path):
 
     cfg = tmp_path / "run.toml"
     cfg.write_text('problem = "tmaze"\nsims = 12\nepisodes = 2\ngreedy = false\n[tmaze]\nreward_prob = 0.8\n')
-    a = RunConfig.from_flags(["tmaze", "--sims", "12", "--episodes", "2", "--no-greedy", "--reward-prob", "0.8"])
+    a = config_from_argv(["tmaze", "--sims", "12", "--episodes", "2", "--no-greedy", "--reward-prob", "0.8"])
     b = RunConfig.from_toml(str(cfg))
     assert dataclasses.replace(b, config=None) == a
     assert a.search == SearchOptions(simulations=12, greedy=False)
@@ -249,7 +250,7 @@ def test_run_config_from_flags_and_from_toml_agree(tmp_path):
     with pytest.raises(dataclasses.FrozenInstanceError):
         a.seed = 3  # type: ignore[misc]
     assert a.with_values(sims=5, reward_prob=0.7, seed=3).search.simulations == 5
-    assert RunConfig().threads == RunConfig.from_flags(["tmaze"]).threads == 1  # one default, CLI and API
+    assert RunConfig().threads == config_from_argv(["tmaze"]).threads == 1  # one default, CLI and API
 
 
 def test_unknown_problem_options_and_defaults_are_errors():
@@ -267,10 +268,10 @@ def test_unknown_problem_options_and_defaults_are_errors():
 def test_switches_come_in_pairs(tmp_path):
     from torchact.config import RunConfig
 
-    assert RunConfig.from_flags(["rocksample", "--no-greedy"]).search.greedy is False
-    assert RunConfig.from_flags(["rocksample", "--greedy"]).search.greedy is True
-    assert RunConfig.from_flags(["rocksample"]).search.greedy is None  # the problem's default (greedy)
-    assert RunConfig.from_flags(["tmaze", "--quiet", "--no-quiet"]).quiet is False
+    assert config_from_argv(["rocksample", "--no-greedy"]).search.greedy is False
+    assert config_from_argv(["rocksample", "--greedy"]).search.greedy is True
+    assert config_from_argv(["rocksample"]).search.greedy is None  # the problem's default (greedy)
+    assert config_from_argv(["tmaze", "--quiet", "--no-quiet"]).quiet is False
 
 
 def test_progress_is_declared_not_inspected():
@@ -292,7 +293,7 @@ def test_python_api_runs_a_config(tmp_path, capsys):
     from torchact.run import run
 
     out = tmp_path / "r.jsonl"
-    cfg = RunConfig.from_flags([*FAST, "--episodes", "2", "--quiet"]).with_values(out=str(out))
+    cfg = config_from_argv([*FAST, "--episodes", "2", "--quiet"]).with_values(out=str(out))
     assert run(cfg) == 0
     assert main([*FAST, "--episodes", "2", "--quiet", "--out", str(tmp_path / "m.jsonl")]) == 0
     strip = lambda rs: [{k: v for k, v in r.items() if "second" not in k} for r in rs]  # noqa: E731

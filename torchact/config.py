@@ -37,7 +37,7 @@ __all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_ke
            "positive_int", "nonneg_int", "float_in", "DEFAULT_THREADS", "DEFAULT_PROBLEM", "MAX_SEED",
            "MAX_PRECISION", "MAX_PARALLEL", "ConfigError", "load_config_file", "sidecar_path", "write_sidecar",
            "read_sidecar", "resume_mismatch", "RESUME_KEYS", "search_memory", "check_search_budget",
-           "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES"]
+           "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES", "ResultsError", "check_out_path"]
 
 #: flags that cannot be set from a config file
 _NOT_IN_FILE = {"help", "config"}
@@ -240,7 +240,7 @@ class RunConfig:
 
     ``problem_options`` holds the problem's options by name (as :func:`problems.make` takes them); built
     from flags or a config file it holds every option, defaults filled in. Build one with
-    :meth:`from_flags` (argv and ``--config FILE``), :meth:`from_toml`, or directly; :meth:`check` validates
+    :func:`torchact.flags.config_from_argv` (argv and ``--config FILE``), :meth:`from_toml`, or directly; :meth:`check` validates
     what a single value cannot (``--resume`` needs ``--out``, seeds in range, the problem and its options).
     """
 
@@ -284,16 +284,6 @@ class RunConfig:
 
     # -- building ---------------------------------------------------------------------------------
     @classmethod
-    def from_flags(cls, argv: Sequence[str], *, raise_errors: bool = False,
-                   demo: Optional[bool] = None) -> "RunConfig":
-        """The config of ``python -m torchact.run ARGV`` (``--config FILE`` read first; flags override it).
-        Bad flags exit with status 2 (``raise_errors=True``: raise :class:`torchact.flags.UsageError`).
-        ``demo``: whether no arguments mean the demo (default yes; a sweep's base flags say no)."""
-        from .flags import parse_args
-
-        return parse_args(argv, raise_errors=raise_errors, demo=demo)[1]
-
-    @classmethod
     def from_toml(cls, path: str, **changes: Any) -> "RunConfig":
         """The config a TOML file describes (the keys of :func:`config_keys`), then ``changes`` by key."""
         flat = load_config_file(path)
@@ -325,8 +315,6 @@ class RunConfig:
     def check(self) -> None:
         """Raise ``ValueError`` (the message names the flags) for settings no single flag can reject."""
         import problems as problem_registry
-
-        from .results import check_out_path
 
         try:
             spec = problem_registry.spec(self.problem)
@@ -490,6 +478,27 @@ def file_values(cfg: Mapping[str, Any], source: str, problem: Optional[str]) -> 
             raise ConfigError(f"{source}: {key} = {value!r}: must be one of {', '.join(map(str, fl.choices))}")
         out[k] = v
     return out
+
+
+class ResultsError(ValueError):
+    """A results file that cannot be written or continued (the message names the file, line and fault)."""
+
+
+def check_out_path(path: str, *, resume: bool, overwrite: bool) -> None:
+    """Refuse an ``--out`` that would lose data or cannot be a results file (before anything runs)."""
+    if resume and overwrite:
+        raise ResultsError("--resume and --overwrite contradict each other: continue the file or replace it")
+    if os.path.isdir(path):
+        raise ResultsError(f"--out {path} is a directory; give a file name such as {os.path.join(path, 'run.jsonl')}")
+    if os.path.exists(path):
+        if not os.path.isfile(path):
+            raise ResultsError(f"--out {path} is not a regular file (a device or a pipe); give a file name")
+        if os.path.getsize(path) > 0 and not (resume or overwrite):
+            raise ResultsError(f"--out {path} already exists ({os.path.getsize(path)} bytes): add --resume to "
+                               f"continue it, or --overwrite to replace it and its sidecar")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise ResultsError(f"--out {path}: {parent} is not a directory")
 
 
 def sidecar_path(out: str) -> str:

@@ -23,7 +23,7 @@ from .config import (DEFAULT_PROBLEM, GROUPS, ConfigKey, RunConfig, SearchOption
                      load_config_file)
 
 __all__ = ["UsageError", "RunParser", "build_parser", "parse_args", "add_search_flags", "add_problem_flags",
-           "search_options", "problem_options", "search_config", "config_from_args"]
+           "search_options", "problem_options", "search_config", "config_from_args", "config_from_argv"]
 
 
 class UsageError(Exception):
@@ -205,3 +205,11 @@ def parse_args(argv: Sequence[str], *, raise_errors: bool = False,
     except ValueError as e:
         parser.error(str(e))
     return parser, config
+
+
+def config_from_argv(argv: Sequence[str], *, raise_errors: bool = False, demo: Optional[bool] = None) -> RunConfig:
+    """The config of ``python -m torchact.run ARGV`` (``--config FILE`` read first; flags override it).
+    Bad flags exit with status 2 (``raise_errors=True``: raise :class:`UsageError`). ``demo``: whether no
+    arguments mean the demo (default yes; a sweep's base flags say no). (Was ``RunConfig.from_flags``, which
+    made ``config`` import ``flags`` back.)"""
+    return parse_args(argv, raise_errors=raise_errors, demo=demo)[1]

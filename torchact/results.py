@@ -25,17 +25,14 @@ import signal
 from contextlib import contextmanager
 from typing import Any, Iterator, Optional
 
-from .config import ConfigError, now_iso, read_sidecar, resume_mismatch, sidecar_path, write_sidecar
+from .config import (ConfigError, ResultsError, check_out_path, now_iso, read_sidecar, resume_mismatch, sidecar_path,
+                     write_sidecar)
 
 __all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record"]
 
 
 #: what the summary reads from every record (a line without them cannot be resumed)
 RECORD_NUMBERS = ("steps", "return", "discounted_return", "simulations", "seconds")
-
-
-class ResultsError(ValueError):
-    """A results file that cannot be written or continued (the message names the file, line and fault)."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -131,23 +128,6 @@ def _show(line: bytes, n: int = 60) -> str:
 # ---------------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------------
-def check_out_path(path: str, *, resume: bool, overwrite: bool) -> None:
-    """Refuse an ``--out`` that would lose data or cannot be a results file (before anything runs)."""
-    if resume and overwrite:
-        raise ResultsError("--resume and --overwrite contradict each other: continue the file or replace it")
-    if os.path.isdir(path):
-        raise ResultsError(f"--out {path} is a directory; give a file name such as {os.path.join(path, 'run.jsonl')}")
-    if os.path.exists(path):
-        if not os.path.isfile(path):
-            raise ResultsError(f"--out {path} is not a regular file (a device or a pipe); give a file name")
-        if os.path.getsize(path) > 0 and not (resume or overwrite):
-            raise ResultsError(f"--out {path} already exists ({os.path.getsize(path)} bytes): add --resume to "
-                               f"continue it, or --overwrite to replace it and its sidecar")
-    parent = os.path.dirname(os.path.abspath(path))
-    if os.path.exists(parent) and not os.path.isdir(parent):
-        raise ResultsError(f"--out {path}: {parent} is not a directory")
-
-
 @contextmanager
 def no_sigint():
     """Hold Ctrl-C (in the main thread of the main process) for the duration; it is delivered after."""

@@ -29,9 +29,9 @@ from typing import Any, Iterator, Optional, Sequence
 
 from . import run as runner
 from . import workers as workers_
-from .config import ConfigError, RunConfig, config_keys, positive_int
-from .flags import UsageError
-from .results import ResultsError, ResultsSink, check_out_path
+from .config import ConfigError, ResultsError, RunConfig, check_out_path, config_keys, positive_int
+from .flags import UsageError, config_from_argv
+from .results import ResultsSink
 
 __all__ = ["main", "parse_grid", "GridError", "SweepError", "Point", "check_ray_address"]
 
@@ -337,7 +337,7 @@ def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[
     if bad:
         raise SweepError(f"{bad[0]} is not a base flag of a sweep (the sweep sets it; see --out-dir, --logdir, "
                          f"--workers, --resume)")
-    base_config = RunConfig.from_flags(base, raise_errors=True, demo=False)
+    base_config = config_from_argv(base, raise_errors=True, demo=False)
     problem = base_config.problem
     keys = config_keys(problem)
     parsed = [(k, [_grid_value(keys, k, v) for v in vals]) for k, vals in grid]  # every value, before any point
