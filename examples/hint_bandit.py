@@ -23,6 +23,7 @@ import numpy as np
 
 from problems import Option, Problem, register
 from torchact import Factor, GenerativeModel, Modality, StepResult, Transition
+from torchact.reward import RewardModel
 
 LOCATIONS = ("start", "hint", "left", "right")
 CONTEXTS = ("left-better", "right-better")
@@ -134,4 +135,4 @@ def make_hint_bandit(hint_accuracy: float = 0.9, win_prob: float = 0.8, utility:
     return Problem(name="hint-bandit", env=HintBanditEnv(hint_accuracy, win_prob),
                    model=build_model(hint_accuracy, win_prob, utility),
                    defaults={"delta": 0.9, "epsilon": 0.8, "simulations": 50, "search": "sophisticated"},
-                   max_steps=4)
+                   max_steps=4, reward=RewardModel(None, [None, [0.0, 1.0, -1.0]], "hint-bandit: +1 win, -1 loss"))

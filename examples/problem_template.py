@@ -14,6 +14,7 @@ import numpy as np
 
 from problems import Option, Problem, register
 from torchact import Factor, GenerativeModel, Modality, StepResult, Transition
+from torchact.reward import RewardModel
 
 STATES = ("on", "off")
 ACTIONS = ("look", "wait")
@@ -66,4 +67,5 @@ def make_my_problem(accuracy: float = 0.8) -> Problem:
     if not 0.5 <= accuracy <= 1:
         raise ValueError(f"accuracy must be in [0.5, 1], got {accuracy}")
     return Problem(name="my-problem", env=LampEnv(accuracy), model=build_model(accuracy),
-                   defaults={"delta": 0.9, "simulations": 20}, max_steps=3)
+                   defaults={"delta": 0.9, "simulations": 20}, max_steps=3,
+                   reward=RewardModel(None, [[0.0, 1.0, 0.0]], "my-problem: 1 for seeing the lamp on"))  # = step's

@@ -240,8 +240,9 @@ class RunConfig:
 
     ``problem_options`` holds the problem's options by name (as :func:`problems.make` takes them); built
     from flags or a config file it holds every option, defaults filled in. Build one with
-    :func:`torchact.flags.config_from_argv` (argv and ``--config FILE``), :meth:`from_toml`, or directly; :meth:`check` validates
-    what a single value cannot (``--resume`` needs ``--out``, seeds in range, the problem and its options).
+    :func:`torchact.flags.config_from_argv` (argv and ``--config FILE``), :meth:`from_toml`, or directly;
+    :meth:`check` validates what a single value cannot (``--resume`` needs ``--out``, seeds in range, the
+    problem and its options).
     """
 
     problem: str = flag(DEFAULT_PROBLEM, None, f"problem name (default {DEFAULT_PROBLEM})")
