@@ -3,7 +3,7 @@
 node), for the three per-node kernels: prediction + EFE (``propagate`` + ``efe_terms``, the paper search's
 node) and outcome branching (``outcome_branches``, the sophisticated search's edge).
 
-``python -m benchmarks.node_cost [--ks 4,...,15] [--joint-max 12] [--nodes 256] [--repeat 7]
+``python -m benchmarks.node_cost [--ks 4,...,15] [--joint-max 10] [--nodes 64] [--repeat 5]
 [--out docs/results/node_cost.json] [--plot docs/node_cost.png]``
 
 Layout: RockSample(11, k), rocks drawn with ``layout_seed`` 0; ``nodes`` beliefs per batch (position known,
@@ -97,27 +97,30 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.node_cost", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ks", default="4,5,6,7,8,9,10,11,12,13,14,15")
-    ap.add_argument("--joint-max", type=int, default=12)
-    ap.add_argument("--nodes", type=int, default=256)
-    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--joint-max", type=int, default=10)
+    ap.add_argument("--nodes", type=int, default=64)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", default=None)
     ap.add_argument("--plot", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     rows = []
+
+    def save() -> None:
+        if args.out:   # after every k, so that a run cut short keeps what it measured
+            with open(args.out, "w") as f:
+                json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load0,
+                           "load_at_end": os.getloadavg(), "rows": rows}, f, indent=1)
+
     for k in (int(x) for x in args.ks.split(",")):
         r = measure(k, args.nodes, args.repeat, k <= args.joint_max)
         rows.append(r)
+        save()
         print(f"k={k:2d}  efe: gated {r['efe_gated_us']:8.2f} us/node"
               + (f"  joint {r['efe_joint_us']:9.2f}" if "efe_joint_us" in r else "")
               + f" | branches: gated {r['branches_gated_us']:8.2f}"
               + (f"  joint {r['branches_joint_us']:9.2f}" if "branches_joint_us" in r else ""), flush=True)
-    load1 = os.getloadavg()
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load0,
-                       "load_at_end": load1, "rows": rows}, f, indent=1)
     if args.plot:
         plot(rows, args.plot, load0)
     return 0
