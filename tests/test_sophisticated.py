@@ -325,12 +325,12 @@ def test_search_refuses_a_bad_root_belief(kind):
 
 def test_progressive_widening_still_converges_to_the_recursion():
     m = tmaze()
-    cfg = full(0.9, 3, widen=0.5)
+    cfg = full(0.9, 3, widen=0.5, anytime="best-first")
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(1))
     assert res.stats["solved"]
     assert torch.allclose(res.q, exhaustive_q(m, m.initial_belief(), cfg), atol=1e-9, rtol=0)
     # a partial tree with widening has fewer edges per visited node than one without
-    part = dict(search="sophisticated", simulations=60, batch=4, delta=0.9)
+    part = dict(search="sophisticated", simulations=60, batch=4, delta=0.9, anytime="best-first")
     wide = search(m, m.initial_belief(), config=SearchConfig(**part), generator=torch.Generator().manual_seed(1))
     thin = search(m, m.initial_belief(), config=SearchConfig(**part, widen=0.5),
                   generator=torch.Generator().manual_seed(1))

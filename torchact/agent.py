@@ -24,7 +24,8 @@ class EpisodeRecord:
 
     observations: one entry per observation, the first from ``env.reset`` and then one after every action
     (``steps + 1`` entries): each a list with one outcome index per modality of the agent's model, ``None``
-    where a modality was not observed.
+    where a modality was not observed. reused_nodes: per decision, the tree nodes kept from the last decision,
+    where the planner reports them (the sophisticated search with ``reuse``; absent from the record else).
     """
 
     seed: int
@@ -34,6 +35,7 @@ class EpisodeRecord:
     simulations: list[int] = field(default_factory=list)
     evaluations: list[int] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
+    reused_nodes: list[int] = field(default_factory=list)
     done: bool = False
     info: dict = field(default_factory=dict)
     discount: float = 1.0
@@ -65,6 +67,7 @@ class EpisodeRecord:
             "rewards": list(self.rewards),
             "observations": [list(o) for o in self.observations],
             "done": self.done,
+            **({"reused_nodes": list(self.reused_nodes)} if self.reused_nodes else {}),
             **self.info,
         }
 
@@ -138,6 +141,8 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
         rec.simulations.append(int(res.stats.get("simulations", 0)))
         rec.evaluations.append(int(res.stats.get("evaluations", 0)))
         rec.seconds.append(dt)
+        if res.stats.get("reused_nodes") is not None:
+            rec.reused_nodes.append(int(res.stats["reused_nodes"]))
         rec.observations.append(_plain(step.observation))
         if step.done:
             rec.done = True

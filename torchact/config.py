@@ -214,6 +214,14 @@ class SearchOptions:
     widen: Optional[float] = _search("--widen", "sophisticated: progressive widening, at most 1 + W sqrt(N) edges "
                                      "per node in the heuristic's order (default 0: every allowed action first)",
                                      type=float_in("--widen", 0, math.inf, lo_open=False))
+    anytime: Optional[str] = _search("--anytime", "sophisticated: what a partial budget builds: 'deepening' (exact "
+                                     "trees of depth 1, 2, ...; act on the deepest complete one; default), "
+                                     "'bounds' (AO*-style lower/upper bounds) or 'best-first' (the former rule)",
+                                     choices=("deepening", "bounds", "best-first"))
+    merge: Optional[bool] = _search("--merge", "sophisticated: merge outcome children with equal posteriors and "
+                                    "share equal beliefs of one depth (default on; exact)", switch=True)
+    reuse: Optional[bool] = _search("--reuse", "sophisticated: keep the child (action, observation) of the last "
+                                    "tree as the next root (default off)", switch=True)
 
     def given(self) -> dict[str, Any]:
         """The fields set (not None)."""
@@ -541,7 +549,10 @@ def _canon(x: Any) -> Any:
 
 #: search settings added after results files were first written, with the value that reproduces what a
 #: file without them ran (the paper search, exactly): a missing key equal to this is not a difference
-ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0}
+ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0,
+                     "anytime": "best-first", "merge": False, "reuse": False}
+#: settings that only the sophisticated search reads: two paper-search configs never differ on them
+SOPHISTICATED_ONLY_KEYS = ("outcome_threshold", "value", "leaf", "widen", "anytime", "merge", "reuse")
 
 
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -554,6 +565,9 @@ def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
         if isinstance(a, dict) and isinstance(b, dict):
             if k == "search":
                 a = {**{kk: v for kk, v in ADDED_SEARCH_KEYS.items() if kk in b}, **a}
+                if a.get("search", "paper") == b.get("search", "paper") == "paper":
+                    a = {kk: v for kk, v in a.items() if kk not in SOPHISTICATED_ONLY_KEYS}
+                    b = {kk: v for kk, v in b.items() if kk not in SOPHISTICATED_ONLY_KEYS}
             for kk in sorted(set(a) | set(b)):
                 if a.get(kk) != b.get(kk):
                     diffs.append(f"{k}.{kk}: {a.get(kk)!r} -> {b.get(kk)!r}")

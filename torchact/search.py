@@ -50,6 +50,8 @@ __all__ = ["SearchConfig", "SearchResult", "SearchStats", "search", "default_thr
 
 #: the searches :func:`search` dispatches to (``SearchConfig.search``)
 SEARCHES = ("paper", "sophisticated")
+#: the sophisticated search's rules for a partial budget (``SearchConfig.anytime``)
+ANYTIME = ("deepening", "bounds", "best-first")
 
 
 def max_depth(delta: float, epsilon: float) -> int:
@@ -98,7 +100,20 @@ class SearchConfig:
         overrides both.
     widen: sophisticated only: progressive widening; a node gets a new edge only while it has fewer than
         ``1 + widen * sqrt(N(b))`` (or all its edges are solved), in the order of the heuristic prior plus
-        Gumbel noise. 0 (the default) expands every allowed action before descending.
+        Gumbel noise. 0 (the default) expands every allowed action before descending (``anytime="best-first"``
+        only).
+    anytime: sophisticated only: which part of the tree a partial budget builds (docs/sophisticated.md).
+        ``"deepening"`` (the default): iterative deepening, the exact tree of depth 1, 2, ... with every
+        outcome of every allowed action expanded; the root's ``q`` is that of the deepest complete depth.
+        ``"bounds"``: AO*-style, a lower bound (0, or the evaluator's ``leaf_lower``) and the leaf value
+        above at every leaf; expand the leaves of the lower bound's best plan where ``reach * delta^d *
+        (upper - lower)`` is largest. ``"best-first"``: the former rule, walkers descending on ``Q``.
+    merge: sophisticated only: outcome children of one edge with equal posteriors are merged (their
+        probabilities summed) and, with ``anytime="deepening"``, nodes of one depth with equal beliefs
+        share one subtree. Exact: the values do not change.
+    reuse: sophisticated only, with :class:`ActPlanner`: after acting ``a`` and observing ``o``, the child
+        ``(a, o)`` of the last tree, with its subtree, becomes the next root when its belief equals the
+        agent's posterior (else the tree is rebuilt; both reported in ``stats``).
     """
 
     simulations: Optional[int] = 200
@@ -118,6 +133,9 @@ class SearchConfig:
     value: Literal["min", "expected"] = "min"
     leaf: Literal["zero", "horizon"] = "horizon"
     widen: float = 0.0
+    anytime: Literal["deepening", "bounds", "best-first"] = "deepening"
+    merge: bool = True
+    reuse: bool = False
 
     def __post_init__(self):
         if self.search not in SEARCHES:
@@ -134,15 +152,21 @@ class SearchConfig:
             raise ValueError(f"batch must be a positive integer, got {self.batch!r}")
         for name, allowed in (("expand", ("one", "all")), ("root_action", ("efe", "visits")),
                               ("backup", ("mean", "sum")), ("absorbing", ("terminal", "continue")),
-                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon"))):
+                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon")),
+                              ("anytime", ANYTIME)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("merge", "reuse"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not math.isfinite(self.kappa) or self.kappa < 0:
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if not math.isfinite(self.gamma) or self.gamma < 0:
             raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
         if not (isinstance(self.widen, (int, float)) and math.isfinite(self.widen) and self.widen >= 0):
             raise ValueError(f"widen must be a finite number >= 0, got {self.widen!r}")
+        if self.widen and self.search == "sophisticated" and self.anytime != "best-first":
+            raise ValueError(f"widen applies to anytime='best-first' only (got anytime={self.anytime!r})")
         if not (isinstance(self.outcome_threshold, (int, float)) and 0 < self.outcome_threshold < 1):
             raise ValueError(f"outcome_threshold must be in (0, 1), got {self.outcome_threshold!r}")
         max_depth(self.delta, self.epsilon)  # validates delta and epsilon
@@ -166,7 +190,10 @@ class SearchStats(Mapping):
     time; tree_nodes; max_depth: the deepest node; root_G: the root's path-integrated ``G`` (paper) or
     ``V(b0)`` (sophisticated); threads: torch intra-op threads. Sophisticated only: tree_edges, root_q
     (``Q(b0, a)``, ``None`` where unexpanded), outcomes_per_edge, dropped_mass (the largest outcome mass
-    dropped by the threshold), solved (the root's value is exact).
+    dropped by the threshold), solved (the root's value is exact), solved_depth (the deepest depth whose
+    tree is complete: the root's ``q`` is its exact value there), reused_nodes (nodes kept from the last
+    decision's tree, ``reuse=True``), rebuilt (reuse asked for, but no child of the last tree held the
+    posterior), last_check (with a time budget: the seconds at which the last iteration was let start).
     """
 
     simulations: int
@@ -182,6 +209,10 @@ class SearchStats(Mapping):
     outcomes_per_edge: Optional[float] = None
     dropped_mass: Optional[float] = None
     solved: Optional[bool] = None
+    solved_depth: Optional[int] = None
+    reused_nodes: Optional[int] = None
+    rebuilt: Optional[bool] = None
+    last_check: Optional[float] = None
 
     def _keys(self) -> list:
         return [f.name for f in fields(self) if getattr(self, f.name) is not None]
@@ -401,7 +432,7 @@ def _backup(tree: Tree, leaves: np.ndarray, rule: str) -> None:
 def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, generator: torch.Generator,
            evaluator: Optional[Evaluator] = None, prior: Optional[HeuristicPrior] = None,
            progress: Optional[Callable[[int], None]] = None,
-           on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
+           on_iteration: Optional[Callable[[Any], None]] = None, previous: Optional[tuple] = None) -> SearchResult:
     """Run AcT from ``root`` (a batch of one belief) and choose an action.
 
     Args:
@@ -421,7 +452,7 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
     if config.search == "sophisticated":
         from .sophisticated import search_sophisticated
         return search_sophisticated(model, root, config=config, generator=generator, evaluator=evaluator,
-                                    prior=prior, progress=progress, on_iteration=on_iteration)
+                                    prior=prior, progress=progress, on_iteration=on_iteration, previous=previous)
     check_root(model, root)
     evaluator = evaluator if evaluator is not None else ExactEFE()
     U, K, dmax = model.num_actions, config.batch, config.max_depth
@@ -483,7 +514,12 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
 
 
 class ActPlanner:
-    """AcT as a :class:`~torchact.types.Planner`: a model, a config, an evaluator and an optional prior."""
+    """AcT as a :class:`~torchact.types.Planner`: a model, a config, an evaluator and an optional prior.
+
+    With the sophisticated search and ``config.reuse``, the planner keeps the last decision's tree: it takes
+    the agent loop's ``reset`` / ``observe`` hooks (``own_belief``), drops the tree at each episode's start
+    and hands ``(tree, action)`` to the next :func:`search`, which starts from the child that holds the
+    agent's posterior (the belief ``plan`` receives stays the agent's, exactly)."""
 
     def __init__(self, model: GenerativeModel, config: SearchConfig, *, evaluator: Optional[Evaluator] = None,
                  prior: Optional[HeuristicPrior] = None):
@@ -491,12 +527,31 @@ class ActPlanner:
         self.config = config
         self.evaluator = evaluator if evaluator is not None else ExactEFE()
         self.prior = prior
+        self._last: Optional[tuple] = None
+
+    @property
+    def own_belief(self) -> bool:
+        """True when the planner keeps its tree between decisions (it then wants the loop's hooks)."""
+        return self.config.search == "sophisticated" and self.config.reuse
+
+    def reset(self, seed: int, belief: Belief) -> None:
+        """A new episode: no tree to reuse."""
+        self._last = None
+
+    def observe(self, action: int, observation: Any) -> None:
+        """The action taken (the tree's child is found by its belief, so the observation is not needed)."""
+        if self._last is not None:
+            self._last = (self._last[0], int(action))
 
     def plan(self, belief: Belief, *, generator: torch.Generator,
              progress: Optional[Callable[[int], None]] = None,
              on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
-        return search(self.model, belief, config=self.config, generator=generator, evaluator=self.evaluator,
-                      prior=self.prior, progress=progress, on_iteration=on_iteration)
+        res = search(self.model, belief, config=self.config, generator=generator, evaluator=self.evaluator,
+                     prior=self.prior, progress=progress, on_iteration=on_iteration,
+                     previous=self._last if self.own_belief else None)
+        if self.own_belief:
+            self._last = (res.tree, res.action)
+        return res
 
     def __repr__(self) -> str:
         return f"ActPlanner({self.config}, evaluator={self.evaluator!r})"

@@ -74,8 +74,35 @@ def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief
     return _checked_values(evaluator, g, n * U).view(n, U)
 
 
+#: widest dense belief (sum of the factors' sizes) for which equal posteriors are merged and equal beliefs
+#: shared: the comparison reads every node's dense belief once (RockSample's factorised model: 66 at (7, 8))
+MERGE_WIDTH = 4096
+#: decimals to which beliefs are rounded before they are compared (equal posteriors, shared beliefs)
+MERGE_DECIMALS = 12
+#: the largest entry-wise difference at which a child of the last tree holds the agent's posterior (reuse)
+REUSE_TOL = 1e-9
+
+
+def _dense_rows(model: GenerativeModel, belief: Belief) -> np.ndarray:
+    """``[n, sum S_f]`` the beliefs' dense marginals side by side, rounded for comparison."""
+    return np.round(torch.cat(belief.dense(model.sizes), 1).numpy(), MERGE_DECIMALS)
+
+
+def _first_of_equal(keys: np.ndarray) -> np.ndarray:
+    """For each row of ``keys``, the first row equal to it (``[n]``; ``i`` where row ``i`` is the first)."""
+    _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    return first[inv.reshape(-1)]
+
+
 class _Search:
-    """The runtime state of one sophisticated search (the config stays in :class:`SearchConfig`)."""
+    """The runtime state of one sophisticated search (the config stays in :class:`SearchConfig`).
+
+    The stages, in the order a reader meets them: :meth:`reuse` (the last tree's child as the root),
+    :meth:`expand` (new edges and their outcome children, stages 2 and 3), :meth:`backup_all` (every value
+    from the leaves up, stage 4), and the three rules that pick what to expand (stage 1):
+    :meth:`next_level` (iterative deepening), :meth:`bound_tips` (lower and upper bounds) and
+    :meth:`select` with its incremental :meth:`backup` (the former best-first rule).
+    """
 
     def __init__(self, model: GenerativeModel, root: Belief, config: SearchConfig, evaluator: Evaluator,
                  prior: Optional[HeuristicPrior]):
@@ -83,22 +110,309 @@ class _Search:
         self.dmax = config.max_depth
         self.h = horizon_weights(config.delta, self.dmax)
         self.n_obs = len(observed_modalities(model))
-        budget = min(config.simulations or 1024, 1 << 14)  # the tree grows by doubling past this
-        self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
         self.ln_E = ln_action_prior(model)
-        self.floor = 0.0  # the "horizon" leaf rule's per-step cost: min_a G1(b0, a), set at the first expansion
+        self.floor = 0.0  # the "horizon" leaf rule's per-step cost: min_a G1(b0, a)
         self.evaluations = 0
+        self.leaf_fn = getattr(evaluator, "leaf_value", None)
+        self.lower_fn = getattr(evaluator, "leaf_lower", None)
+        self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
+        # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
+        self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
+        self.level = 0  # deepening: the deepest complete depth; the next level's nodes to expand
+        self.queue = np.zeros(0, dtype=np.int64)
+        self.reused, self.rebuilt = 0, None
+        self.root = root
+        budget = min(config.simulations or 64, 64)  # the tree grows by doubling (a large store costs its zeroing)
+        self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
         t = self.tree
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
         if prior is not None:
             t.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
             t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
+        if config.leaf == "horizon" and self.leaf_fn is None:  # min_a G1(b0, a) over the allowed actions
+            g = _all_actions_g1(model, evaluator, root, torch.zeros(1, dtype=torch.long))[0]
+            self.evaluations += g.numel()
+            self.floor = float(g[t.ln_heuristic[ROOT] > -math.inf].min())
 
-    # -- stage 1: selection --------------------------------------------------------------------------
+    # -- the last decision's tree ---------------------------------------------------------------------------
+    def reuse(self, previous: tuple[AndOrTree, int]) -> None:
+        """Make the child ``(a, o)`` of the last tree the root: the child of edge ``(root, a)`` whose belief
+        equals this decision's root belief (the agent's posterior) to :data:`REUSE_TOL`; none: rebuild
+        (``self.rebuilt``). The kept subtree's leaf values are recomputed for their new depths."""
+        old, action = previous
+        self.rebuilt = True
+        e = int(old.edge[ROOT, action]) if 0 <= action < old.edge.shape[1] else UNVISITED
+        if e == UNVISITED:
+            return
+        kids = torch.arange(int(old.child_start[e]), int(old.child_start[e] + old.n_child[e]))
+        want = torch.cat(self.root.dense(self.model.sizes), 1)
+        got = torch.cat(old.read_beliefs(kids).dense(self.model.sizes), 1)
+        match = ((got - want).abs().max(1).values <= REUSE_TOL).nonzero().flatten()
+        if not match.numel():
+            return
+        self.rebuilt = False
+        c = int(kids[match[0]])
+        if int(old.alias[c]) >= 0:
+            c = int(old.alias[c])
+        if int(old.n_edges[c]) == 0:  # nothing below it to keep
+            return
+        t, self.reused = old.subtree(c)
+        t.write_beliefs(torch.tensor([ROOT]), self.root)
+        self.tree = t
+        n, m = t.num_nodes, t.num_edges
+        self.floor = float(t.G1[t.edge[ROOT][t.edge[ROOT] >= 0]].min())
+        absorbed = ~torch.isnan(t.rate[:n])
+        t.terminal[:n] = absorbed | (t.depth[:n] >= self.dmax)
+        t.solved[:n] = t.terminal[:n]
+        leaf = (~t.terminal[:n]).nonzero().flatten()
+        V0, L0 = self.leaf_values(t.read_beliefs(leaf), t.depth[leaf])
+        t.V0[leaf], t.L0[leaf] = V0, L0
+        t.e_visits[:m] = 1.0
+        t.visits[:n] = 0.0
+        open_ = (t.depth[:n] < self.dmax) & ~t.terminal[:n] & (t.n_edges[:n] < t.n_allowed[:n])
+        open_ &= t.alias[:n] < 0
+        deepest = int(t.depth[:n][open_].min()) if bool(open_.any()) else self.dmax
+        self.level = deepest  # every node above this depth is expanded
+        self.backup_all(self.level if self.config.anytime == "deepening" else self.dmax)
+
+    # -- stages 2 and 3: expansion and evaluation ------------------------------------------------------
+    def leaf_values(self, belief: Belief, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A leaf's value (the ``leaf`` rule or the evaluator's ``leaf_value``) and its lower bound (0, or the
+        evaluator's ``leaf_lower``, at most the value), ``[n]`` each, in one call of each."""
+        n = depth.numel()
+        V0 = torch.zeros(n, dtype=torch.float64)
+        if not n:
+            return V0, V0.clone()
+        if self.leaf_fn is not None:                                        # a learned or rollout value
+            V0 = _checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
+        elif self.config.leaf == "horizon":
+            V0 = self.floor * torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
+        L0 = torch.zeros(n, dtype=torch.float64)
+        if self.lower_fn is not None and self.config.anytime == "bounds":
+            L0 = _checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
+        return V0, torch.minimum(L0, V0)
+
+    def expand(self, parents_np: np.ndarray, acts_np: np.ndarray) -> np.ndarray:
+        """Create the edges ``(parent, action)``: ``G1`` in one evaluator call, all their outcome children in
+        one :func:`outcome_branches` call (children with equal posteriors merged, ``merge``), and the
+        children's leaf values. Returns the new edge ids."""
+        t, cfg, model = self.tree, self.config, self.model
+        M = parents_np.size
+        parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
+        pb = t.read_beliefs(parents)
+        x = propagate(model, pb, acts)                                       # x' = B(a) b
+        cdepth = t.depth[parents] + 1
+        g1 = _checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+        self.evaluations += M
+        ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
+        row, prob, outcome, post, count = ob.row, ob.prob, ob.outcome, ob.posterior, ob.count
+        if self.compare and row.numel() > M:  # equal posteriors of one edge: one child, probabilities summed
+            keys = np.concatenate([row.numpy()[:, None].astype(np.float64), _dense_rows(model, post)], 1)
+            first = torch.from_numpy(_first_of_equal(keys))
+            keep = (first == torch.arange(row.numel())).nonzero().flatten()
+            if keep.numel() < row.numel():
+                prob = torch.zeros(row.numel(), dtype=torch.float64).index_add_(0, first, prob)[keep]
+                row, outcome, post = row[keep], outcome[keep], post.select(keep)
+                count = torch.bincount(row, minlength=M)
+        R = row.numel()
+        e0, n0 = t.num_edges, t.num_nodes
+        t.ensure_capacity(n0 + R, e0 + M)
+        eids = torch.arange(e0, e0 + M)
+        nids = torch.arange(n0, n0 + R)
+        es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
+        t.num_edges, t.num_nodes = e0 + M, n0 + R
+        t.e_node[es], t.e_action[es], t.G1[es] = parents, acts, g1
+        t.n_child[es] = count
+        t.child_start[es] = n0 + torch.cumsum(count, 0) - count
+        t.dropped[es] = ob.dropped
+        t.e_visits[es] = 1.0
+        t.edge.numpy()[parents_np, acts_np] = eids.numpy()
+        np.add.at(t.n_edges.numpy(), parents_np, 1)
+        # the outcome children
+        depth = cdepth[row]
+        t.parent_edge[ns], t.depth[ns], t.prob[ns] = eids[row], depth, prob
+        if self.n_obs:
+            t.outcome[ns] = outcome
+        t.write_beliefs(ns, post)
+        if self.prior is not None:
+            lp = _checked_prior(self.prior, model, post)
+            t.ln_heuristic[ns] = lp
+            t.n_allowed[ns] = (lp > -math.inf).sum(1)
+        at_horizon = depth >= self.dmax
+        absorbed = is_terminal(model, post) & ~at_horizon
+        V0 = torch.zeros(R, dtype=torch.float64)
+        L0 = torch.zeros(R, dtype=torch.float64)
+        h = torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
+        if cfg.absorbing == "continue" and bool(absorbed.any()):
+            # V(b) = min_a G1(b, a) * sum_{j < d_max - d} delta^j: the same outcomes again to the horizon
+            a = absorbed.nonzero().flatten()
+            g = _all_actions_g1(model, self.evaluator, post.select(a), depth[a])
+            self.evaluations += g.numel()
+            g = torch.where(t.ln_heuristic[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
+            t.rate[nids[a]] = g.min(1).values
+            V0[a] = L0[a] = g.min(1).values * h[a]
+        elif bool(absorbed.any()):  # "terminal": the value is 0
+            t.rate[nids[absorbed]] = 0.0
+        leaf = ~(at_horizon | absorbed)
+        if bool(leaf.any()):
+            li = leaf.nonzero().flatten()
+            V0[li], L0[li] = self.leaf_values(post.select(li), depth[li])
+        t.terminal[nids] = ~leaf
+        t.solved[nids] = ~leaf
+        t.V0[nids], t.V[nids], t.L0[nids], t.L[nids] = V0, V0, L0, L0
+        # the new edges' values from their children's leaf values (backup_all / backup revise them)
+        offs = (t.child_start[es] - n0).numpy()
+        t.Q[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * V0).numpy(), offs))
+        t.QL[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * L0).numpy(), offs))
+        t.e_solved[es] = torch.from_numpy(np.logical_and.reduceat((~leaf).numpy(), offs))
+        return eids.numpy()
+
+    def expand_nodes(self, nodes: np.ndarray, cap: int) -> np.ndarray:
+        """Every unexpanded allowed action of ``nodes`` (in the heuristic prior's order), at most ``cap`` of
+        them: :meth:`expand`. Returns the new edge ids."""
+        t = self.tree
+        zero = np.zeros((nodes.size, self.model.num_actions))
+        parents, acts = expansion_actions(nodes, t.edge.numpy(), t.ln_heuristic.numpy(), zero, "all")
+        return self.expand(parents[:cap], acts[:cap]) if parents.size else parents
+
+    # -- stage 4: backup -------------------------------------------------------------------------------------
+    def backup_all(self, D: int) -> None:
+        """Every value from the leaves up, one depth level at a time, on the tree cut at depth ``D`` (nodes at
+        ``D`` count as leaves, whether expanded or not): ``Q = G1 + delta sum_o P(o) V(child)`` per edge
+        (``np.add.reduceat`` over its contiguous children), ``V(b) = min_a Q`` (or the expected form), the
+        same for the lower bounds ``QL`` / ``L``, and the solved flags; an alias takes its target's values."""
+        t, cfg = self.tree, self.config
+        n, m = t.num_nodes, t.num_edges
+        D = min(D, self.dmax)
+        depth, rate, alias = t.depth.numpy()[:n], t.rate.numpy()[:n], t.alias.numpy()[:n]
+        V, L, solved = t.V.numpy(), t.L.numpy(), t.solved.numpy()
+        Q, QL, G1, e_solved = t.Q.numpy(), t.QL.numpy(), t.G1.numpy(), t.e_solved.numpy()
+        start, n_child, prob, edge = t.child_start.numpy(), t.n_child.numpy(), t.prob.numpy(), t.edge.numpy()
+        n_edges, n_allowed = t.n_edges.numpy(), t.n_allowed.numpy()
+        hw = horizon_weights(cfg.delta, D) if self.d_step else self.h
+        absorbed = ~np.isnan(rate)
+        dc = np.minimum(depth, D)
+        V[:n] = np.where(absorbed, np.nan_to_num(rate) * hw[dc], t.V0.numpy()[:n])
+        L[:n] = np.where(absorbed, V[:n], t.L0.numpy()[:n])
+        solved[:n] = absorbed | (depth >= self.dmax)
+        ali = np.nonzero(alias >= 0)[0]
+        e_depth = depth[t.e_node.numpy()[:m]]
+        e_order = np.argsort(e_depth, kind="stable")
+        e_bounds = np.searchsorted(e_depth[e_order], np.arange(D + 1))
+        inner = (n_edges[:n] > 0) & (alias < 0)
+        n_order = np.argsort(depth, kind="stable")
+        n_bounds = np.searchsorted(depth[n_order], np.arange(D + 1))
+        for d in range(D, -1, -1):
+            if d < D:
+                edges = e_order[e_bounds[d]: e_bounds[d + 1]]
+                if edges.size:
+                    cnt = n_child[edges]
+                    offs = np.cumsum(cnt) - cnt
+                    kids = np.repeat(start[edges] - offs, cnt) + np.arange(cnt.sum())
+                    Q[edges] = G1[edges] + cfg.delta * np.add.reduceat(prob[kids] * V[kids], offs)
+                    QL[edges] = G1[edges] + cfg.delta * np.add.reduceat(prob[kids] * L[kids], offs)
+                    e_solved[edges] = np.logical_and.reduceat(solved[kids], offs)
+                at = n_order[n_bounds[d]: n_bounds[d + 1]] if d < D else np.zeros(0, dtype=np.int64)
+                nodes = at[inner[at]]
+                if nodes.size:
+                    ed = edge[nodes]
+                    has = ed != UNVISITED
+                    eds = np.maximum(ed, 0)
+                    q = np.where(has, Q[eds], np.inf)
+                    if cfg.value == "min":
+                        V[nodes] = q.min(1)
+                    else:  # expected: sum_a softmax(-gamma Q)_a Q_a over the expanded actions
+                        z = np.where(has, -cfg.gamma * q, -np.inf)
+                        w = np.exp(z - z.max(1, keepdims=True))
+                        w /= w.sum(1, keepdims=True)
+                        V[nodes] = (w * np.where(has, q, 0.0)).sum(1)
+                    full = n_edges[nodes] >= n_allowed[nodes]
+                    lo = np.where(has, QL[eds], np.inf).min(1)
+                    L[nodes] = np.where(full, lo, np.minimum(lo, t.L0.numpy()[nodes]))
+                    solved[nodes] = full & np.where(has, e_solved[eds], True).all(1)
+            if ali.size:
+                a = ali[depth[ali] == d]
+                V[a], L[a], solved[a] = V[alias[a]], L[alias[a]], solved[alias[a]]
+
+    # -- stage 1 under iterative deepening ------------------------------------------------------------------
+    def next_level(self) -> bool:
+        """Start the next depth: its open nodes (not terminal, not expanded) become the queue, nodes with a
+        belief equal to another's at that depth share its subtree (``merge``). False when no node is open
+        (every path ends above: the tree is complete to the horizon)."""
+        t = self.tree
+        n = t.num_nodes
+        while self.level < self.dmax:
+            d = self.level
+            depth, terminal, alias = t.depth.numpy()[:n], t.terminal.numpy()[:n], t.alias.numpy()[:n]
+            cand = np.nonzero((depth == d) & ~terminal & (alias < 0))[0]
+            if self.compare and cand.size > 1:
+                ne = t.n_edges.numpy()[cand]
+                o = np.argsort(ne == 0, kind="stable")                        # expanded nodes first
+                cand, ne = cand[o], ne[o]
+                first = _first_of_equal(_dense_rows(self.model, t.read_beliefs(torch.from_numpy(cand))))
+                dup = (first != np.arange(cand.size)) & (ne == 0)
+                t.alias.numpy()[cand[dup]] = cand[first[dup]]
+                cand = np.sort(cand[~dup])
+            cand = cand[t.n_edges.numpy()[cand] < t.n_allowed.numpy()[cand]]
+            if cand.size:
+                self.queue = cand
+                return True
+            self.level += 1   # nothing to expand at this depth: the tree one deeper is complete already
+            self.backup_all(self.level)
+        return False
+
+    def deepen(self, k: int, cap: int) -> np.ndarray:
+        """Expand up to ``cap`` edges of the first ``k`` queued nodes; when the queue empties, the tree one
+        level deeper is complete: back it up. Returns the new edge ids."""
+        t = self.tree
+        new = self.expand_nodes(self.queue[:k], cap)
+        q = self.queue
+        self.queue = q[t.n_edges.numpy()[q] < t.n_allowed.numpy()[q]]
+        if not self.queue.size:
+            self.level += 1
+            self.backup_all(self.level)
+        return new
+
+    # -- stage 1 under bounds (AO* / HSVI style) ------------------------------------------------------------
+    def bound_tips(self, k: int) -> np.ndarray:
+        """The ``k`` open leaves (not fully expanded) of the lower bound's best plan (``argmin_a QL``, ties by ``Q``, at every
+        node from the root; all outcomes of its edges) with the largest ``reach * delta^d * (V - L)``,
+        ``reach`` the product of ``P(o)`` from the root. Empty when the best plan has no open leaf."""
+        t = self.tree
+        n = t.num_nodes
+        depth, edge, QL, Q = t.depth.numpy()[:n], t.edge.numpy(), t.QL.numpy(), t.Q.numpy()
+        start, n_child, prob, solved = t.child_start.numpy(), t.n_child.numpy(), t.prob.numpy(), t.solved.numpy()
+        n_edges = t.n_edges.numpy()[:n]
+        full = n_edges >= t.n_allowed.numpy()[:n]  # a node cut short by the budget is a tip again
+        reach = np.zeros(n)
+        reach[ROOT] = 1.0
+        order = np.argsort(depth, kind="stable")
+        bounds = np.searchsorted(depth[order], np.arange(int(depth.max()) + 2))
+        for d in range(int(depth.max()) + 1):
+            at = order[bounds[d]: bounds[d + 1]]
+            nodes = at[(reach[at] > 0) & full[at] & ~solved[at]]
+            if not nodes.size:
+                continue
+            ed = edge[nodes]
+            has = ed != UNVISITED
+            eds = np.maximum(ed, 0)
+            key = np.where(has, QL[eds], np.inf)
+            tie = key <= key.min(1, keepdims=True) + 1e-12
+            best = ed[np.arange(nodes.size), np.argmin(np.where(tie & has, Q[eds], np.inf), 1)]
+            cnt = n_child[best]
+            offs = np.cumsum(cnt) - cnt
+            kids = np.repeat(start[best] - offs, cnt) + np.arange(cnt.sum())
+            reach[kids] = np.repeat(reach[nodes], cnt) * prob[kids]
+        tips = np.nonzero((reach > 0) & ~full & ~t.terminal.numpy()[:n])[0]
+        gap = t.V0.numpy()[tips] - t.L0.numpy()[tips]
+        score = reach[tips] * self.config.delta ** depth[tips] * (gap + 1e-9)
+        return tips[np.argsort(-score, kind="stable")[:k]]
+
+    # -- stage 1 under best-first (the former rule) ----------------------------------------------------------
     def select(self, k: int, noise: np.ndarray) -> tuple[np.ndarray, list, list]:
-        """Descend ``k`` walkers; returns the nodes where they expand (one per walker) and, per level, the
-        nodes and edges they passed (for the visit counts)."""
+        """Descend ``k`` walkers on ``softmax(kappa ln E - gamma Q + ln E_h)``; returns the nodes where they
+        expand (one per walker) and, per level, the nodes and edges they passed (for the visit counts)."""
         t, cfg = self.tree, self.config
         terminal, solved = t.terminal.numpy(), t.solved.numpy()
         n_edges, n_allowed, edge = t.n_edges.numpy(), t.n_allowed.numpy(), t.edge.numpy()
@@ -148,79 +462,11 @@ class _Search:
             level += 1
         return np.concatenate(at_expand), passed_nodes, passed_edges
 
-    # -- stages 2 and 3: expansion and evaluation ------------------------------------------------------
-    def expand(self, parents_np: np.ndarray, acts_np: np.ndarray, set_floor: bool = False) -> np.ndarray:
-        """Create the edges ``(parent, action)``: ``G1`` in one evaluator call, all their outcome children in
-        one :func:`outcome_branches` call, and the children's leaf values. Returns the new edge ids.
-        ``set_floor`` (the root's expansion): the "horizon" leaf rule's per-step cost is ``min G1`` here."""
-        t, cfg, model = self.tree, self.config, self.model
-        M = parents_np.size
-        parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
-        pb = t.read_beliefs(parents)
-        x = propagate(model, pb, acts)                                       # x' = B(a) b
-        cdepth = t.depth[parents] + 1
-        g1 = _checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
-        self.evaluations += M
-        if set_floor:
-            self.floor = float(g1.min())
-        ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
-        R = ob.row.numel()
-        e0, n0 = t.num_edges, t.num_nodes
-        t.ensure_capacity(n0 + R, e0 + M)
-        eids = torch.arange(e0, e0 + M)
-        nids = torch.arange(n0, n0 + R)
-        es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
-        t.num_edges, t.num_nodes = e0 + M, n0 + R
-        t.e_node[es], t.e_action[es], t.G1[es] = parents, acts, g1
-        t.n_child[es] = ob.count
-        t.child_start[es] = n0 + torch.cumsum(ob.count, 0) - ob.count
-        t.dropped[es] = ob.dropped
-        t.e_visits[es] = 1.0
-        t.edge.numpy()[parents_np, acts_np] = eids.numpy()
-        np.add.at(t.n_edges.numpy(), parents_np, 1)
-        # the outcome children
-        depth = cdepth[ob.row]
-        t.parent_edge[ns], t.depth[ns], t.prob[ns] = eids[ob.row], depth, ob.prob
-        if self.n_obs:
-            t.outcome[ns] = ob.outcome
-        t.write_beliefs(ns, ob.posterior)
-        if self.prior is not None:
-            lp = _checked_prior(self.prior, model, ob.posterior)
-            t.ln_heuristic[ns] = lp
-            t.n_allowed[ns] = (lp > -math.inf).sum(1)
-        at_horizon = depth >= self.dmax
-        absorbed = is_terminal(model, ob.posterior) & ~at_horizon
-        V0 = torch.zeros(R, dtype=torch.float64)
-        h = torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
-        if cfg.absorbing == "continue" and bool(absorbed.any()):
-            # V(b) = min_a G1(b, a) * sum_{j < d_max - d} delta^j: the same outcomes again to the horizon
-            a = absorbed.nonzero().flatten()
-            g = _all_actions_g1(model, self.evaluator, ob.posterior.select(a), depth[a])
-            self.evaluations += g.numel()
-            g = torch.where(t.ln_heuristic[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
-            V0[a] = g.min(1).values * h[a]
-        leaf = ~(at_horizon | absorbed)
-        if bool(leaf.any()):
-            lv = getattr(self.evaluator, "leaf_value", None)
-            li = leaf.nonzero().flatten()
-            if lv is not None:                                               # a learned V at the leaves
-                V0[li] = _checked_values(self.evaluator, lv(model, ob.posterior.select(li), depth[li]), li.numel())
-            elif cfg.leaf == "horizon":
-                V0[li] = self.floor * h[li]
-        t.terminal[nids] = ~leaf
-        t.solved[nids] = ~leaf
-        t.V0[nids] = V0
-        t.V[nids] = V0
-        return eids.numpy()
-
-    # -- stage 4: backup ---------------------------------------------------------------------------------
     def backup(self, new_edges: np.ndarray) -> None:
-        """Recompute ``Q`` of the new edges and ``V`` / ``Q`` of every ancestor, one depth level at a time.
-
-        At each level: ``S(e) = sum_o P(o) V(child)`` over an edge's contiguous children (``np.add.reduceat``),
-        ``Q = G1 + delta S``, then ``V(b)`` of the edges' parents from their expanded edges' ``Q``; a node is
-        solved when it is fully expanded and all its edges are, an edge when all its children are.
-        """
+        """Best-first's incremental stage 4: recompute ``Q`` of the new edges and ``V`` / ``Q`` of every
+        ancestor, one depth level at a time (the deepest first): ``Q = G1 + delta S`` with ``S(e) = sum_o P(o)
+        V(child)`` over the edge's contiguous children, then ``V(b)`` of the edges' parents; a node is solved
+        when it is fully expanded and all its edges are, an edge when all its children are."""
         t, cfg = self.tree, self.config
         e_node, G1, Q = t.e_node.numpy(), t.G1.numpy(), t.Q.numpy()
         start, n_child, e_solved = t.child_start.numpy(), t.n_child.numpy(), t.e_solved.numpy()
@@ -233,13 +479,11 @@ class _Search:
             pd = depth[e_node[pending]]
             at = pd == pd.max()                                             # the deepest level first
             edges, pending = pending[at], pending[~at]
-            # Q(b, a) = G1 + delta * sum_o P(o | b, a) V(b'_o), over each edge's children
             cnt = n_child[edges]
             offs = np.cumsum(cnt) - cnt
             kids = np.repeat(start[edges] - offs, cnt) + np.arange(cnt.sum())
             Q[edges] = G1[edges] + delta * np.add.reduceat(prob[kids] * V[kids], offs)
             e_solved[edges] = np.logical_and.reduceat(solved[kids], offs)
-            # V(b) of the edges' parents from their expanded actions
             nodes = np.unique(e_node[edges])
             ed = edge[nodes]
             has = ed != UNVISITED
@@ -265,44 +509,96 @@ class _Search:
             np.add.at(e_visits, e, 1.0)
 
 
+#: the clock of the time budget (a module attribute, so that a test can drive it by the work done)
+_now = time.perf_counter
+
+#: with a time budget, the first iteration expands at most this many edges (a probe of the cost per edge)
+FIRST_EDGES = 4
+
+
+class _Clock:
+    """The time budget of one decision: ``cap()`` is how many edges the next iteration may expand so that it
+    ends by the deadline, from the last iteration's seconds per edge (the first iteration
+    expands at most :data:`FIRST_EDGES`); ``last_check`` the time of the last check that let one start."""
+
+    def __init__(self, seconds: Optional[float], t0: float):
+        self.seconds, self.t0 = seconds, t0
+        self.per_edge = 0.0
+        self.last_check = 0.0
+
+    def cap(self) -> Optional[int]:
+        """``None`` without a time budget, else the edges that fit (0: stop)."""
+        if self.seconds is None:
+            return None
+        now = _now() - self.t0
+        left = self.seconds - now
+        if left <= 0:
+            return 0
+        self.last_check = now
+        return max(1, int(0.9 * left / self.per_edge)) if self.per_edge > 0 else FIRST_EDGES
+
+    def spent(self, started: float, edges: int) -> None:
+        if edges:
+            self.per_edge = (_now() - started) / edges
+
+
 def search_sophisticated(model: GenerativeModel, root: Belief, *, config: SearchConfig,
                          generator: torch.Generator, evaluator: Optional[Evaluator] = None,
                          prior: Optional[HeuristicPrior] = None,
                          progress: Optional[Callable[[int], None]] = None,
-                         on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
+                         on_iteration: Optional[Callable[[Any], None]] = None,
+                         previous: Optional[tuple[AndOrTree, int]] = None) -> SearchResult:
     """The sophisticated search from ``root`` (batch 1): see the module docstring. Called by
-    :func:`torchact.search.search` for ``config.search == "sophisticated"``; same arguments and result."""
+    :func:`torchact.search.search` for ``config.search == "sophisticated"``; same arguments and result.
+    ``previous``: the last decision's tree and action, to start from its child that holds ``root``."""
     check_root(model, root)
     evaluator = evaluator if evaluator is not None else ExactEFE()
-    t0 = time.perf_counter()
+    t0 = _now()
+    clock = _Clock(config.seconds, t0)
     s = _Search(model, root, config, evaluator, prior)
+    if previous is not None:
+        s.reuse(previous)
     t = s.tree
-    U, K, budget = model.num_actions, config.batch, config.simulations
+    U, K, budget, rule = model.num_actions, config.batch, config.simulations, config.anytime
     sims = iters = 0
     while True:
-        if budget is not None and sims >= budget:
-            break
-        if config.seconds is not None and iters and time.perf_counter() - t0 >= config.seconds:
+        left = None if budget is None else budget - sims
+        if left is not None and left <= 0:
             break
         if bool(t.solved[ROOT]):  # the whole tree is expanded: q is exact
             break
-        k = K if budget is None else min(K, budget - sims)
-        noise = _gumbel((s.dmax + 2, k, U), generator).numpy()
-        if iters == 0:  # the root's every allowed action first (its G1 also sets the "horizon" leaf rule)
-            exp_nodes, passed_nodes, passed_edges = np.zeros(1, dtype=np.int64), [np.zeros(1, np.int64)], []
-            expand = "all"
-        else:
-            exp_nodes, passed_nodes, passed_edges = s.select(k, noise)
-            expand = config.expand
-        iters += 1
-        s.visit(passed_nodes, passed_edges)
-        if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
+        cap = clock.cap() if t.n_edges[ROOT] else FIRST_EDGES  # the root gets an edge whatever the clock says
+        if cap == 0:
             break
-        parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1], expand)
-        if budget is not None and parents.size > budget - sims:
-            parents, acts = parents[: budget - sims], acts[: budget - sims]
-        new_edges = s.expand(parents, acts, set_floor=iters == 1)
-        s.backup(new_edges)
+        cap = min(c for c in (cap, left, K) if c is not None)  # K new edges per iteration, as K walkers
+        started = _now()
+        if rule == "deepening":
+            if not s.queue.size and not s.next_level():  # complete to the horizon
+                s.backup_all(s.dmax)
+                break
+            new_edges = s.deepen(K, cap)
+        elif t.n_edges[ROOT] < t.n_allowed[ROOT]:  # the root's every allowed action first
+            new_edges = s.expand_nodes(np.zeros(1, dtype=np.int64), cap)
+            s.backup_all(s.dmax) if rule == "bounds" else s.backup(new_edges)
+        elif rule == "bounds":
+            tips = s.bound_tips(K)
+            if not tips.size:  # the lower bound's best plan is closed: its value is exact
+                break
+            new_edges = s.expand_nodes(tips, cap)
+            s.backup_all(s.dmax)
+        else:
+            noise = _gumbel((s.dmax + 2, min(K, left or K), U), generator).numpy()
+            exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
+            s.visit(passed_nodes, passed_edges)
+            if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
+                break
+            parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1],
+                                              config.expand)
+            new_edges = s.expand(parents[:cap], acts[:cap])
+            s.backup(new_edges)
+        t = s.tree
+        iters += 1
+        clock.spent(started, int(new_edges.size))
         sims += new_edges.size
         if progress is not None:
             progress(int(new_edges.size))
@@ -317,11 +613,14 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     n, m = t.num_nodes, t.num_edges
     nc = t.n_child[:m].to(torch.float64)
     stats = SearchStats(simulations=sims, evaluations=s.evaluations, iterations=iters,
-                        seconds=time.perf_counter() - t0, tree_nodes=n, max_depth=int(t.depth[:n].max()),
+                        seconds=_now() - t0, tree_nodes=n, max_depth=int(t.depth[:n].max()),
                         root_G=float(t.V[ROOT]), threads=torch.get_num_threads(), tree_edges=m,
                         root_q=[None if math.isnan(x) else x for x in q.tolist()],
                         outcomes_per_edge=float(nc.mean()) if m else 0.0,
-                        dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]))
+                        dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]),
+                        solved_depth=(s.dmax if bool(t.solved[ROOT]) else s.level) if rule == "deepening" else None,
+                        reused_nodes=s.reused if config.reuse else None, rebuilt=s.rebuilt,
+                        last_check=clock.last_check if config.seconds is not None else None)
     return SearchResult(action=action, policy=policy, tree=t, stats=stats, q=q)
 
 

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 
 from .action_selection import root_policy, selection_logits
@@ -274,10 +275,14 @@ class AndOrTree(_BeliefStore):
         absorbing continuation, or an evaluator's estimate), terminal [N] bool (never expanded: depth
         ``d_max`` or absorbing), solved [N] bool (its value is exact: every path below ends at a terminal
         node), edge [N, U] int64 (``UNVISITED`` where not expanded), n_edges [N], n_allowed [N] (actions
-        the heuristic prior allows), ln_heuristic [N, U] float64 (``ln E_h``).
+        the heuristic prior allows), ln_heuristic [N, U] float64 (``ln E_h``), L [N] / L0 [N] (the lower
+        bound on the node's value and its leaf value, ``anytime="bounds"``), rate [N] (on absorbing beliefs the
+        per-step cost ``min_a G1`` repeated to the horizon, NaN elsewhere), alias [N] (``NO_PARENT``, or a node
+        at the same depth with the same belief whose value this node shares and which is expanded instead).
     Edge fields (``E`` = edge capacity):
         e_node [E], e_action [E], G1 [E], Q [E] (``G1 + delta * sum_o P(o) V(child)``), e_visits [E],
-        child_start [E], n_child [E], dropped [E] (outcome mass below the threshold), e_solved [E].
+        child_start [E], n_child [E], dropped [E] (outcome mass below the threshold), e_solved [E],
+        QL [E] (``Q`` of the lower bounds).
     """
 
     parent_edge: torch.Tensor
@@ -302,14 +307,20 @@ class AndOrTree(_BeliefStore):
     n_child: torch.Tensor
     dropped: torch.Tensor
     e_solved: torch.Tensor
+    L: torch.Tensor
+    L0: torch.Tensor
+    rate: torch.Tensor
+    alias: torch.Tensor
+    QL: torch.Tensor
     belief_val: list[torch.Tensor]
     belief_idx: list[Optional[torch.Tensor]]
     num_nodes: int = 0
     num_edges: int = 0
 
     _NODE_FIELDS = ("parent_edge", "depth", "prob", "outcome", "visits", "V", "V0", "terminal", "solved", "edge",
-                    "n_edges", "n_allowed", "ln_heuristic")
-    _EDGE_FIELDS = ("e_node", "e_action", "G1", "Q", "e_visits", "child_start", "n_child", "dropped", "e_solved")
+                    "n_edges", "n_allowed", "ln_heuristic", "L", "L0", "rate", "alias")
+    _EDGE_FIELDS = ("e_node", "e_action", "G1", "Q", "e_visits", "child_start", "n_child", "dropped", "e_solved",
+                    "QL")
 
     @classmethod
     def empty(cls, model: GenerativeModel, nodes: int, edges: int, n_obs: int) -> "AndOrTree":
@@ -323,7 +334,9 @@ class AndOrTree(_BeliefStore):
                    n_edges=z(nodes, dt=L), n_allowed=torch.full((nodes,), U, dtype=L), ln_heuristic=z(nodes, U),
                    e_node=z(edges, dt=L), e_action=z(edges, dt=L), G1=z(edges), Q=z(edges), e_visits=z(edges),
                    child_start=z(edges, dt=L), n_child=z(edges, dt=L), dropped=z(edges), e_solved=z(edges, dt=B),
-                   belief_val=belief_val, belief_idx=belief_idx)
+                   belief_val=belief_val, belief_idx=belief_idx, L=z(nodes), L0=z(nodes),
+                   rate=torch.full((nodes,), math.nan, dtype=torch.float64),
+                   alias=torch.full((nodes,), NO_PARENT, dtype=L), QL=z(edges))
 
     @property
     def node_capacity(self) -> int:
@@ -338,11 +351,55 @@ class AndOrTree(_BeliefStore):
         if nodes > self.node_capacity:
             new = max(nodes, 2 * self.node_capacity)
             _grow_fields(self, self._NODE_FIELDS, new,
-                         {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1]})
+                         {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1],
+                          "rate": math.nan, "alias": NO_PARENT})
             grow_beliefs(self.belief_val, self.belief_idx, new)
         if edges > self.edge_capacity:
             _grow_fields(self, self._EDGE_FIELDS, max(edges, 2 * self.edge_capacity), {})
 
+
+    def subtree(self, node: int) -> tuple["AndOrTree", int]:
+        """The subtree below ``node`` as a new tree with ``node`` as its root (depths shifted so that the root
+        is at 0), and the number of nodes kept. Node and edge ids keep their order, so every edge's children
+        stay contiguous; an alias whose target lies outside the subtree is dropped (the node becomes a leaf
+        to expand). Level by level over array slices: no Python loop over nodes."""
+        n, m = self.num_nodes, self.num_edges
+        edge, start, n_child = self.edge.numpy(), self.child_start.numpy(), self.n_child.numpy()
+        keep_n, keep_e, cur = [np.array([node])], [], np.array([node])
+        while cur.size:
+            ed = edge[cur]
+            ed = ed[ed != UNVISITED]
+            if not ed.size:
+                break
+            keep_e.append(ed)
+            cnt = n_child[ed]
+            offs = np.cumsum(cnt) - cnt
+            cur = np.repeat(start[ed] - offs, cnt) + np.arange(cnt.sum())
+            keep_n.append(cur)
+        kn = np.sort(np.concatenate(keep_n))
+        ke = np.sort(np.concatenate(keep_e)) if keep_e else np.zeros(0, dtype=np.int64)
+        nmap = np.full(n, -1, dtype=np.int64)
+        nmap[kn] = np.arange(kn.size)
+        emap = np.full(max(m, 1), -1, dtype=np.int64)
+        emap[ke] = np.arange(ke.size)
+        kn_t, ke_t = torch.from_numpy(kn), torch.from_numpy(ke)
+        out = AndOrTree(**{f: getattr(self, f)[kn_t].clone() for f in self._NODE_FIELDS},
+                        **{f: getattr(self, f)[ke_t].clone() for f in self._EDGE_FIELDS},
+                        belief_val=[v[kn_t].clone() for v in self.belief_val],
+                        belief_idx=[None if i is None else i[kn_t].clone() for i in self.belief_idx],
+                        num_nodes=int(kn.size), num_edges=int(ke.size))
+        out.depth -= int(self.depth[node])
+        pe = out.parent_edge.numpy()
+        pe[:] = np.where(pe >= 0, emap[np.maximum(pe, 0)], NO_PARENT)
+        pe[0] = NO_PARENT
+        out.prob[0] = 1.0
+        e = out.edge.numpy()
+        e[:] = np.where(e >= 0, emap[np.maximum(e, 0)], UNVISITED)
+        al = out.alias.numpy()
+        al[:] = np.where(al >= 0, nmap[np.maximum(al, 0)], NO_PARENT)
+        out.e_node.numpy()[:] = nmap[out.e_node.numpy()]
+        out.child_start.numpy()[:] = nmap[out.child_start.numpy()]
+        return out, int(kn.size)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's edge per action (0 where not expanded)."""
