@@ -21,15 +21,26 @@ from torchact.pomdp_file import load_pomdp
 
 DEFAULT_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples", "tiger.pomdp")
 
-#: (label, extra flags) of the planner rows
+#: (label, extra flags, raw JSONL name) of the planner rows; rows 1-5 ran before issue 22 (best-first, no merge)
+_OLD = ["--anytime", "best-first", "--no-merge"]
 ROWS = (
-    ("paper search", ["--search", "paper"]),
-    ("sophisticated (the .pomdp default)", ["--search", "sophisticated"]),
-    ("sophisticated, greedy", ["--search", "sophisticated", "--greedy"]),
-    ("sophisticated, greedy, 1000 sims", ["--search", "sophisticated", "--greedy", "--sims", "1000"]),
-    ("sophisticated, greedy, d_max 3", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574"]),
+    ("paper search", ["--search", "paper"], "tiger_row0"),
+    ("sophisticated best-first (the .pomdp default before issue 22)", ["--search", "sophisticated", *_OLD],
+     "tiger_row1"),
+    ("sophisticated best-first, greedy", ["--search", "sophisticated", "--greedy", *_OLD], "tiger_row2"),
+    ("sophisticated best-first, greedy, 1000 sims", ["--search", "sophisticated", "--greedy", "--sims", "1000",
+                                                     *_OLD], "tiger_row3"),
+    ("sophisticated best-first, greedy, d_max 3", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574",
+                                                   *_OLD], "tiger_row4"),
     ("exact EFE plan, d_max 3 (whole tree)", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574",
-                                              "--sims", "100000", "--batch", "256", "--expand", "all"]),
+                                              "--sims", "100000", "--batch", "256", "--expand", "all", *_OLD],
+     "tiger_row5"),
+    ("sophisticated, iterative deepening (the .pomdp default)", [], "tiger22_deepening"),
+    ("sophisticated, iterative deepening, greedy", ["--greedy"], "tiger22_deepening_greedy"),
+    ("sophisticated, bounds", ["--anytime", "bounds"], "tiger22_bounds"),
+    ("sophisticated, best-first, merged", ["--anytime", "best-first"], "tiger22_best-first"),
+    ("sophisticated, iterative deepening, reuse", ["--reuse"], "tiger22_deepening_reuse"),
+    ("sophisticated, iterative deepening, greedy, reuse", ["--greedy", "--reuse"], "tiger22_deepening_greedy_reuse"),
 )
 
 
@@ -101,10 +112,10 @@ def main(argv=None) -> None:
     print("| planner | mean discounted return ± s.e. | fraction of optimal | steps | s/decision | N |")
     print("|---|---|---|---|---|---|")
     pick = None if a.rows is None else {int(x) for x in a.rows.split(",")}
-    for i, (label, flags) in enumerate(ROWS):
+    for i, (label, flags, name) in enumerate(ROWS):
         if pick is not None and i not in pick:
             continue
-        out = os.path.join(a.out_dir, f"tiger_row{i}.jsonl")
+        out = os.path.join(a.out_dir, f"{name}.jsonl")
         recs = run_row(flags, a.episodes, out, a.file)
         r = np.array([x["discounted_return"] for x in recs])
         se = r.std(ddof=1) / math.sqrt(len(r)) if len(r) > 1 else float("nan")

@@ -18,21 +18,37 @@ stages and its EFE, and changes what the tree holds:
   (``absorbing="continue"``, the default: it goes on producing the same outcomes to the horizon, so every
   path has the same length) or 0 (``"terminal"``); at a leaf not yet expanded the ``leaf`` rule (0, or the
   root's cheapest ``G1`` per remaining step) or the evaluator's ``leaf_value``.
-* **selection** (eq. 5, second line, as Algorithm 1 but on ``Q``): ``K`` walkers descend together; at a node
-  with an unexpanded allowed action a walker expands one (unexpanded actions first; with ``widen > 0`` only
-  while the node has fewer than ``1 + widen * sqrt(N(b))`` edges, progressive widening in the order of the
-  heuristic prior, so that a strong prior makes the tree deep rather than wide), else it samples
-  ``a ~ softmax(kappa ln E - gamma Q + ln E_h)`` among the edges not yet solved; at an edge it goes to the
-  outcome child that most needs visits, the largest ``P(o) / (1 + N)`` (walkers meeting at one edge take the
-  first, second, ... of that order). A node is *solved* when every path below it ends at a terminal node;
-  its value is then exact and walkers pass it by. When the root is solved the search stops early: its ``q``
-  is the exhaustive recursion's (:func:`exhaustive_q`).
+* **what a partial budget builds** (``anytime``, issue 22): ``"deepening"`` (the default) builds the exact
+  tree of depth 1, 2, ...: every allowed action of every node at depth ``D`` is expanded, with all its
+  outcomes, before any node at ``D + 1``; when depth ``D + 1`` is complete every value is backed up from the
+  cut at ``D + 1`` (:meth:`_Search.backup_all`), so the root's ``q`` is always that of the deepest complete
+  tree: with ``leaf="zero"`` the exact ``D``-step plan (:func:`exhaustive_q` at ``d_max = D``), with
+  ``"horizon"`` the same plus a constant at the cut (every leaf is at depth ``D``), absorbing beliefs valued
+  to the full horizon. ``"bounds"`` (AO* / HSVI style) keeps a lower bound ``L`` (0 at a leaf, or the
+  evaluator's ``leaf_lower``) beside the value ``V`` and expands the open leaves of the lower bound's best
+  plan (``argmin_a QL`` from the root, every outcome) where ``reach * delta^d * (V0 - L0)`` is largest; it
+  stops when that plan is closed, whose value is then exact. ``"best-first"`` is the former rule: ``K``
+  walkers descend on ``softmax(kappa ln E - gamma Q + ln E_h)`` (eq. 5, second line) among the unsolved
+  edges, unexpanded actions first (``widen``: progressive widening), at an edge to the outcome child with
+  the largest ``P(o) / (1 + N)``, and back up incrementally. A node is *solved* when every path below it
+  ends at a terminal node; when the root is solved the search stops: its ``q`` is the exhaustive
+  recursion's.
+* **exact savings** (``merge``): outcome children of one edge whose posteriors are equal (to 12 decimals)
+  are one child with the summed probability (a Tiger open: both outcomes leave the uniform belief); under
+  deepening, nodes of one depth with equal beliefs share one subtree (``alias``): Tiger has ``2d + 1``
+  distinct beliefs at depth ``d``, so the depth-``d`` tree costs ``3 d^2`` edges instead of ``O(4^d)``.
+* **reuse** (``reuse``, :class:`~torchact.search.ActPlanner`): the next decision starts from the last
+  tree's child ``(a, o)`` whose belief equals the agent's posterior, with its subtree; leaf values are
+  recomputed for the new depths (``G1`` is kept: the evaluator must not read the depth, as ``ExactEFE``).
+* **time** (``seconds``): every iteration expands at most ``K`` edges and, with a time budget, at most the
+  edges that the last iteration's cost per edge says fit before the deadline; the first at most
+  :data:`FIRST_EDGES`; no iteration starts after the deadline.
 * **batched**: every iteration's expansions are one ``propagate``, one evaluator call, one outcome/posterior
   call over all new children, and the backup is level-synchronous array work (one step per depth, no
   Python loop over nodes).
 
 The root's action is ``argmin_a Q(b0, a)`` (``greedy``) or sampled from ``softmax(-gamma Q)``. One simulation
-is one expanded edge. The search is invariant to a constant added to every ``G1`` with ``leaf="horizon"``
+is one expanded edge (edges kept by ``reuse`` are not counted). The search is invariant to a constant added to every ``G1`` with ``leaf="horizon"``
 (every path's value then shifts by the same amount at each depth); with ``leaf="zero"`` only at full
 expansion.
 """
