@@ -65,8 +65,8 @@ from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search import (SearchConfig, SearchResult, SearchStats, _checked_prior, _checked_values, _gumbel,
-                     _walker_ranks, check_root, expansion_actions)
+from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
+                          expansion_actions, gumbel_noise, walker_ranks)
 from .tree import ROOT, UNVISITED, AndOrTree
 from .types import Evaluator, HeuristicPrior
 
@@ -87,7 +87,7 @@ def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief
     acts = torch.arange(U).repeat(n)
     pb = belief.select(rows)
     g = evaluator(model, pb, acts, propagate(model, pb, acts), depth[rows] + 1)
-    return _checked_values(evaluator, g, n * U).view(n, U)
+    return checked_values(evaluator, g, n * U).view(n, U)
 
 
 #: widest dense belief (sum of the factors' sizes) for which equal posteriors are merged and equal beliefs
@@ -144,7 +144,7 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
         if prior is not None:
-            t.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
+            t.ln_heuristic[ROOT] = checked_prior(prior, model, root)[0]
             t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
         if config.leaf == "horizon" and self.leaf_fn is None:  # min_a G1(b0, a) over the allowed actions
             g = _all_actions_g1(model, evaluator, root, torch.zeros(1, dtype=torch.long))[0]
@@ -201,12 +201,12 @@ class _Search:
         if not n:
             return V0, V0.clone()
         if self.leaf_fn is not None:                                        # a learned or rollout value
-            V0 = _checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
+            V0 = checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
         elif self.config.leaf == "horizon":
             V0 = self.floor * torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
         L0 = torch.zeros(n, dtype=torch.float64)
         if self.lower_fn is not None and self.config.anytime == "bounds":
-            L0 = _checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
+            L0 = checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
         return V0, torch.minimum(L0, V0)
 
     def expand(self, parents_np: np.ndarray, acts_np: np.ndarray) -> np.ndarray:
@@ -219,7 +219,7 @@ class _Search:
         pb = t.read_beliefs(parents)
         x = propagate(model, pb, acts)                                       # x' = B(a) b
         cdepth = t.depth[parents] + 1
-        g1 = _checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+        g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
         self.evaluations += M
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
         row, prob, outcome, post, count = ob.row, ob.prob, ob.outcome, ob.posterior, ob.count
@@ -252,7 +252,7 @@ class _Search:
             t.outcome[ns] = outcome
         t.write_beliefs(ns, post)
         if self.prior is not None:
-            lp = _checked_prior(self.prior, model, post)
+            lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
         at_horizon = depth >= self.dmax
@@ -472,7 +472,7 @@ class _Search:
             valid &= ~solved[cand]
             score = np.where(valid, prob[cand] / (1.0 + visits[cand]), -np.inf)
             order = np.argsort(-score, axis=1, kind="stable")
-            _, _, rank = _walker_ranks(e)
+            _, _, rank = walker_ranks(e)
             rank = rank % np.maximum(valid.sum(1), 1)
             cur[live] = cand[np.arange(live.size), order[np.arange(live.size), rank]]
             level += 1
@@ -603,7 +603,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
             new_edges = s.expand_nodes(tips, cap)
             s.backup_all(s.dmax)
         else:
-            noise = _gumbel((s.dmax + 2, min(K, left or K), U), generator).numpy()
+            noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
             exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
             s.visit(passed_nodes, passed_edges)
             if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
@@ -656,7 +656,7 @@ def exhaustive_q(model: GenerativeModel, root: Belief, config: SearchConfig, *,
     def allowed(b: Belief) -> torch.Tensor:
         if prior is None:
             return torch.ones(U, dtype=torch.bool)
-        return _checked_prior(prior, model, b)[0] > -math.inf
+        return checked_prior(prior, model, b)[0] > -math.inf
 
     def q_of(b: Belief, d: int) -> torch.Tensor:
         q = torch.full((U,), math.nan, dtype=torch.float64)
