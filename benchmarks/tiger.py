@@ -40,7 +40,6 @@ ROWS = (
     ("sophisticated, bounds", ["--anytime", "bounds"], "tiger22_bounds"),
     ("sophisticated, best-first, merged", ["--anytime", "best-first"], "tiger22_best-first"),
     ("sophisticated, iterative deepening, reuse", ["--reuse"], "tiger22_deepening_reuse"),
-    ("sophisticated, iterative deepening, greedy, reuse", ["--greedy", "--reuse"], "tiger22_deepening_greedy_reuse"),
 )
 
 

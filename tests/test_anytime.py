@@ -162,3 +162,24 @@ def test_a_time_budget_ends_the_decision_rocksample(anytime, monkeypatch):
     assert st["iterations"] >= 2 and st["last_check"] < 0.05
     assert st["seconds"] - st["last_check"] <= 0.05 and st["seconds"] <= 0.1
     assert st["evaluations"] * 1e-3 >= 0.025
+
+
+def test_cli_anytime_merge_reuse_flags(tmp_path, capsys):
+    """The flags reach the config file; --reuse records the kept nodes per decision (0 at an episode's first);
+    a bad rule and widening outside best-first are one-line errors (exit 2)."""
+    import json
+
+    from torchact.run import main
+    out = tmp_path / "r.jsonl"
+    assert main(["tmaze", "--episodes", "2", "--greedy", "--quiet", "--reuse", "--anytime", "deepening",
+                 "--no-merge", "--out", str(out)]) == 0
+    recs = [json.loads(line) for line in out.read_text().splitlines()]
+    assert all(len(r["reused_nodes"]) == r["steps"] and r["reused_nodes"][0] == 0 for r in recs)
+    assert any(n > 0 for r in recs for n in r["reused_nodes"])
+    cfg = json.loads((tmp_path / "r.jsonl.config.json").read_text())["search"]
+    assert (cfg["anytime"], cfg["merge"], cfg["reuse"]) == ("deepening", False, True)
+    for bad in (["--anytime", "sideways"], ["--widen", "1"]):
+        with pytest.raises(SystemExit) as e:
+            main(["tmaze", "--search", "sophisticated", "--episodes", "1", "--quiet", *bad])
+        assert e.value.code == 2
+    assert "widen applies to anytime='best-first' only" in capsys.readouterr().err

@@ -177,7 +177,6 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), self.root)
         self.tree = t
         n, m = t.num_nodes, t.num_edges
-        self.floor = float(t.G1[t.edge[ROOT][t.edge[ROOT] >= 0]].min())
         absorbed = ~torch.isnan(t.rate[:n])
         t.terminal[:n] = absorbed | (t.depth[:n] >= self.dmax)
         t.solved[:n] = t.terminal[:n]
@@ -222,15 +221,7 @@ class _Search:
         g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
         self.evaluations += M
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
-        row, prob, outcome, post, count = ob.row, ob.prob, ob.outcome, ob.posterior, ob.count
-        if self.compare and row.numel() > M:  # equal posteriors of one edge: one child, probabilities summed
-            keys = np.concatenate([row.numpy()[:, None].astype(np.float64), _dense_rows(model, post)], 1)
-            first = torch.from_numpy(_first_of_equal(keys))
-            keep = (first == torch.arange(row.numel())).nonzero().flatten()
-            if keep.numel() < row.numel():
-                prob = torch.zeros(row.numel(), dtype=torch.float64).index_add_(0, first, prob)[keep]
-                row, outcome, post = row[keep], outcome[keep], post.select(keep)
-                count = torch.bincount(row, minlength=M)
+        row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M)
@@ -255,20 +246,48 @@ class _Search:
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
+        V0, L0, leaf = self.child_values(nids, post, depth)
+        # the new edges' values from their children's leaf values (backup_all / backup revise them)
+        offs = (t.child_start[es] - n0).numpy()
+        t.Q[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * V0).numpy(), offs))
+        t.QL[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * L0).numpy(), offs))
+        t.e_solved[es] = torch.from_numpy(np.logical_and.reduceat((~leaf).numpy(), offs))
+        return eids.numpy()
+
+    def merged(self, ob, M: int) -> tuple:
+        """``(row, prob, outcome, posterior, count)`` of :func:`outcome_branches`' children, those of one edge
+        with equal posteriors merged into the first (probabilities summed) when ``merge`` is on."""
+        row, prob, outcome, post, count = ob.row, ob.prob, ob.outcome, ob.posterior, ob.count
+        if self.compare and row.numel() > M:
+            keys = np.concatenate([row.numpy()[:, None].astype(np.float64), _dense_rows(self.model, post)], 1)
+            first = torch.from_numpy(_first_of_equal(keys))
+            keep = (first == torch.arange(row.numel())).nonzero().flatten()
+            if keep.numel() < row.numel():
+                prob = torch.zeros(row.numel(), dtype=torch.float64).index_add_(0, first, prob)[keep]
+                row, outcome, post = row[keep], outcome[keep], post.select(keep)
+                count = torch.bincount(row, minlength=M)
+        return row, prob, outcome, post, count
+
+    def child_values(self, nids: torch.Tensor, post: Belief, depth: torch.Tensor) -> tuple:
+        """The new children's values ``V0`` and lower bounds ``L0`` (stored, with ``terminal`` / ``solved`` and
+        the absorbing ``rate``) and which are leaves to expand: 0 at the horizon; on absorbing beliefs
+        ``min_a G1(b, a) * sum_{j < d_max - d} delta^j`` (``"continue"``: the same outcomes again to the
+        horizon) or 0 (``"terminal"``); else :meth:`leaf_values`."""
+        t, model = self.tree, self.model
+        R = nids.numel()
         at_horizon = depth >= self.dmax
         absorbed = is_terminal(model, post) & ~at_horizon
         V0 = torch.zeros(R, dtype=torch.float64)
         L0 = torch.zeros(R, dtype=torch.float64)
         h = torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
-        if cfg.absorbing == "continue" and bool(absorbed.any()):
-            # V(b) = min_a G1(b, a) * sum_{j < d_max - d} delta^j: the same outcomes again to the horizon
+        if self.config.absorbing == "continue" and bool(absorbed.any()):
             a = absorbed.nonzero().flatten()
             g = _all_actions_g1(model, self.evaluator, post.select(a), depth[a])
             self.evaluations += g.numel()
             g = torch.where(t.ln_heuristic[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
             t.rate[nids[a]] = g.min(1).values
             V0[a] = L0[a] = g.min(1).values * h[a]
-        elif bool(absorbed.any()):  # "terminal": the value is 0
+        elif bool(absorbed.any()):
             t.rate[nids[absorbed]] = 0.0
         leaf = ~(at_horizon | absorbed)
         if bool(leaf.any()):
@@ -277,12 +296,7 @@ class _Search:
         t.terminal[nids] = ~leaf
         t.solved[nids] = ~leaf
         t.V0[nids], t.V[nids], t.L0[nids], t.L[nids] = V0, V0, L0, L0
-        # the new edges' values from their children's leaf values (backup_all / backup revise them)
-        offs = (t.child_start[es] - n0).numpy()
-        t.Q[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * V0).numpy(), offs))
-        t.QL[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * L0).numpy(), offs))
-        t.e_solved[es] = torch.from_numpy(np.logical_and.reduceat((~leaf).numpy(), offs))
-        return eids.numpy()
+        return V0, L0, leaf
 
     def expand_nodes(self, nodes: np.ndarray, cap: int) -> np.ndarray:
         """Every unexpanded allowed action of ``nodes`` (in the heuristic prior's order), at most ``cap`` of
