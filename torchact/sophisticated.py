@@ -146,10 +146,16 @@ class _Search:
         if prior is not None:
             t.ln_heuristic[ROOT] = checked_prior(prior, model, root)[0]
             t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
+        self.root_g1 = None  # G1(b0, a) of the allowed actions, when the "horizon" leaf needs it before expansion
         if config.leaf == "horizon" and self.leaf_fn is None:  # min_a G1(b0, a) over the allowed actions
-            g = _all_actions_g1(model, evaluator, root, torch.zeros(1, dtype=torch.long))[0]
-            self.evaluations += g.numel()
-            self.floor = float(g[t.ln_heuristic[ROOT] > -math.inf].min())
+            acts = (t.ln_heuristic[ROOT] > -math.inf).nonzero().flatten()
+            pb = root.select(torch.zeros(acts.numel(), dtype=torch.long))
+            g = checked_values(evaluator, evaluator(model, pb, acts, propagate(model, pb, acts),
+                                                    torch.ones(acts.numel(), dtype=torch.long)), acts.numel())
+            self.evaluations += acts.numel()
+            self.root_g1 = torch.full((model.num_actions,), math.nan, dtype=torch.float64)
+            self.root_g1[acts] = g
+            self.floor = float(g.min())
 
     # -- the last decision's tree ---------------------------------------------------------------------------
     def reuse(self, previous: tuple[AndOrTree, int]) -> None:
@@ -218,8 +224,11 @@ class _Search:
         pb = t.read_beliefs(parents)
         x = propagate(model, pb, acts)                                       # x' = B(a) b
         cdepth = t.depth[parents] + 1
-        g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
-        self.evaluations += M
+        if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
+            g1 = self.root_g1[acts]
+        else:
+            g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+            self.evaluations += M
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
         row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
