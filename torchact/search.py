@@ -38,7 +38,7 @@ _SEARCH_OF = {"paper": search_paper, "sophisticated": search_sophisticated}
 def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, generator: torch.Generator,
            evaluator: Optional[Evaluator] = None, prior: Optional[HeuristicPrior] = None,
            progress: Optional[Callable[[int], None]] = None,
-           on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
+           on_iteration: Optional[Callable[[Any], None]] = None, previous: Optional[tuple] = None) -> SearchResult:
     """Run AcT from ``root`` (a batch of one belief) and choose an action.
 
     Args:
@@ -51,16 +51,28 @@ def search(model: GenerativeModel, root: Belief, *, config: SearchConfig, genera
         progress: optional callback receiving the number of new simulations after each iteration.
         on_iteration: optional callback receiving the tree after each iteration (with ``K = 1`` and
             ``expand="one"``: after each simulation), e.g. to record Fig. 9's raster in linear time.
+        previous: sophisticated search only: ``(tree, action)`` of the last decision, whose child that holds
+            ``root`` becomes the root (``SearchConfig.reuse``; :class:`ActPlanner` keeps it).
     Returns:
         :class:`SearchResult` with the action, the root policy ``[U]``, the root values ``q`` ``[U]``, the
         tree and ``stats`` (simulations, evaluations, iterations, seconds, max_depth, tree_nodes, ...).
     """
+    extra = {}
+    if previous is not None:
+        if config.search != "sophisticated":
+            raise ValueError("a previous tree (reuse) is for the sophisticated search only")
+        extra["previous"] = previous
     return _SEARCH_OF[config.search](model, root, config=config, generator=generator, evaluator=evaluator,
-                                     prior=prior, progress=progress, on_iteration=on_iteration)
+                                     prior=prior, progress=progress, on_iteration=on_iteration, **extra)
 
 
 class ActPlanner:
-    """AcT as a :class:`~torchact.types.Planner`: a model, a config, an evaluator and an optional prior."""
+    """AcT as a :class:`~torchact.types.Planner`: a model, a config, an evaluator and an optional prior.
+
+    With the sophisticated search and ``config.reuse``, the planner keeps the last decision's tree: it takes
+    the agent loop's ``reset`` / ``observe`` hooks (``own_belief``), drops the tree at each episode's start
+    and hands ``(tree, action)`` to the next :func:`search`, which starts from the child that holds the
+    agent's posterior (the belief ``plan`` receives stays the agent's, exactly)."""
 
     def __init__(self, model: GenerativeModel, config: SearchConfig, *, evaluator: Optional[Evaluator] = None,
                  prior: Optional[HeuristicPrior] = None):
@@ -68,12 +80,31 @@ class ActPlanner:
         self.config = config
         self.evaluator = evaluator if evaluator is not None else ExactEFE()
         self.prior = prior
+        self._last: Optional[tuple] = None
+
+    @property
+    def own_belief(self) -> bool:
+        """True when the planner keeps its tree between decisions (it then wants the loop's hooks)."""
+        return self.config.search == "sophisticated" and self.config.reuse
+
+    def reset(self, seed: int, belief: Belief) -> None:
+        """A new episode: no tree to reuse."""
+        self._last = None
+
+    def observe(self, action: int, observation: Any) -> None:
+        """The action taken (the tree's child is found by its belief, so the observation is not needed)."""
+        if self._last is not None:
+            self._last = (self._last[0], int(action))
 
     def plan(self, belief: Belief, *, generator: torch.Generator,
              progress: Optional[Callable[[int], None]] = None,
              on_iteration: Optional[Callable[[Any], None]] = None) -> SearchResult:
-        return search(self.model, belief, config=self.config, generator=generator, evaluator=self.evaluator,
-                      prior=self.prior, progress=progress, on_iteration=on_iteration)
+        res = search(self.model, belief, config=self.config, generator=generator, evaluator=self.evaluator,
+                     prior=self.prior, progress=progress, on_iteration=on_iteration,
+                     previous=self._last if self.own_belief else None)
+        if self.own_belief:
+            self._last = (res.tree, res.action)
+        return res
 
     def __repr__(self) -> str:
         return f"ActPlanner({self.config}, evaluator={self.evaluator!r})"
