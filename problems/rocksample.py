@@ -138,6 +138,38 @@ def action_names(k: int) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------------------
+# The environment's reward: the one definition (the world, the task preferences and POMCP read it)
+# --------------------------------------------------------------------------------------------------
+#: The environment's reward values, in the order of the task preferences' reward outcomes.
+REWARD_VALUES = (-10.0, 0.0, 10.0)
+
+
+def reward_table(layout: Layout) -> np.ndarray:
+    """The environment's reward ``R[u, position, good]`` ``[5 + k, n^2 + 1, 2]``: acting ``u`` at ``position``
+    (``n^2`` is the exit) with the rock on that cell bad (``good = 0``) or good (``1``; a cell without a rock
+    reads both columns alike). ``east`` from the east column: +10 (the exit, whatever rocks are left);
+    ``sample`` on a rock's cell: +10 good, -10 bad; everything else, and every action at the exit: 0.
+
+    It depends on (position, the rock there) only, so a model can evaluate it from two marginals.
+    """
+    n, k = layout.n, layout.k
+    cells = n * n
+    R = np.zeros((5 + k, cells + 1, 2))
+    R[EAST, [y * n + n - 1 for y in range(n)], :] = 10.0
+    for rx, ry in layout.rocks:
+        R[SAMPLE, ry * n + rx] = (-10.0, 10.0)
+    return R
+
+
+def rock_here(layout: Layout, pos: np.ndarray) -> np.ndarray:
+    """The rock on each position's cell, ``-1`` where there is none (and at the exit): ``[J]``."""
+    at = np.full(np.shape(pos), -1)
+    for i, (rx, ry) in enumerate(layout.rocks):
+        at[pos == ry * layout.n + rx] = i
+    return at
+
+
+# --------------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------------
 class RockSampleEnv:
@@ -154,6 +186,8 @@ class RockSampleEnv:
         self.layout = layout
         self.qualities = None if qualities is None else np.array(qualities, dtype=bool)
         self.eta = efficiency(layout)
+        self.reward = reward_table(layout)
+        self.here = rock_here(layout, np.arange(layout.n ** 2 + 1))
         self.rng = np.random.default_rng(0)
         self.x, self.y = layout.start
         self.good = np.zeros(layout.k, dtype=bool)
@@ -179,12 +213,13 @@ class RockSampleEnv:
             raise ValueError(f"RockSample action must be in [0, {5 + k}), got {action}")
         if self.exited:
             raise RuntimeError("the episode has ended (the rover left through the exit)")
-        reward, reading = 0.0, NONE
+        i = int(self.here[self._pos()])
+        reward, reading = float(self.reward[action, self._pos(), int(i >= 0 and self.good[i])]), NONE
         if action == EAST:
             if self.x + 1 < n:
                 self.x += 1
             else:
-                self.exited, reward = True, 10.0
+                self.exited = True
         elif action == WEST:
             self.x = max(self.x - 1, 0)
         elif action == NORTH:
@@ -192,10 +227,7 @@ class RockSampleEnv:
         elif action == SOUTH:
             self.y = max(self.y - 1, 0)
         elif action == SAMPLE:
-            here = [i for i, r in enumerate(self.layout.rocks) if r == (self.x, self.y)]
-            if here:
-                i = here[0]
-                reward = 10.0 if self.good[i] else -10.0
+            if i >= 0:
                 self.good[i] = False
         else:
             i = action - 5
@@ -311,14 +343,46 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
     return sensor, reward
 
 
+#: The agent's preferences over the reward modality (``preferences=``; docs/rocksample.md).
+PREFERENCES = ("paper", "task")
+
+
 def _utilities(c: float) -> np.ndarray:
     if not (math.isfinite(c) and c > 0):
         raise ValueError(f"the preference scale c must be a positive number, got {c}")
     return np.array([c, -c])
 
 
+def _reward_modality(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: np.ndarray, col_shape: Sequence[int],
+                     parents: tuple, c: float, preferences: str, *, border: bool = False) -> Modality:
+    """The pre-action reward modality over the joint columns ``cols`` (position ``pos``, configuration ``q``).
+
+    ``paper``: the appendix's A^3, outcomes ``reward, penalty`` with ``C = [c, -c]`` (module docstring).
+    ``task``: outcomes the environment's rewards :data:`REWARD_VALUES` (-10, 0, +10) from
+    :func:`reward_table` (deterministic given the state and the action), ``C = c * r``, so that
+    ``ln C = log_softmax(c r)`` and the risk of a step is ``-c E[r]`` up to a constant and the outcome
+    entropy; the exit emits 0 under every action (under ``absorbing="continue"`` it goes on costing an
+    ordinary step, so every path has the horizon's length and the constant cancels).
+    """
+    if preferences == "paper":
+        reward = _sensor_reward_tables(layout, pos, q, cols, col_shape, border=border)[1]
+        return Modality("reward", 2, reward, parents, C=_utilities(c), pre_action=True, labels=["reward", "penalty"])
+    if preferences != "task":
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    if border:
+        raise ValueError("the task preferences are defined on the standard state space (no border state)")
+    _utilities(c)  # validates c
+    k = layout.k
+    at = rock_here(layout, pos)
+    good = np.where(at >= 0, (q >> np.maximum(k - 1 - at, 0)) & 1, 0)
+    r = reward_table(layout)[:, pos, good]                               # [U, J]: R(s, u) of the world
+    table = _coo(5 + k, [(o, (r == v).astype(float)) for o, v in enumerate(REWARD_VALUES)], cols, col_shape, 3)
+    return Modality("reward", 3, table, parents, C=c * np.array(REWARD_VALUES), pre_action=True,
+                    labels=[f"{v:+g}" for v in REWARD_VALUES])
+
+
 def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool = False, border: bool = False,
-                       dtype: torch.dtype = torch.float64) -> GenerativeModel:
+                       dtype: torch.dtype = torch.float64, preferences: str = "paper") -> GenerativeModel:
     """The paper's unfactorised model: ``n^2 * 2^k + 1`` states (module docstring).
 
     ``exit_per_config``/``border``: the appendix's variant (an exit state per rock configuration and an
@@ -347,7 +411,7 @@ def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool 
     Bmap = index(npos, nq)                                     # [U, S] deterministic
     absorbing = pos >= cells
     Bmap[:, absorbing] = s[absorbing]
-    sensor, reward = _sensor_reward_tables(layout, pos, q, s, (S,), border=border)
+    sensor = _sensor_reward_tables(layout, pos, q, s, (S,), border=border)[0]
     n_pos = cells + (2 if border else 1)
     D = np.zeros(S)
     sx, sy = layout.start
@@ -361,8 +425,7 @@ def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool 
         transitions=[Transition(0, torch.as_tensor(Bmap), deterministic=True)],
         modalities=[Modality("position", n_pos, torch.as_tensor(pos), (0,), deterministic=True),
                     Modality("sensor", 3, sensor, (0,), labels=["none", "good", "bad"]),
-                    Modality("reward", 2, reward, (0,), C=_utilities(c), pre_action=True,
-                             labels=["reward", "penalty"])],
+                    _reward_modality(layout, pos, q, s, (S,), (0,), c, preferences, border=border)],
         D=[D], absorbing=[absorbing], dtype=dtype, name=f"rocksample({n},{k})-unfactorised")
 
 
@@ -386,7 +449,7 @@ def _factorised_parts(layout: Layout):
 
 
 def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
-                     sparse_position: bool = True) -> GenerativeModel:
+                     sparse_position: bool = True, preferences: str = "paper") -> GenerativeModel:
     """Position x k rocks (module docstring); the same A/B/C/D as :func:`build_unfactorised`.
 
     ``sparse_position``: hold the position factor sparse at the nodes (its belief has one non-zero), so the
@@ -399,20 +462,20 @@ def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = tor
     J = P * Q
     j = np.arange(J)
     pos, q = j // Q, j % Q
-    sensor, reward = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)
+    sensor = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)[0]
     everything = tuple(range(k + 1))
     return GenerativeModel(
         factors=factors,
         actions=action_names(k), transitions=trans,
         modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True),
                     Modality("sensor", 3, sensor, everything, labels=["none", "good", "bad"]),
-                    Modality("reward", 2, reward, everything, C=_utilities(c), pre_action=True,
-                             labels=["reward", "penalty"])],
+                    _reward_modality(layout, pos, q, j, (P,) + (2,) * k, everything, c, preferences)],
         D=D, absorbing=absorbing, dtype=dtype, dense_limit=(cells if sparse_position else 4096),
         name=f"rocksample({n},{k})-factorised")
 
 
-def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64) -> GenerativeModel:
+def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
+                   preferences: str = "paper") -> GenerativeModel:
     """Position x k rocks with one sensor modality per rock: the same beliefs, EFE and outcome
     probabilities as :func:`build_factorised` (``tests/test_rocksample_per_rock.py``), other modalities.
 
@@ -439,8 +502,8 @@ def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch
     Q, cells = 2 ** k, n * n
     P = cells + 1
     factors, trans, D, absorbing = _factorised_parts(layout)
-    reward = _sensor_reward_tables(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
-                                   (P,) + (2,) * k)[1]                 # the factorised model's A^3
+    reward = _reward_modality(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
+                              (P,) + (2,) * k, tuple(range(k + 1)), c, preferences)  # the factorised model's
     pos = np.repeat(np.arange(P), 2)                          # joint (position, rock-i): rock fastest
     bit = np.tile(np.arange(2), P)
     U = 5 + k
@@ -456,8 +519,7 @@ def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch
     m = GenerativeModel(
         factors=factors, actions=action_names(k), transitions=trans,
         modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True)] + sensors
-        + [Modality("reward", 2, reward, tuple(range(k + 1)), C=_utilities(c), pre_action=True,
-                    labels=["reward", "penalty"])],
+        + [reward],
         D=D, absorbing=absorbing, dtype=dtype, dense_limit=cells,
         name=f"rocksample({n},{k})-per-rock")
     for i in range(k):                                         # sum over the k sensors: ln C = -ln 3 (above)
@@ -685,11 +747,15 @@ MAX_JOINT_STATES = 1_000_000
     Option("heuristic_strength", float, 3.0, "log-prior penalty of non-preferred actions in the heuristic"),
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
            "(legacy: trusts one distant reading, never checks on a rock's cell)", HEURISTIC_RULES),
-    Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty)"),
+    Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty), or C = c * r with "
+           "--preferences task"),
+    Option("preferences", str, "paper", "reward modality: the appendix's A^3 (paper) or the environment's "
+           "rewards -10/0/+10 with C = c * r and the exit going on with reward 0 (task; docs/rocksample.md)",
+           PREFERENCES),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
-                    heuristic_rule: str = "paper", c: float = 1.0) -> Problem:
+                    heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -707,18 +773,22 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         lay = random_layout(n, k, layout_seed)
     else:
         raise ValueError(f"layout must be 'standard' or 'random', got {layout!r}")
+    if preferences not in PREFERENCES:
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
     if model == "unfactorised":
-        m = build_unfactorised(lay, c)
+        m = build_unfactorised(lay, c, preferences=preferences)
     elif model == "factorised":
-        m = build_factorised(lay, c)
+        m = build_factorised(lay, c, preferences=preferences)
     elif model == "per-rock":
-        m = build_per_rock(lay, c)
+        m = build_per_rock(lay, c, preferences=preferences)
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
+    if preferences == "task":  # the exit goes on emitting reward 0: every path has the horizon's length
+        defaults["absorbing"] = "continue"
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()})
