@@ -209,8 +209,14 @@ class SearchOptions:
                                                  type=float_in("--outcome-threshold", 0, 1))
     value: Optional[str] = _search("--value", "sophisticated: V(b) = min_a Q (default) or sum_a softmax(-gamma Q) Q",
                                    choices=("min", "expected"))
-    leaf: Optional[str] = _search("--leaf", "sophisticated: value of an unexpanded leaf: 0, or the root's cheapest "
-                                  "G1 per remaining step (default horizon)", choices=("zero", "horizon"))
+    leaf: Optional[str] = _search("--leaf", "sophisticated: value of an unexpanded leaf: 0, the root's cheapest "
+                                  "G1 per remaining step (default horizon), or a default policy's rollout",
+                                  choices=("zero", "horizon", "rollout"))
+    rollout: Optional[str] = _search("--rollout", "sophisticated, --leaf rollout: walk predicted beliefs B(a) b or "
+                                     "posteriors after sampled readings (default sampled)",
+                                     choices=("predicted", "sampled"))
+    rollout_depth: Optional[int] = _search("--rollout-depth", "sophisticated, --leaf rollout: default-policy steps "
+                                           "from a leaf (default: to the horizon)", type=positive_int("--rollout-depth"))
     widen: Optional[float] = _search("--widen", "sophisticated: progressive widening, at most 1 + W sqrt(N) edges "
                                      "per node in the heuristic's order (default 0: every allowed action first)",
                                      type=float_in("--widen", 0, math.inf, lo_open=False))
@@ -541,7 +547,8 @@ def _canon(x: Any) -> Any:
 
 #: search settings added after results files were first written, with the value that reproduces what a
 #: file without them ran (the paper search, exactly): a missing key equal to this is not a difference
-ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0}
+ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0,
+                     "rollout": "sampled", "rollout_depth": None}
 
 
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:

@@ -92,10 +92,15 @@ class SearchConfig:
     value: sophisticated only: ``V(b)`` from the ``Q`` of b's expanded actions, ``"min"`` (the best plan)
         or ``"expected"`` (``sum_a softmax(-gamma Q)_a Q_a``, the expected form of Friston et al. 2021).
     leaf: sophisticated only: the value of a leaf that is not yet expanded: ``"zero"`` (admissible, as every
-        ``G1 >= 0``) or ``"horizon"`` (the root's cheapest one-step ``G1`` for each remaining step,
+        ``G1 >= 0``), ``"horizon"`` (the root's cheapest one-step ``G1`` for each remaining step,
         ``min_a G1(b0, a) * sum_{j < d_max - d} delta^j``: not admissible, but it shifts with ``G``, so a
-        constant added to every ``G1`` changes no decision). An evaluator with a ``leaf_value`` method
+        constant added to every ``G1`` changes no decision) or ``"rollout"`` (a default policy's discounted
+        ``G1`` to the horizon, :mod:`torchact.leaf`). An evaluator with a ``leaf_value`` method
         overrides both.
+    rollout: sophisticated, ``leaf="rollout"``: the beliefs the default policy walks, ``"predicted"``
+        (``B(a) b``) or ``"sampled"`` (the posterior after a reading drawn from the model) (:mod:`torchact.leaf`).
+    rollout_depth: sophisticated, ``leaf="rollout"``: steps of the default policy from a leaf (``None``: to the
+        horizon); the steps after them are charged the rollout's last ``G1`` each.
     widen: sophisticated only: progressive widening; a node gets a new edge only while it has fewer than
         ``1 + widen * sqrt(N(b))`` (or all its edges are solved), in the order of the heuristic prior plus
         Gumbel noise. 0 (the default) expands every allowed action before descending.
@@ -116,8 +121,10 @@ class SearchConfig:
     search: Literal["paper", "sophisticated"] = "paper"
     outcome_threshold: float = 1e-3
     value: Literal["min", "expected"] = "min"
-    leaf: Literal["zero", "horizon"] = "horizon"
+    leaf: Literal["zero", "horizon", "rollout"] = "horizon"
     widen: float = 0.0
+    rollout: Literal["predicted", "sampled"] = "sampled"
+    rollout_depth: Optional[int] = None
 
     def __post_init__(self):
         if self.search not in SEARCHES:
@@ -134,7 +141,8 @@ class SearchConfig:
             raise ValueError(f"batch must be a positive integer, got {self.batch!r}")
         for name, allowed in (("expand", ("one", "all")), ("root_action", ("efe", "visits")),
                               ("backup", ("mean", "sum")), ("absorbing", ("terminal", "continue")),
-                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon"))):
+                              ("value", ("min", "expected")), ("leaf", ("zero", "horizon", "rollout")),
+                              ("rollout", ("predicted", "sampled"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not math.isfinite(self.kappa) or self.kappa < 0:
@@ -143,6 +151,8 @@ class SearchConfig:
             raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
         if not (isinstance(self.widen, (int, float)) and math.isfinite(self.widen) and self.widen >= 0):
             raise ValueError(f"widen must be a finite number >= 0, got {self.widen!r}")
+        if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 1):
+            raise ValueError(f"rollout_depth must be a positive integer or None, got {self.rollout_depth!r}")
         if not (isinstance(self.outcome_threshold, (int, float)) and 0 < self.outcome_threshold < 1):
             raise ValueError(f"outcome_threshold must be in (0, 1), got {self.outcome_threshold!r}")
         max_depth(self.delta, self.epsilon)  # validates delta and epsilon

@@ -48,6 +48,7 @@ import torch
 from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
+from .leaf import rollout_values
 from .model import Belief, GenerativeModel
 from .search import (SearchConfig, SearchResult, SearchStats, _checked_prior, _checked_values, _gumbel,
                      _walker_ranks, check_root, expansion_actions)
@@ -78,8 +79,9 @@ class _Search:
     """The runtime state of one sophisticated search (the config stays in :class:`SearchConfig`)."""
 
     def __init__(self, model: GenerativeModel, root: Belief, config: SearchConfig, evaluator: Evaluator,
-                 prior: Optional[HeuristicPrior]):
+                 prior: Optional[HeuristicPrior], generator: Optional[torch.Generator] = None):
         self.model, self.config, self.evaluator, self.prior = model, config, evaluator, prior
+        self.generator = generator  # the rollout leaves' draws
         self.dmax = config.max_depth
         self.h = horizon_weights(config.delta, self.dmax)
         self.n_obs = len(observed_modalities(model))
@@ -207,6 +209,12 @@ class _Search:
                 V0[li] = _checked_values(self.evaluator, lv(model, ob.posterior.select(li), depth[li]), li.numel())
             elif cfg.leaf == "horizon":
                 V0[li] = self.floor * h[li]
+            elif cfg.leaf == "rollout":                                      # torchact.leaf, one batched call
+                V0[li], n_eval = rollout_values(model, self.evaluator, self.prior, ob.posterior.select(li), depth[li],
+                                                dmax=self.dmax, delta=cfg.delta, rollout_depth=cfg.rollout_depth,
+                                                rollout=cfg.rollout, generator=self.generator,
+                                                threshold=cfg.outcome_threshold)
+                self.evaluations += n_eval
         t.terminal[nids] = ~leaf
         t.solved[nids] = ~leaf
         t.V0[nids] = V0
@@ -275,7 +283,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     check_root(model, root)
     evaluator = evaluator if evaluator is not None else ExactEFE()
     t0 = time.perf_counter()
-    s = _Search(model, root, config, evaluator, prior)
+    s = _Search(model, root, config, evaluator, prior, generator)
     t = s.tree
     U, K, budget = model.num_actions, config.batch, config.simulations
     sims = iters = 0

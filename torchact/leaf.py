@@ -1,0 +1,115 @@
+"""Leaf values that see past the tree: default-policy rollouts for the sophisticated search's unexpanded
+leaves (``SearchConfig(leaf="rollout")``, CLI ``--leaf rollout``; DESIGN §5c-5d, docs/sophisticated.md).
+
+A leaf at depth ``d`` stands for the ``d_max - d`` steps left to the horizon. The rollout value runs a
+default policy from the leaf's belief for ``L = min(rollout_depth, d_max - d)`` steps and sums the
+one-step EFE of eq. (8)-(9) along the way, then charges the last step's ``G1`` for each step left after it:
+
+    V(b) = sum_{j < L} delta^j G1(b_j, a_j)  +  delta^L G1(b_{L-1}, a_{L-1}) sum_{i < d_max - d - L} delta^i
+
+so that every leaf, like every absorbing belief (``absorbing="continue"``: its cheapest ``G1`` repeated to
+the horizon), stands for the whole horizon and all values share one scale (DESIGN §5d). With
+``rollout_depth`` at least ``d_max`` the tail is empty: the rollout runs to the horizon. On a belief on
+absorbing states the default policy goes on acting there, which costs what the tree's continuation value
+charges whenever every action has the same ``G1`` there (RockSample's exit, the T-maze's arms).
+
+* **the default policy**: the heuristic prior's preferred actions (those at the row's largest log-prior),
+  one of them uniformly at random; without a prior, uniform over every action.
+* **the belief it walks** (``rollout``): ``"predicted"``: ``b_{j+1} = B(a_j) b_j`` (no observation, as the
+  paper's tree holds beliefs); ``"sampled"``: ``b_{j+1}`` is the posterior after an outcome drawn from
+  ``P(o | b_j, a_j)`` (:func:`torchact.efe.outcome_branches`), which is drawing a state from the leaf's
+  belief and the readings from the model: the posterior after each reading is the belief over that state.
+
+Batched: one call per iteration over every new leaf, ``L`` steps of one ``propagate``, one evaluator call,
+one prior call and (sampled) one ``outcome_branches`` over all rows; no per-node Python object. Seeded:
+the action choices and the outcome draws come from the search's generator.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .efe import outcome_branches, propagate
+from .model import Belief, GenerativeModel
+from .types import Evaluator, HeuristicPrior
+
+__all__ = ["ROLLOUTS", "rollout_values", "default_actions"]
+
+#: the beliefs a rollout walks (``SearchConfig.rollout``)
+ROLLOUTS = ("predicted", "sampled")
+
+
+def default_actions(model: GenerativeModel, belief: Belief, prior: Optional[HeuristicPrior],
+                    generator: torch.Generator) -> torch.Tensor:
+    """The default policy's action ``[n]``: uniformly among the prior's preferred actions (its row maximum),
+    or among all actions without a prior."""
+    n, U = belief.batch, model.num_actions
+    u = torch.rand(n, U, generator=generator, dtype=torch.float64)
+    if prior is not None:
+        lp = prior(model, belief)
+        if tuple(lp.shape) != (n, U):
+            raise ValueError(f"heuristic prior returned shape {tuple(lp.shape)}, expected {(n, U)}")
+        u = torch.where(lp >= lp.max(1, keepdim=True).values - 1e-12, u, torch.full_like(u, -1.0))
+    return u.argmax(1)
+
+
+def _sample_outcomes(prob: torch.Tensor, row: torch.Tensor, count: torch.Tensor, generator: torch.Generator
+                     ) -> torch.Tensor:
+    """One child per row, drawn with probability ``prob`` within the row's contiguous group: ``[n]`` indices."""
+    n = count.numel()
+    start = torch.cumsum(count, 0) - count
+    cum = torch.cumsum(prob, 0)
+    before = torch.where(start > 0, cum[(start - 1).clamp_min(0)], torch.zeros_like(cum[:n]))
+    within = cum - before[row]                                      # cumulative P within each row
+    draw = torch.rand(n, generator=generator, dtype=prob.dtype) * within[start + count - 1]
+    below = torch.zeros(n, dtype=torch.long).index_add_(0, row, (within <= draw[row]).long())
+    return start + torch.minimum(below, count - 1)
+
+
+def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional[HeuristicPrior], belief: Belief,
+                   depth: torch.Tensor, *, dmax: int, delta: float, rollout_depth: Optional[int], rollout: str,
+                   generator: torch.Generator, threshold: float = 1e-3) -> tuple[torch.Tensor, int]:
+    """The rollout value ``V(b)`` ``[n]`` of each leaf belief (module docstring) at depth ``depth`` ``[n]``,
+    and the number of one-step evaluations it took."""
+    if rollout not in ROLLOUTS:
+        raise ValueError(f"rollout must be one of {ROLLOUTS}, got {rollout!r}")
+    n = belief.batch
+    left = (dmax - depth).clamp_min(0)                                    # steps to the horizon [n]
+    L = left.clamp_max(dmax if rollout_depth is None else rollout_depth)  # steps rolled out [n]
+    value = torch.zeros(n, dtype=torch.float64)
+    last = torch.zeros(n, dtype=torch.float64)
+    rows = torch.arange(n)
+    b, d = belief, depth
+    evaluations = 0
+    for j in range(int(L.max()) if n else 0):
+        live = L[rows] > j
+        if not bool(live.all()):                                          # rows whose rollout has ended
+            keep = live.nonzero().flatten()
+            rows, b, d = rows[keep], b.select(keep), d[keep]
+        if not rows.numel():
+            break
+        a = default_actions(model, b, prior, generator)
+        x = propagate(model, b, a)
+        g = evaluator(model, b, a, x, d + 1)
+        if tuple(g.shape) != (rows.numel(),) or not bool(torch.isfinite(g).all()):
+            raise ValueError(f"evaluator {evaluator!r} returned {tuple(g.shape)} values (non-finite or the wrong "
+                             f"shape) for {rows.numel()} rollout steps")
+        evaluations += rows.numel()
+        g = g.to(torch.float64)
+        value[rows] += delta ** j * g
+        last[rows] = g
+        if rollout == "predicted":
+            b = x
+        else:
+            ob = outcome_branches(model, x, a, threshold)
+            b = ob.posterior.select(_sample_outcomes(ob.prob, ob.row, ob.count, generator))
+        d = d + 1
+    # the steps left after the rollout: its last G1 for each (the tail weight sum_{i < left - L} delta^i)
+    tail = left - L
+    if bool((tail > 0).any()):
+        dl = torch.tensor(delta, dtype=torch.float64)
+        w = (1 - dl ** tail.to(torch.float64)) / (1 - dl)
+        value += dl ** L.to(torch.float64) * last * w
+    return value, evaluations
