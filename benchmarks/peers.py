@@ -328,6 +328,9 @@ def tiger(a) -> dict:
 
 ACT_ARMS = {"act": ["--search", "paper"], "act-sophisticated": ["--search", "sophisticated"],
             "fe": ["--planner", "fe", "--search", "paper"], "pomcp": ["--planner", "pomcp"]}
+#: RockSample's arms: the above and the sophisticated search on the task's own reward (issue 22's figure rows,
+#: every other setting at its default; docs/rocksample.md)
+RS_ARMS = {**ACT_ARMS, "act-sophisticated-task": ["--search", "sophisticated", "--preferences", "task"]}
 
 
 def tmaze(a) -> dict:
@@ -353,7 +356,7 @@ def rocksample(a) -> dict:
     if a.max_steps:
         common += ["--max-steps", str(a.max_steps)]
     want = a.planners.split(",")
-    arms = [TorchactArm(n, common + ACT_ARMS[n]) for n in want if n in ACT_ARMS]
+    arms = [TorchactArm(n, common + RS_ARMS[n]) for n in want if n in RS_ARMS]
     if "pomdp-py-pomcp" in want:
         if have("pomdp_py"):
             prob = problems.make("rocksample", n=a.n, k=a.k, layout=a.layout, layout_seed=a.layout_seed)
@@ -498,7 +501,7 @@ def tiny(a) -> None:
     tiger(argparse.Namespace(**base, file=TIGER, sims=20, episodes=2, max_steps=3, with_act=True))
     tmaze(argparse.Namespace(**base, seconds=None, sims=4, episodes=2, planners="act,pomcp"))
     rocksample(argparse.Namespace(**base, n=3, k=2, layout="random", layout_seed=0, seconds=None, sims=10,
-                                  episodes=2, max_steps=4, planners="act,act-sophisticated,fe,pomcp,pomdp-py-pomcp"))
+                                  episodes=2, max_steps=4, planners="act,act-sophisticated,act-sophisticated-task,fe,pomcp,pomdp-py-pomcp"))
     pymdp_timing(argparse.Namespace(out_dir=a.out_dir, horizons="1", limit=60))
 
 
@@ -518,7 +521,7 @@ def main(argv=None) -> None:
     ap.add_argument("--k", type=int, default=8)
     ap.add_argument("--layout", default="standard", choices=("standard", "random"))
     ap.add_argument("--layout-seed", type=int, default=0)
-    ap.add_argument("--planners", default="act,act-sophisticated,fe,pomcp,pomdp-py-pomcp")
+    ap.add_argument("--planners", default="act,act-sophisticated,act-sophisticated-task,fe,pomcp,pomdp-py-pomcp")
     ap.add_argument("--horizons", default="4,5,6,7,8")
     ap.add_argument("--limit", type=float, default=120.0, help="pymdp: seconds per call before it is stopped")
     a = ap.parse_args(argv)

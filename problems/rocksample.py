@@ -64,6 +64,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from torchact.evaluators import ExactEFE, register_evaluator
 from torchact.model import Belief, Factor, GenerativeModel, Modality, Transition
 from torchact.types import StepResult
 
@@ -723,6 +724,73 @@ class RockSampleHeuristic:
 
 
 # --------------------------------------------------------------------------------------------------
+# An optimistic leaf value for the task preferences (every rock revealed)
+# --------------------------------------------------------------------------------------------------
+class RockSampleBound(ExactEFE):
+    """The exact EFE at the tree's edges and, at a leaf, an optimistic value on the task preferences' scale
+    (``--evaluator rocksample-bound[:D_MAX]``, the sophisticated search's ``leaf_value`` slot).
+
+    With every rock revealed, a good rock ``i`` is worth at most +10 discounted by the steps to reach and
+    sample it, ``delta^{d_i}`` (``d_i`` the Manhattan distance: the sample is step ``d_i``), and the exit at
+    most +10 at ``delta^{x_e}`` (``x_e = n - 1 - x`` moves east, then the exit), each counted if it falls
+    within the ``m = d_max - d`` steps left: ``U(b) = sum_i P_i 10 delta^{d_i} + 10 delta^{x_e}``, an upper
+    bound on any policy's expected discounted reward (the fully observed problem's value is below it). On
+    the EFE scale a step of reward ``r`` costs ``g0 - c r`` (``g0``: an ordinary step's ``G1``, read off the
+    exit, where every action emits 0), so the leaf is ``V = g0 sum_{j < m} delta^j - c U(b)``: a step of
+    reward 0 to the horizon, less the most the rewards could give (it leaves out the information gain).
+    """
+
+    name = "rocksample-bound"
+
+    def __init__(self, layout: Layout, factorised: bool, c: float, delta: float = DISCOUNT, dmax: int = 18):
+        self.layout, self.c, self.delta, self.dmax = layout, c, delta, dmax
+        self.reader = RockSampleHeuristic(layout, factorised)
+        self.g0: Optional[float] = None
+
+    def leaf_value(self, model: GenerativeModel, belief: Belief, depth: torch.Tensor) -> torch.Tensor:
+        n = self.layout.n
+        if self.g0 is None:  # an ordinary step's G1: any action at the exit
+            from torchact.efe import propagate
+            exit_b = model.belief_from_dense([d.unsqueeze(0) for d in _exit_marginals(model, n * n)])
+            u = torch.tensor([SAMPLE])
+            self.g0 = float(self(model, exit_b, u, propagate(model, exit_b, u), torch.ones(1, dtype=torch.long)))
+        pos, pg = self.reader.marginals(belief)
+        m = (self.dmax - depth).clamp_min(0).to(torch.float64).unsqueeze(1)          # steps left [B, 1]
+        inside = pos < n * n
+        x, y = pos % n, pos // n
+        d = ((self.reader.rx.unsqueeze(0) - x.unsqueeze(1)).abs()
+             + (self.reader.ry.unsqueeze(0) - y.unsqueeze(1)).abs()).to(torch.float64)  # [B, k]
+        dl = self.delta
+        rocks = (pg * 10.0 * dl ** d * (d < m)).sum(1)
+        xe = (n - 1 - x).to(torch.float64)
+        exit_ = 10.0 * dl ** xe * (xe < m.squeeze(1))
+        U = torch.where(inside, rocks + exit_, torch.zeros_like(rocks))
+        h = (1 - dl ** m.squeeze(1)) / (1 - dl)
+        return self.g0 * h - self.c * U
+
+    def __repr__(self) -> str:
+        return f"RockSampleBound(c={self.c}, delta={self.delta}, dmax={self.dmax})"
+
+
+def _exit_marginals(model: GenerativeModel, cells: int) -> list:
+    """Dense marginals of a belief on the exit, for either model (unfactorised: the one exit state)."""
+    if len(model.sizes) == 1:
+        return [torch.eye(model.sizes[0], dtype=model.dtype)[-1]]
+    return [torch.eye(model.sizes[0], dtype=model.dtype)[cells]] + [torch.full((2,), 0.5, dtype=model.dtype)
+                                                                      for _ in model.sizes[1:]]
+
+
+@register_evaluator("rocksample-bound")
+def _bound_evaluator(problem, arg):
+    if problem is None or problem.name != "rocksample" or problem.params.get("preferences") != "task":
+        raise ValueError("the rocksample-bound evaluator needs rocksample --preferences task")
+    lay = Layout(**{**problem.params["layout_cells"], "start": tuple(problem.params["layout_cells"]["start"]),
+                    "rocks": tuple(tuple(r) for r in problem.params["layout_cells"]["rocks"])})
+    return RockSampleBound(lay, len(problem.model.sizes) > 1, problem.params["c"],
+                           dmax=18 if arg is None else int(arg))
+
+
+# --------------------------------------------------------------------------------------------------
 # Registry entry
 # --------------------------------------------------------------------------------------------------
 def paper_budget(n: int, k: int) -> int:
@@ -791,4 +859,5 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         defaults["absorbing"] = "continue"
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
-                   max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()})
+                   max_steps=100 if n * n <= 64 else 200, prior=prior,
+                   params={"layout_cells": lay.to_dict(), "preferences": preferences, "c": c})

@@ -114,3 +114,27 @@ def test_cli_rejects_a_bad_preference(capsys):
         main(["rocksample", "--preferences", "nope"])
     assert e.value.code == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_optimistic_bound_leaf_value_by_hand():
+    """RockSampleBound: V = g0 sum_{j<m} delta^j - c (sum_i P_i 10 delta^{d_i} + 10 delta^{x_e}), counting only
+    what falls within the m steps left; g0 is an ordinary step's G1 (position, sensor 'none', reward 0)."""
+    from problems.rocksample import RockSampleBound
+    c, dl = 0.5, 0.95
+    m = build_factorised(SMALL, c, preferences="task")
+    ev = RockSampleBound(SMALL, True, c, delta=dl, dmax=18)
+    pos = torch.zeros(2, SMALL.n ** 2 + 1, dtype=torch.float64)
+    pos[:, SMALL.cell(0, 1)] = 1
+    b = m.belief_from_dense([pos, torch.tensor([[0.3, 0.7]] * 2, dtype=torch.float64),
+                             torch.tensor([[0.6, 0.4]] * 2, dtype=torch.float64)])
+    lnC = torch.log_softmax(c * torch.tensor(REWARD_VALUES, dtype=torch.float64), 0).tolist()
+    g0 = math.log(10) + math.log(3) - lnC[1]
+    h = lambda j: (1 - dl ** j) / (1 - dl)  # noqa: E731
+    v = ev.leaf_value(m, b, torch.tensor([0, 16]))            # 18 and 2 steps left
+    full = g0 * h(18) - c * (0.7 * 10 * dl ** 1 + 0.4 * 10 * dl ** 3 + 10 * dl ** 2)
+    short = g0 * h(2) - c * (0.7 * 10 * dl ** 1)              # rock 1 (3 steps) and the exit (2) out of reach
+    assert v.tolist() == pytest.approx([full, short], abs=1e-10)
+    assert ev.g0 == pytest.approx(g0, abs=1e-10)
+    with pytest.raises(ValueError, match="preferences task"):
+        from torchact.evaluators import make_evaluator
+        make_evaluator("rocksample-bound", problems.make("rocksample", model="factorised"))

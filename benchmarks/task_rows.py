@@ -1,0 +1,114 @@
+"""Issue 22's RockSample figure rows: the sophisticated search on the task's own reward, every other setting at
+its default, 100 episodes on seeds 0-99, one thread (docs/rocksample.md, "Task preferences").
+
+    python -m benchmarks.task_rows rows                       # the three rows at --seconds 0.25 (idle machine)
+    python -m benchmarks.task_rows rows --rows rs78 --sims 300 --episodes 20 --tag s300   # at equal simulations
+    python -m benchmarks.task_rows rows --rows rs78 --episodes 10 -- --leaf horizon       # extra runner flags
+    python -m benchmarks.task_rows speed --rounds 3            # simulations per 0.25 s of each leaf design
+
+``rows`` runs each row as ``python -m torchact.run ROW --threads 1 --episodes N --seed S --out FILE`` (one
+process after another, never two at once) and writes ``docs/results/task_rows/<row>_<budget>[_<tag>].jsonl``;
+the runner's summary line is printed under the exact command. ``speed`` times one decision from the start
+belief of RS(7,8) for each leaf design, the designs interleaved round by round in one process (so machine
+load hits them alike), and writes the simulations per decision with the load average to
+``docs/results/task_rows/speed.json``: at equal time the designs differ by these ratios.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(ROOT, "docs", "results", "task_rows")
+
+#: the figure rows (issue 22): name -> runner argv
+ROWS = {
+    "rs78": ["rocksample", "--heuristic", "--search", "sophisticated", "--preferences", "task"],
+    "rs1111": ["rocksample", "--n", "11", "--k", "11", "--heuristic", "--search", "sophisticated",
+               "--preferences", "task"],
+    "rs78-noh": ["rocksample", "--no-heuristic", "--search", "sophisticated", "--preferences", "task"],
+}
+#: the targets (100 episodes, seeds 0-99, 0.25 s): DESPOT here and the paper's no-heuristic figure
+TARGETS = {"rs78": 20.1, "rs1111": 20.2, "rs78-noh": 13.4}
+
+#: leaf designs timed by ``speed``: name -> SearchConfig fields
+DESIGNS = {
+    "horizon": {"leaf": "horizon"},
+    "rollout-predicted-d1": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 1},
+    "rollout-predicted-d4": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 4},
+    "rollout-predicted-horizon": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None},
+    "rollout-sampled-d4": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": 4},
+    "rollout-sampled-horizon": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": None},
+}
+
+
+def rows(a) -> None:
+    os.makedirs(a.out_dir, exist_ok=True)
+    budget = ["--sims", str(a.sims)] if a.sims else ["--seconds", str(a.seconds)]
+    label = f"s{a.sims}" if a.sims else f"{a.seconds:g}s"
+    for name in a.rows.split(","):
+        if name not in ROWS:
+            sys.exit(f"error: unknown row {name!r}; rows: {', '.join(ROWS)}")
+        out = os.path.join(a.out_dir, f"{name}_{label}{'_' + a.tag if a.tag else ''}.jsonl")
+        argv = [*ROWS[name], *budget, "--threads", "1", "--episodes", str(a.episodes), "--seed", str(a.seed),
+                "--out", out, "--overwrite", "--quiet", *a.extra]
+        print("python -m torchact.run " + " ".join(argv), flush=True)
+        r = subprocess.run([sys.executable, "-m", "torchact.run", *argv], cwd=ROOT, capture_output=True, text=True)
+        lines = (r.stdout + r.stderr).strip().splitlines()
+        print(f"  {name} (target {TARGETS[name]}): {lines[-1] if lines else '(no output)'}", flush=True)
+        if r.returncode:
+            sys.exit(r.returncode)
+
+
+def speed(a) -> None:
+    import torch
+
+    import problems
+    from torchact.search import SearchConfig, search
+
+    torch.set_num_threads(1)
+    p = problems.make("rocksample", heuristic=True, preferences="task")
+    base = {k: v for k, v in p.defaults.items() if k != "simulations"}
+    sims = {d: [] for d in DESIGNS}
+    loads = []
+    for r in range(a.rounds):
+        for d, kw in DESIGNS.items():
+            cfg = SearchConfig(**{**base, **kw, "search": "sophisticated", "simulations": None, "seconds": a.seconds})
+            res = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(r),
+                         prior=p.prior)
+            sims[d].append(res.stats.simulations)
+        loads.append(open("/proc/loadavg").read().split()[0])
+    out = {"seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}
+    os.makedirs(a.out_dir, exist_ok=True)
+    with open(os.path.join(a.out_dir, "speed.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    ref = out["simulations_per_decision"]["horizon"]
+    for d, v in out["simulations_per_decision"].items():
+        print(f"{d:28s} {v:8.1f} simulations per {a.seconds} s ({v / ref:.2f} of horizon)")
+    print("load average (1 min) per round:", " ".join(loads))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.task_rows", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=("rows", "speed"))
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"rows to run (default all: {','.join(ROWS)})")
+    ap.add_argument("--seconds", type=float, default=0.25, help="time budget per decision (default 0.25)")
+    ap.add_argument("--sims", type=int, default=None, help="a simulation budget instead of the time budget")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rounds", type=int, default=3, help="speed: interleaved rounds")
+    ap.add_argument("--tag", default="", help="suffix of the JSONL names (design comparisons)")
+    ap.add_argument("--out-dir", default=OUT)
+    ap.add_argument("extra", nargs="*", help="after --: more runner flags for every row")
+    a = ap.parse_args(argv)
+    rows(a) if a.what == "rows" else speed(a)
+
+
+if __name__ == "__main__":
+    main()
