@@ -145,7 +145,7 @@ def action_names(k: int) -> list[str]:
 REWARD_VALUES = (-10.0, 0.0, 10.0)
 
 
-def reward_table(layout: Layout) -> np.ndarray:
+def cell_rewards(layout: Layout) -> np.ndarray:
     """The environment's reward ``R[u, position, good]`` ``[5 + k, n^2 + 1, 2]``: acting ``u`` at ``position``
     (``n^2`` is the exit) with the rock on that cell bad (``good = 0``) or good (``1``; a cell without a rock
     reads both columns alike). ``east`` from the east column: +10 (the exit, whatever rocks are left);
@@ -187,7 +187,7 @@ class RockSampleEnv:
         self.layout = layout
         self.qualities = None if qualities is None else np.array(qualities, dtype=bool)
         self.eta = efficiency(layout)
-        self.reward = reward_table(layout)
+        self.reward = cell_rewards(layout)
         self.here = rock_here(layout, np.arange(layout.n ** 2 + 1))
         self.rng = np.random.default_rng(0)
         self.x, self.y = layout.start
@@ -360,7 +360,7 @@ def _reward_modality(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: np.nd
 
     ``paper``: the appendix's A^3, outcomes ``reward, penalty`` with ``C = [c, -c]`` (module docstring).
     ``task``: outcomes the environment's rewards :data:`REWARD_VALUES` (-10, 0, +10) from
-    :func:`reward_table` (deterministic given the state and the action), ``C = c * r``, so that
+    :func:`cell_rewards` (deterministic given the state and the action), ``C = c * r``, so that
     ``ln C = log_softmax(c r)`` and the risk of a step is ``-c E[r]`` up to a constant and the outcome
     entropy; the exit emits 0 under every action (under ``absorbing="continue"`` it goes on costing an
     ordinary step, so every path has the horizon's length and the constant cancels).
@@ -376,7 +376,7 @@ def _reward_modality(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: np.nd
     k = layout.k
     at = rock_here(layout, pos)
     good = np.where(at >= 0, (q >> np.maximum(k - 1 - at, 0)) & 1, 0)
-    r = reward_table(layout)[:, pos, good]                               # [U, J]: R(s, u) of the world
+    r = cell_rewards(layout)[:, pos, good]                               # [U, J]: R(s, u) of the world
     table = _coo(5 + k, [(o, (r == v).astype(float)) for o, v in enumerate(REWARD_VALUES)], cols, col_shape, 3)
     return Modality("reward", 3, table, parents, C=c * np.array(REWARD_VALUES), pre_action=True,
                     labels=[f"{v:+g}" for v in REWARD_VALUES])

@@ -10,7 +10,7 @@ import torch
 
 import problems
 from problems.rocksample import (EAST, NORTH, REWARD_VALUES, SAMPLE, Layout, RockSampleEnv, build_factorised,
-                                 build_per_rock, build_unfactorised, efficiency, reward_table)
+                                 build_per_rock, build_unfactorised, cell_rewards, efficiency)
 from torchact.efe import efe, efe_terms, propagate
 
 torch.set_num_threads(1)
@@ -23,9 +23,9 @@ def _h(p):
 
 
 def test_reward_table_is_the_worlds_reward():
-    """Every (position, rock qualities, action) of a small world: the env's reward is reward_table's."""
+    """Every (position, rock qualities, action) of a small world: the env's reward is cell_rewards's."""
     lay = SMALL
-    R = reward_table(lay)
+    R = cell_rewards(lay)
     for x in range(3):
         for y in range(3):
             for good in ((False, False), (True, False), (False, True), (True, True)):
