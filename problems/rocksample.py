@@ -856,7 +856,9 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
     if preferences == "task":  # the exit goes on emitting reward 0: every path has the horizon's length
-        defaults["absorbing"] = "continue"
+        # the sophisticated search's leaf: the heuristic (or uniform) rollout on predicted beliefs to the horizon,
+        # chosen by measurement at equal time (docs/rocksample.md §8); the paper search reads neither key
+        defaults.update(absorbing="continue", leaf="rollout", rollout="predicted", rollout_depth=None)
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior,

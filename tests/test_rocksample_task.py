@@ -102,6 +102,7 @@ def test_three_models_give_the_same_task_efe():
 def test_problem_option_and_defaults():
     p = problems.make("rocksample", model="factorised", preferences="task", c=0.5)
     assert p.defaults["absorbing"] == "continue"
+    assert (p.defaults["leaf"], p.defaults["rollout"], p.defaults["rollout_depth"]) == ("rollout", "predicted", None)
     assert p.model.modalities[-1].size == 3 and p.model.modalities[-1].pre_action
     assert problems.make("rocksample", model="factorised").defaults["absorbing"] == "terminal"
     with pytest.raises(ValueError, match="preferences"):

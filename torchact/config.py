@@ -213,7 +213,7 @@ class SearchOptions:
                                   "G1 per remaining step (default horizon), or a default policy's rollout",
                                   choices=("zero", "horizon", "rollout"))
     rollout: Optional[str] = _search("--rollout", "sophisticated, --leaf rollout: walk predicted beliefs B(a) b or "
-                                     "posteriors after sampled readings (default sampled)",
+                                     "posteriors after sampled readings (default predicted)",
                                      choices=("predicted", "sampled"))
     rollout_depth: Optional[int] = _search("--rollout-depth", "sophisticated, --leaf rollout: default-policy steps "
                                            "from a leaf (default: to the horizon)", type=positive_int("--rollout-depth"))
@@ -548,7 +548,7 @@ def _canon(x: Any) -> Any:
 #: search settings added after results files were first written, with the value that reproduces what a
 #: file without them ran (the paper search, exactly): a missing key equal to this is not a difference
 ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0,
-                     "rollout": "sampled", "rollout_depth": None}
+                     "rollout": "predicted", "rollout_depth": None}
 
 
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:

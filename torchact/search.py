@@ -123,7 +123,7 @@ class SearchConfig:
     value: Literal["min", "expected"] = "min"
     leaf: Literal["zero", "horizon", "rollout"] = "horizon"
     widen: float = 0.0
-    rollout: Literal["predicted", "sampled"] = "sampled"
+    rollout: Literal["predicted", "sampled"] = "predicted"
     rollout_depth: Optional[int] = None
 
     def __post_init__(self):
