@@ -43,6 +43,8 @@ DESIGNS = {
     "rollout-predicted-horizon": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None},
     "rollout-sampled-d4": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": 4},
     "rollout-sampled-horizon": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": None},
+    "rollout-predicted-horizon-K32": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None, "batch": 32},
+    "rollout-predicted-horizon-K64": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None, "batch": 64},
 }
 
 
