@@ -66,6 +66,7 @@ import torch
 
 from torchact.evaluators import ExactEFE, register_evaluator
 from torchact.model import Belief, Factor, GenerativeModel, Modality, Transition
+from torchact.reward import RewardModel
 from torchact.types import StepResult
 
 from . import Option, Problem, register
@@ -160,6 +161,13 @@ def cell_rewards(layout: Layout) -> np.ndarray:
     for rx, ry in layout.rocks:
         R[SAMPLE, ry * n + rx] = (-10.0, 10.0)
     return R
+
+
+def _joint_rewards(layout: Layout, pos: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """:func:`cell_rewards` at joint values ``(position pos [J], configuration q [J])``: ``[U, J]``."""
+    at = rock_here(layout, pos)
+    good = np.where(at >= 0, (q >> np.maximum(layout.k - 1 - at, 0)) & 1, 0)
+    return cell_rewards(layout)[:, pos, good]
 
 
 def rock_here(layout: Layout, pos: np.ndarray) -> np.ndarray:
@@ -374,9 +382,7 @@ def _reward_modality(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: np.nd
         raise ValueError("the task preferences are defined on the standard state space (no border state)")
     _utilities(c)  # validates c
     k = layout.k
-    at = rock_here(layout, pos)
-    good = np.where(at >= 0, (q >> np.maximum(k - 1 - at, 0)) & 1, 0)
-    r = cell_rewards(layout)[:, pos, good]                               # [U, J]: R(s, u) of the world
+    r = _joint_rewards(layout, pos, q)                                    # [U, J]: R(s, u) of the world
     table = _coo(5 + k, [(o, (r == v).astype(float)) for o, v in enumerate(REWARD_VALUES)], cols, col_shape, 3)
     return Modality("reward", 3, table, parents, C=c * np.array(REWARD_VALUES), pre_action=True,
                     labels=[f"{v:+g}" for v in REWARD_VALUES])
@@ -863,4 +869,22 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior,
-                   params={"layout_cells": lay.to_dict(), "preferences": preferences, "c": c})
+                   params={"layout_cells": lay.to_dict(), "preferences": preferences, "c": c},
+                   reward=lambda: RewardModel(reward_table(lay, m.num_states, m.num_actions).tolist(),
+                                              [None] * len(m.modalities), "rocksample: R(s, a) of the environment"))
+
+
+def reward_table(layout: Layout, num_states: int, num_actions: int) -> np.ndarray:
+    """The environment's reward ``R(s, a)`` as ``[U, S]`` over the joint states (C order: position, then the
+    rocks' bits, rock 0 the highest; states from ``n^2 2^k`` on are the exit), read off :func:`cell_rewards`
+    (the one definition of RockSample's reward, which the world and the task preferences read too): the
+    problem's reward hook (POMCP) reads it."""
+    n, k = layout.n, layout.k
+    Q, cells = 2 ** k, n * n
+    S = num_states
+    if S < cells * Q + 1:
+        raise ValueError(f"RockSample's reward R(s, a) expects the standard state space, got {S} joint states")
+    s = np.arange(S)
+    inside = s < cells * Q
+    pos, q = np.where(inside, s // Q, cells), np.where(inside, s % Q, 0)
+    return _joint_rewards(layout, pos, q)[:num_actions]

@@ -33,6 +33,7 @@ import torch
 
 from .efe import outcome_branches, propagate
 from .model import Belief, GenerativeModel
+from .search_base import checked_prior, checked_values
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["ROLLOUTS", "rollout_values", "default_actions"]
@@ -48,9 +49,7 @@ def default_actions(model: GenerativeModel, belief: Belief, prior: Optional[Heur
     n, U = belief.batch, model.num_actions
     u = torch.rand(n, U, generator=generator, dtype=torch.float64)
     if prior is not None:
-        lp = prior(model, belief)
-        if tuple(lp.shape) != (n, U):
-            raise ValueError(f"heuristic prior returned shape {tuple(lp.shape)}, expected {(n, U)}")
+        lp = checked_prior(prior, model, belief)
         u = torch.where(lp >= lp.max(1, keepdim=True).values - 1e-12, u, torch.full_like(u, -1.0))
     return u.argmax(1)
 
@@ -92,12 +91,8 @@ def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional
             break
         a = default_actions(model, b, prior, generator)
         x = propagate(model, b, a)
-        g = evaluator(model, b, a, x, d + 1)
-        if tuple(g.shape) != (rows.numel(),) or not bool(torch.isfinite(g).all()):
-            raise ValueError(f"evaluator {evaluator!r} returned {tuple(g.shape)} values (non-finite or the wrong "
-                             f"shape) for {rows.numel()} rollout steps")
+        g = checked_values(evaluator, evaluator(model, b, a, x, d + 1), rows.numel())
         evaluations += rows.numel()
-        g = g.to(torch.float64)
         value[rows] += delta ** j * g
         last[rows] = g
         if rollout == "predicted":

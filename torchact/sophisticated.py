@@ -18,21 +18,37 @@ stages and its EFE, and changes what the tree holds:
   (``absorbing="continue"``, the default: it goes on producing the same outcomes to the horizon, so every
   path has the same length) or 0 (``"terminal"``); at a leaf not yet expanded the ``leaf`` rule (0, or the
   root's cheapest ``G1`` per remaining step) or the evaluator's ``leaf_value``.
-* **selection** (eq. 5, second line, as Algorithm 1 but on ``Q``): ``K`` walkers descend together; at a node
-  with an unexpanded allowed action a walker expands one (unexpanded actions first; with ``widen > 0`` only
-  while the node has fewer than ``1 + widen * sqrt(N(b))`` edges, progressive widening in the order of the
-  heuristic prior, so that a strong prior makes the tree deep rather than wide), else it samples
-  ``a ~ softmax(kappa ln E - gamma Q + ln E_h)`` among the edges not yet solved; at an edge it goes to the
-  outcome child that most needs visits, the largest ``P(o) / (1 + N)`` (walkers meeting at one edge take the
-  first, second, ... of that order). A node is *solved* when every path below it ends at a terminal node;
-  its value is then exact and walkers pass it by. When the root is solved the search stops early: its ``q``
-  is the exhaustive recursion's (:func:`exhaustive_q`).
+* **what a partial budget builds** (``anytime``, issue 22): ``"deepening"`` (the default) builds the exact
+  tree of depth 1, 2, ...: every allowed action of every node at depth ``D`` is expanded, with all its
+  outcomes, before any node at ``D + 1``; when depth ``D + 1`` is complete every value is backed up from the
+  cut at ``D + 1`` (:meth:`_Search.backup_all`), so the root's ``q`` is always that of the deepest complete
+  tree: with ``leaf="zero"`` the exact ``D``-step plan (:func:`exhaustive_q` at ``d_max = D``), with
+  ``"horizon"`` the same plus a constant at the cut (every leaf is at depth ``D``), absorbing beliefs valued
+  to the full horizon. ``"bounds"`` (AO* / HSVI style) keeps a lower bound ``L`` (0 at a leaf, or the
+  evaluator's ``leaf_lower``) beside the value ``V`` and expands the open leaves of the lower bound's best
+  plan (``argmin_a QL`` from the root, every outcome) where ``reach * delta^d * (V0 - L0)`` is largest; it
+  stops when that plan is closed, whose value is then exact. ``"best-first"`` is the former rule: ``K``
+  walkers descend on ``softmax(kappa ln E - gamma Q + ln E_h)`` (eq. 5, second line) among the unsolved
+  edges, unexpanded actions first (``widen``: progressive widening), at an edge to the outcome child with
+  the largest ``P(o) / (1 + N)``, and back up incrementally. A node is *solved* when every path below it
+  ends at a terminal node; when the root is solved the search stops: its ``q`` is the exhaustive
+  recursion's.
+* **exact savings** (``merge``): outcome children of one edge whose posteriors are equal (to 12 decimals)
+  are one child with the summed probability (a Tiger open: both outcomes leave the uniform belief); under
+  deepening, nodes of one depth with equal beliefs share one subtree (``alias``): Tiger has ``2d + 1``
+  distinct beliefs at depth ``d``, so the depth-``d`` tree costs ``3 d^2`` edges instead of ``O(4^d)``.
+* **reuse** (``reuse``, :class:`~torchact.search.ActPlanner`): the next decision starts from the last
+  tree's child ``(a, o)`` whose belief equals the agent's posterior, with its subtree; leaf values are
+  recomputed for the new depths (``G1`` is kept: the evaluator must not read the depth, as ``ExactEFE``).
+* **time** (``seconds``): every iteration expands at most ``K`` edges and, with a time budget, at most the
+  edges that the last iteration's cost per edge says fit before the deadline; the first at most
+  :data:`FIRST_EDGES`; no iteration starts after the deadline.
 * **batched**: every iteration's expansions are one ``propagate``, one evaluator call, one outcome/posterior
   call over all new children, and the backup is level-synchronous array work (one step per depth, no
   Python loop over nodes).
 
 The root's action is ``argmin_a Q(b0, a)`` (``greedy``) or sampled from ``softmax(-gamma Q)``. One simulation
-is one expanded edge. The search is invariant to a constant added to every ``G1`` with ``leaf="horizon"``
+is one expanded edge (edges kept by ``reuse`` are not counted). The search is invariant to a constant added to every ``G1`` with ``leaf="horizon"``
 (every path's value then shifts by the same amount at each depth); with ``leaf="zero"`` only at full
 expansion.
 """
@@ -50,8 +66,8 @@ from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
-from .search import (SearchConfig, SearchResult, SearchStats, _checked_prior, _checked_values, _gumbel,
-                     _walker_ranks, check_root, expansion_actions)
+from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
+                          expansion_actions, gumbel_noise, walker_ranks)
 from .tree import ROOT, UNVISITED, AndOrTree
 from .types import Evaluator, HeuristicPrior
 
@@ -72,7 +88,7 @@ def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief
     acts = torch.arange(U).repeat(n)
     pb = belief.select(rows)
     g = evaluator(model, pb, acts, propagate(model, pb, acts), depth[rows] + 1)
-    return _checked_values(evaluator, g, n * U).view(n, U)
+    return checked_values(evaluator, g, n * U).view(n, U)
 
 
 #: widest dense belief (sum of the factors' sizes) for which equal posteriors are merged and equal beliefs
@@ -130,7 +146,7 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
         if prior is not None:
-            t.ln_heuristic[ROOT] = _checked_prior(prior, model, root)[0]
+            t.ln_heuristic[ROOT] = checked_prior(prior, model, root)[0]
             t.n_allowed[ROOT] = int((t.ln_heuristic[ROOT] > -math.inf).sum())
         if config.leaf == "horizon" and self.leaf_fn is None:  # min_a G1(b0, a) over the allowed actions
             g = _all_actions_g1(model, evaluator, root, torch.zeros(1, dtype=torch.long))[0]
@@ -187,7 +203,7 @@ class _Search:
         if not n:
             return V0, V0.clone()
         if self.leaf_fn is not None:                                        # a learned or rollout value
-            V0 = _checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
+            V0 = checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
         elif self.config.leaf == "horizon":
             V0 = self.floor * torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
         elif self.config.leaf == "rollout":                                 # torchact.leaf, one batched call
@@ -198,7 +214,7 @@ class _Search:
             self.evaluations += n_eval
         L0 = torch.zeros(n, dtype=torch.float64)
         if self.lower_fn is not None and self.config.anytime == "bounds":
-            L0 = _checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
+            L0 = checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
         return V0, torch.minimum(L0, V0)
 
     def expand(self, parents_np: np.ndarray, acts_np: np.ndarray) -> np.ndarray:
@@ -211,7 +227,7 @@ class _Search:
         pb = t.read_beliefs(parents)
         x = propagate(model, pb, acts)                                       # x' = B(a) b
         cdepth = t.depth[parents] + 1
-        g1 = _checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+        g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
         self.evaluations += M
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
         row, prob, outcome, post, count = ob.row, ob.prob, ob.outcome, ob.posterior, ob.count
@@ -244,7 +260,7 @@ class _Search:
             t.outcome[ns] = outcome
         t.write_beliefs(ns, post)
         if self.prior is not None:
-            lp = _checked_prior(self.prior, model, post)
+            lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
         at_horizon = depth >= self.dmax
@@ -464,7 +480,7 @@ class _Search:
             valid &= ~solved[cand]
             score = np.where(valid, prob[cand] / (1.0 + visits[cand]), -np.inf)
             order = np.argsort(-score, axis=1, kind="stable")
-            _, _, rank = _walker_ranks(e)
+            _, _, rank = walker_ranks(e)
             rank = rank % np.maximum(valid.sum(1), 1)
             cur[live] = cand[np.arange(live.size), order[np.arange(live.size), rank]]
             level += 1
@@ -595,7 +611,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
             new_edges = s.expand_nodes(tips, cap)
             s.backup_all(s.dmax)
         else:
-            noise = _gumbel((s.dmax + 2, min(K, left or K), U), generator).numpy()
+            noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
             exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
             s.visit(passed_nodes, passed_edges)
             if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
@@ -648,7 +664,7 @@ def exhaustive_q(model: GenerativeModel, root: Belief, config: SearchConfig, *,
     def allowed(b: Belief) -> torch.Tensor:
         if prior is None:
             return torch.ones(U, dtype=torch.bool)
-        return _checked_prior(prior, model, b)[0] > -math.inf
+        return checked_prior(prior, model, b)[0] > -math.inf
 
     def q_of(b: Belief, d: int) -> torch.Tensor:
         q = torch.full((U,), math.nan, dtype=torch.float64)
