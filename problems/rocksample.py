@@ -67,6 +67,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from torchact.evaluators import ExactEFE, register_evaluator
 from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition
 from torchact.reward import RewardModel
 from torchact.types import StepResult
@@ -144,6 +145,45 @@ def action_names(k: int) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------------------
+# The environment's reward: the one definition (the world, the task preferences and POMCP read it)
+# --------------------------------------------------------------------------------------------------
+#: The environment's reward values, in the order of the task preferences' reward outcomes.
+REWARD_VALUES = (-10.0, 0.0, 10.0)
+
+
+def cell_rewards(layout: Layout) -> np.ndarray:
+    """The environment's reward ``R[u, position, good]`` ``[5 + k, n^2 + 1, 2]``: acting ``u`` at ``position``
+    (``n^2`` is the exit) with the rock on that cell bad (``good = 0``) or good (``1``; a cell without a rock
+    reads both columns alike). ``east`` from the east column: +10 (the exit, whatever rocks are left);
+    ``sample`` on a rock's cell: +10 good, -10 bad; everything else, and every action at the exit: 0.
+
+    It depends on (position, the rock there) only, so a model can evaluate it from two marginals.
+    """
+    n, k = layout.n, layout.k
+    cells = n * n
+    R = np.zeros((5 + k, cells + 1, 2))
+    R[EAST, [y * n + n - 1 for y in range(n)], :] = 10.0
+    for rx, ry in layout.rocks:
+        R[SAMPLE, ry * n + rx] = (-10.0, 10.0)
+    return R
+
+
+def _joint_rewards(layout: Layout, pos: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """:func:`cell_rewards` at joint values ``(position pos [J], configuration q [J])``: ``[U, J]``."""
+    at = rock_here(layout, pos)
+    good = np.where(at >= 0, (q >> np.maximum(layout.k - 1 - at, 0)) & 1, 0)
+    return cell_rewards(layout)[:, pos, good]
+
+
+def rock_here(layout: Layout, pos: np.ndarray) -> np.ndarray:
+    """The rock on each position's cell, ``-1`` where there is none (and at the exit): ``[J]``."""
+    at = np.full(np.shape(pos), -1)
+    for i, (rx, ry) in enumerate(layout.rocks):
+        at[pos == ry * layout.n + rx] = i
+    return at
+
+
+# --------------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------------
 class RockSampleEnv:
@@ -160,6 +200,8 @@ class RockSampleEnv:
         self.layout = layout
         self.qualities = None if qualities is None else np.array(qualities, dtype=bool)
         self.eta = efficiency(layout)
+        self.reward = cell_rewards(layout)
+        self.here = rock_here(layout, np.arange(layout.n ** 2 + 1))
         self.rng = np.random.default_rng(0)
         self.x, self.y = layout.start
         self.good = np.zeros(layout.k, dtype=bool)
@@ -185,12 +227,13 @@ class RockSampleEnv:
             raise ValueError(f"RockSample action must be in [0, {5 + k}), got {action}")
         if self.exited:
             raise RuntimeError("the episode has ended (the rover left through the exit)")
-        reward, reading = 0.0, NONE
+        i = int(self.here[self._pos()])
+        reward, reading = float(self.reward[action, self._pos(), int(i >= 0 and self.good[i])]), NONE
         if action == EAST:
             if self.x + 1 < n:
                 self.x += 1
             else:
-                self.exited, reward = True, 10.0
+                self.exited = True
         elif action == WEST:
             self.x = max(self.x - 1, 0)
         elif action == NORTH:
@@ -198,10 +241,7 @@ class RockSampleEnv:
         elif action == SOUTH:
             self.y = max(self.y - 1, 0)
         elif action == SAMPLE:
-            here = [i for i, r in enumerate(self.layout.rocks) if r == (self.x, self.y)]
-            if here:
-                i = here[0]
-                reward = 10.0 if self.good[i] else -10.0
+            if i >= 0:
                 self.good[i] = False
         else:
             i = action - 5
@@ -317,14 +357,44 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
     return sensor, reward
 
 
+#: The agent's preferences over the reward modality (``preferences=``; docs/rocksample.md).
+PREFERENCES = ("paper", "task")
+
+
 def _utilities(c: float) -> np.ndarray:
     if not (math.isfinite(c) and c > 0):
         raise ValueError(f"the preference scale c must be a positive number, got {c}")
     return np.array([c, -c])
 
 
+def _reward_modality(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: np.ndarray, col_shape: Sequence[int],
+                     parents: tuple, c: float, preferences: str, *, border: bool = False) -> Modality:
+    """The pre-action reward modality over the joint columns ``cols`` (position ``pos``, configuration ``q``).
+
+    ``paper``: the appendix's A^3, outcomes ``reward, penalty`` with ``C = [c, -c]`` (module docstring).
+    ``task``: outcomes the environment's rewards :data:`REWARD_VALUES` (-10, 0, +10) from
+    :func:`cell_rewards` (deterministic given the state and the action), ``C = c * r``, so that
+    ``ln C = log_softmax(c r)`` and the risk of a step is ``-c E[r]`` up to a constant and the outcome
+    entropy; the exit emits 0 under every action (under ``absorbing="continue"`` it goes on costing an
+    ordinary step, so every path has the horizon's length and the constant cancels).
+    """
+    if preferences == "paper":
+        reward = _sensor_reward_tables(layout, pos, q, cols, col_shape, border=border)[1]
+        return Modality("reward", 2, reward, parents, C=_utilities(c), pre_action=True, labels=["reward", "penalty"])
+    if preferences != "task":
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    if border:
+        raise ValueError("the task preferences are defined on the standard state space (no border state)")
+    _utilities(c)  # validates c
+    k = layout.k
+    r = _joint_rewards(layout, pos, q)                                    # [U, J]: R(s, u) of the world
+    table = _coo(5 + k, [(o, (r == v).astype(float)) for o, v in enumerate(REWARD_VALUES)], cols, col_shape, 3)
+    return Modality("reward", 3, table, parents, C=c * np.array(REWARD_VALUES), pre_action=True,
+                    labels=[f"{v:+g}" for v in REWARD_VALUES])
+
+
 def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool = False, border: bool = False,
-                       dtype: torch.dtype = torch.float64) -> GenerativeModel:
+                       dtype: torch.dtype = torch.float64, preferences: str = "paper") -> GenerativeModel:
     """The paper's unfactorised model: ``n^2 * 2^k + 1`` states (module docstring).
 
     ``exit_per_config``/``border``: the appendix's variant (an exit state per rock configuration and an
@@ -353,7 +423,7 @@ def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool 
     Bmap = index(npos, nq)                                     # [U, S] deterministic
     absorbing = pos >= cells
     Bmap[:, absorbing] = s[absorbing]
-    sensor, reward = _sensor_reward_tables(layout, pos, q, s, (S,), border=border)
+    sensor = _sensor_reward_tables(layout, pos, q, s, (S,), border=border)[0]
     n_pos = cells + (2 if border else 1)
     D = np.zeros(S)
     sx, sy = layout.start
@@ -367,8 +437,7 @@ def build_unfactorised(layout: Layout, c: float = 1.0, *, exit_per_config: bool 
         transitions=[Transition(0, torch.as_tensor(Bmap), deterministic=True)],
         modalities=[Modality("position", n_pos, torch.as_tensor(pos), (0,), deterministic=True),
                     Modality("sensor", 3, sensor, (0,), labels=["none", "good", "bad"]),
-                    Modality("reward", 2, reward, (0,), C=_utilities(c), pre_action=True,
-                             labels=["reward", "penalty"])],
+                    _reward_modality(layout, pos, q, s, (S,), (0,), c, preferences, border=border)],
         D=[D], absorbing=[absorbing], dtype=dtype, name=f"rocksample({n},{k})-unfactorised")
 
 
@@ -446,8 +515,38 @@ def _gated_sensor_reward(layout: Layout):
     return sensor, reward
 
 
+def _factored_reward(layout: Layout, c: float, preferences: str, joint: bool) -> Modality:
+    """The reward modality of the factored models (factorised, per-rock) on ``(position, rock-0 ..
+    rock-(k-1))``: a gated likelihood on the marginals (``O(k)`` per node) for both preference modes, or,
+    with ``joint=True``, :func:`_reward_modality`'s table over the mean-field joint (``2^k`` entries per node;
+    the former form, kept to test against). ``paper``: the appendix's A^3 (the exit term the product
+    ``prod_i P(rock i bad)``); ``task``: the environment's rewards :func:`cell_rewards`, which depend on
+    (position, the rock there) only, so ``sample`` on rock ``i``'s cell reads rock ``i`` and every other
+    context reads none."""
+    n, k = layout.n, layout.k
+    everything = tuple(range(k + 1))
+    if joint:
+        _check_joint_states(n, k)
+        P, Q = n * n + 1, 2 ** k
+        j = np.arange(P * Q)
+        return _reward_modality(layout, j // Q, j % Q, j, (P,) + (2,) * k, everything, c, preferences)
+    if preferences == "paper":
+        return Modality("reward", 2, _gated_sensor_reward(layout)[1], everything, C=_utilities(c),
+                        pre_action=True, labels=["reward", "penalty"])
+    if preferences != "task":
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    _utilities(c)  # validates c
+    R = cell_rewards(layout)                                           # [U, n^2 + 1, 2]
+    outcome = np.searchsorted(np.array(REWARD_VALUES), R)              # the outcome index of each reward
+    select = np.full(R.shape[:2], -1)
+    select[SAMPLE, [ry * n + rx for rx, ry in layout.rocks]] = np.arange(k)   # sample on rock i's cell: rock i
+    return Modality("reward", 3, gated_outcomes(outcome, select, 3), everything, C=c * np.array(REWARD_VALUES),
+                    pre_action=True, labels=[f"{v:+g}" for v in REWARD_VALUES])
+
+
 def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
-                     sparse_position: bool = True, joint: bool = False) -> GenerativeModel:
+                     sparse_position: bool = True, joint: bool = False, preferences: str = "paper"
+                     ) -> GenerativeModel:
     """Position x k rocks (module docstring); the same A/B/C/D as :func:`build_unfactorised`.
 
     ``sparse_position``: hold the position factor sparse at the nodes (its belief has one non-zero).
@@ -464,23 +563,22 @@ def build_factorised(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = tor
         J = P * Q
         j = np.arange(J)
         pos, q = j // Q, j % Q
-        sensor, reward = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)
+        sensor = _sensor_reward_tables(layout, pos, q, j, (P,) + (2,) * k)[0]
     else:
-        sensor, reward = _gated_sensor_reward(layout)
+        sensor = _gated_sensor_reward(layout)[0]
     everything = tuple(range(k + 1))
     return GenerativeModel(
         factors=factors,
         actions=action_names(k), transitions=trans,
         modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True),
                     Modality("sensor", 3, sensor, everything, labels=["none", "good", "bad"]),
-                    Modality("reward", 2, reward, everything, C=_utilities(c), pre_action=True,
-                             labels=["reward", "penalty"])],
+                    _factored_reward(layout, c, preferences, joint)],
         D=D, absorbing=absorbing, dtype=dtype, dense_limit=(cells if sparse_position else 4096),
         name=f"rocksample({n},{k})-factorised")
 
 
 def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch.float64,
-                   joint: bool = False) -> GenerativeModel:
+                   joint: bool = False, preferences: str = "paper") -> GenerativeModel:
     """Position x k rocks with one sensor modality per rock: the same beliefs, EFE and outcome
     probabilities as :func:`build_factorised` (``tests/test_rocksample_per_rock.py``), other modalities.
 
@@ -505,12 +603,7 @@ def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch
     Q, cells = 2 ** k, n * n
     P = cells + 1
     factors, trans, D, absorbing = _factorised_parts(layout)
-    if joint:
-        _check_joint_states(n, k)
-        reward = _sensor_reward_tables(layout, np.arange(P * Q) // Q, np.arange(P * Q) % Q, np.arange(P * Q),
-                                       (P,) + (2,) * k)[1]             # the factorised model's joint A^3
-    else:
-        reward = _gated_sensor_reward(layout)[1]                       # the factorised model's A^3, gated
+    reward = _factored_reward(layout, c, preferences, joint)             # the factorised model's
     pos = np.repeat(np.arange(P), 2)                          # joint (position, rock-i): rock fastest
     bit = np.tile(np.arange(2), P)
     U = 5 + k
@@ -526,8 +619,7 @@ def build_per_rock(layout: Layout, c: float = 1.0, *, dtype: torch.dtype = torch
     m = GenerativeModel(
         factors=factors, actions=action_names(k), transitions=trans,
         modalities=[Modality("position", P, torch.arange(P), (0,), deterministic=True)] + sensors
-        + [Modality("reward", 2, reward, tuple(range(k + 1)), C=_utilities(c), pre_action=True,
-                    labels=["reward", "penalty"])],
+        + [reward],
         D=D, absorbing=absorbing, dtype=dtype, dense_limit=cells,
         name=f"rocksample({n},{k})-per-rock")
     for i in range(k):                                         # sum over the k sensors: ln C = -ln 3 (above)
@@ -731,6 +823,73 @@ class RockSampleHeuristic:
 
 
 # --------------------------------------------------------------------------------------------------
+# An optimistic leaf value for the task preferences (every rock revealed)
+# --------------------------------------------------------------------------------------------------
+class RockSampleBound(ExactEFE):
+    """The exact EFE at the tree's edges and, at a leaf, an optimistic value on the task preferences' scale
+    (``--evaluator rocksample-bound[:D_MAX]``, the sophisticated search's ``leaf_value`` slot).
+
+    With every rock revealed, a good rock ``i`` is worth at most +10 discounted by the steps to reach and
+    sample it, ``delta^{d_i}`` (``d_i`` the Manhattan distance: the sample is step ``d_i``), and the exit at
+    most +10 at ``delta^{x_e}`` (``x_e = n - 1 - x`` moves east, then the exit), each counted if it falls
+    within the ``m = d_max - d`` steps left: ``U(b) = sum_i P_i 10 delta^{d_i} + 10 delta^{x_e}``, an upper
+    bound on any policy's expected discounted reward (the fully observed problem's value is below it). On
+    the EFE scale a step of reward ``r`` costs ``g0 - c r`` (``g0``: an ordinary step's ``G1``, read off the
+    exit, where every action emits 0), so the leaf is ``V = g0 sum_{j < m} delta^j - c U(b)``: a step of
+    reward 0 to the horizon, less the most the rewards could give (it leaves out the information gain).
+    """
+
+    name = "rocksample-bound"
+
+    def __init__(self, layout: Layout, factorised: bool, c: float, delta: float = DISCOUNT, dmax: int = 18):
+        self.layout, self.c, self.delta, self.dmax = layout, c, delta, dmax
+        self.reader = RockSampleHeuristic(layout, factorised)
+        self.g0: Optional[float] = None
+
+    def leaf_value(self, model: GenerativeModel, belief: Belief, depth: torch.Tensor) -> torch.Tensor:
+        n = self.layout.n
+        if self.g0 is None:  # an ordinary step's G1: any action at the exit
+            from torchact.efe import propagate
+            exit_b = model.belief_from_dense([d.unsqueeze(0) for d in _exit_marginals(model, n * n)])
+            u = torch.tensor([SAMPLE])
+            self.g0 = float(self(model, exit_b, u, propagate(model, exit_b, u), torch.ones(1, dtype=torch.long)))
+        pos, pg = self.reader.marginals(belief)
+        m = (self.dmax - depth).clamp_min(0).to(torch.float64).unsqueeze(1)          # steps left [B, 1]
+        inside = pos < n * n
+        x, y = pos % n, pos // n
+        d = ((self.reader.rx.unsqueeze(0) - x.unsqueeze(1)).abs()
+             + (self.reader.ry.unsqueeze(0) - y.unsqueeze(1)).abs()).to(torch.float64)  # [B, k]
+        dl = self.delta
+        rocks = (pg * 10.0 * dl ** d * (d < m)).sum(1)
+        xe = (n - 1 - x).to(torch.float64)
+        exit_ = 10.0 * dl ** xe * (xe < m.squeeze(1))
+        U = torch.where(inside, rocks + exit_, torch.zeros_like(rocks))
+        h = (1 - dl ** m.squeeze(1)) / (1 - dl)
+        return self.g0 * h - self.c * U
+
+    def __repr__(self) -> str:
+        return f"RockSampleBound(c={self.c}, delta={self.delta}, dmax={self.dmax})"
+
+
+def _exit_marginals(model: GenerativeModel, cells: int) -> list:
+    """Dense marginals of a belief on the exit, for either model (unfactorised: the one exit state)."""
+    if len(model.sizes) == 1:
+        return [torch.eye(model.sizes[0], dtype=model.dtype)[-1]]
+    return [torch.eye(model.sizes[0], dtype=model.dtype)[cells]] + [torch.full((2,), 0.5, dtype=model.dtype)
+                                                                      for _ in model.sizes[1:]]
+
+
+@register_evaluator("rocksample-bound")
+def _bound_evaluator(problem, arg):
+    if problem is None or problem.name != "rocksample" or problem.params.get("preferences") != "task":
+        raise ValueError("the rocksample-bound evaluator needs rocksample --preferences task")
+    lay = Layout(**{**problem.params["layout_cells"], "start": tuple(problem.params["layout_cells"]["start"]),
+                    "rocks": tuple(tuple(r) for r in problem.params["layout_cells"]["rocks"])})
+    return RockSampleBound(lay, len(problem.model.sizes) > 1, problem.params["c"],
+                           dmax=18 if arg is None else int(arg))
+
+
+# --------------------------------------------------------------------------------------------------
 # Registry entry
 # --------------------------------------------------------------------------------------------------
 def paper_budget(n: int, k: int) -> int:
@@ -774,13 +933,18 @@ def _check_factored(n: int, k: int) -> None:
     Option("heuristic_strength", float, 3.0, "log-prior penalty of non-preferred actions in the heuristic"),
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
            "(legacy: trusts one distant reading, never checks on a rock's cell)", HEURISTIC_RULES),
-    Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty)"),
+    Option("c", float, 1.0, "preference scale: C = [c, -c] over (reward, penalty), or C = c * r with "
+           "--preferences task"),
+    Option("preferences", str, "paper", "reward modality: the appendix's A^3 (paper) or the environment's "
+           "rewards -10/0/+10 with C = c * r and the exit going on with reward 0 (task; docs/rocksample.md)",
+           PREFERENCES),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
            "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
-                    heuristic_rule: str = "paper", c: float = 1.0, joint_tables: bool = False) -> Problem:
+                    heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
+                    joint_tables: bool = False) -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -796,30 +960,38 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         lay = random_layout(n, k, layout_seed)
     else:
         raise ValueError(f"layout must be 'standard' or 'random', got {layout!r}")
+    if preferences not in PREFERENCES:
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
     if model == "unfactorised":
-        m = build_unfactorised(lay, c)
+        m = build_unfactorised(lay, c, preferences=preferences)
     elif model == "factorised":
-        m = build_factorised(lay, c, joint=joint_tables)
+        m = build_factorised(lay, c, joint=joint_tables, preferences=preferences)
     elif model == "per-rock":
-        m = build_per_rock(lay, c, joint=joint_tables)
+        m = build_per_rock(lay, c, joint=joint_tables, preferences=preferences)
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
+    if preferences == "task":  # the exit goes on emitting reward 0: every path has the horizon's length
+        # the sophisticated search's leaf: the heuristic (or uniform) rollout on predicted beliefs to the horizon,
+        # chosen by measurement at equal time (docs/rocksample.md §8); the paper search reads neither key
+        defaults.update(absorbing="continue", leaf="rollout", rollout="predicted", rollout_depth=None,
+                        anytime="best-first")
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
-                   max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()},
+                   max_steps=100 if n * n <= 64 else 200, prior=prior,
+                   params={"layout_cells": lay.to_dict(), "preferences": preferences, "c": c},
                    reward=lambda: RewardModel(reward_table(lay, m.num_states, m.num_actions).tolist(),
                                               [None] * len(m.modalities), "rocksample: R(s, a) of the environment"))
 
 
 def reward_table(layout: Layout, num_states: int, num_actions: int) -> np.ndarray:
     """The environment's reward ``R(s, a)`` as ``[U, S]`` over the joint states (C order: position, then the
-    rocks' bits, rock 0 the highest; states from ``n^2 2^k`` on are the exit): +10 for leaving east, +10 / -10
-    for sampling a good / bad rock on its cell, 0 otherwise (:meth:`RockSampleEnv.step`). The one definition
-    of RockSample's reward: the problem's reward hook (POMCP) reads it."""
+    rocks' bits, rock 0 the highest; states from ``n^2 2^k`` on are the exit), read off :func:`cell_rewards`
+    (the one definition of RockSample's reward, which the world and the task preferences read too): the
+    problem's reward hook (POMCP) reads it."""
     n, k = layout.n, layout.k
     Q, cells = 2 ** k, n * n
     S = num_states
@@ -828,10 +1000,4 @@ def reward_table(layout: Layout, num_states: int, num_actions: int) -> np.ndarra
     s = np.arange(S)
     inside = s < cells * Q
     pos, q = np.where(inside, s // Q, cells), np.where(inside, s % Q, 0)
-    R = np.zeros((num_actions, S))
-    R[EAST, inside & (pos % n == n - 1)] = 10.0
-    for i, (rx, ry) in enumerate(layout.rocks):
-        at = inside & (pos == ry * n + rx)
-        good = (q >> (k - 1 - i)) & 1
-        R[SAMPLE, at] = np.where(good[at] == 1, 10.0, -10.0)
-    return R
+    return _joint_rewards(layout, pos, q)[:num_actions]

@@ -17,7 +17,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("format", ("torchact.version", "torchact.model", "torchact.reward", "torchact.types", "torchact.pomdp_file",
                 "torchact.pymdp_io")),
     ("efe", ("torchact.efe",)),
-    ("search", ("torchact.action_selection", "torchact.tree", "torchact.evaluators", "torchact.search_base",
+    ("search", ("torchact.action_selection", "torchact.tree", "torchact.evaluators", "torchact.search_base", "torchact.leaf",
                 "torchact.paper_search", "torchact.sophisticated", "torchact.search", "torchact.amortised")),
     ("agent", ("torchact.agent", "torchact.explain")),
     ("planners", ("torchact.planners", "torchact.uct", "torchact.pomcp")),

@@ -64,6 +64,7 @@ import torch
 from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
+from .leaf import rollout_values
 from .model import Belief, GenerativeModel
 from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
                           expansion_actions, gumbel_noise, walker_ranks)
@@ -121,8 +122,9 @@ class _Search:
     """
 
     def __init__(self, model: GenerativeModel, root: Belief, config: SearchConfig, evaluator: Evaluator,
-                 prior: Optional[HeuristicPrior]):
+                 prior: Optional[HeuristicPrior], generator: Optional[torch.Generator] = None):
         self.model, self.config, self.evaluator, self.prior = model, config, evaluator, prior
+        self.generator = generator  # the rollout leaves' draws
         self.dmax = config.max_depth
         self.h = horizon_weights(config.delta, self.dmax)
         self.n_obs = len(observed_modalities(model))
@@ -209,6 +211,12 @@ class _Search:
             V0 = checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
         elif self.config.leaf == "horizon":
             V0 = self.floor * torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
+        elif self.config.leaf == "rollout":                                 # torchact.leaf, one batched call
+            cfg = self.config
+            V0, n_eval = rollout_values(self.model, self.evaluator, self.prior, belief, depth, dmax=self.dmax,
+                                        delta=cfg.delta, rollout_depth=cfg.rollout_depth, rollout=cfg.rollout,
+                                        generator=self.generator, threshold=cfg.outcome_threshold)
+            self.evaluations += n_eval
         L0 = torch.zeros(n, dtype=torch.float64)
         if self.lower_fn is not None and self.config.anytime == "bounds":
             L0 = checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
@@ -594,7 +602,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     evaluator = evaluator if evaluator is not None else ExactEFE()
     t0 = _now()
     clock = _Clock(config.seconds, t0)
-    s = _Search(model, root, config, evaluator, prior)
+    s = _Search(model, root, config, evaluator, prior, generator)
     if previous is not None:
         s.reuse(previous)
     t = s.tree
