@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import inspect
 import os
 import pkgutil
 import sys
@@ -86,6 +87,7 @@ class ProblemSpec:
     factory: Callable[..., Problem]
     options: tuple[Option, ...]
     summary: str
+    origin: str = ""  # where it was registered from (an entry point, a --problem-module file, a module)
 
 
 class UnknownProblem(KeyError):
@@ -95,16 +97,29 @@ class UnknownProblem(KeyError):
 
 _REGISTRY: dict[str, ProblemSpec] = {}
 _LOADED = False
+#: what is being imported now (the innermost last), so a registration can say where it came from
+_LOADING: list[str] = []
+
+
+def _origin(factory: Callable) -> str:
+    where = _LOADING[-1] if _LOADING else f"module {factory.__module__!r}"
+    try:
+        path = inspect.getsourcefile(factory)
+    except TypeError:
+        path = None
+    return f"{where} ({path})" if path and path not in where else where
 
 
 def register(name: str, *, options: tuple[Option, ...] = (), summary: str = ""):
     """Decorator: register ``factory(**options) -> Problem`` under ``name``."""
 
     def deco(factory: Callable[..., Problem]) -> Callable[..., Problem]:
+        origin = _origin(factory)
         if name in _REGISTRY and _REGISTRY[name].factory is not factory:
-            raise ValueError(f"problem {name!r} is registered twice")
+            raise ValueError(f"problem {name!r} is registered twice: first by {_REGISTRY[name].origin}, then by "
+                             f"{origin}; load only one of them, or rename one")
         doc = (factory.__doc__ or "").strip().splitlines()
-        _REGISTRY[name] = ProblemSpec(name, factory, tuple(options), summary or (doc[0] if doc else ""))
+        _REGISTRY[name] = ProblemSpec(name, factory, tuple(options), summary or (doc[0] if doc else ""), origin)
         return factory
 
     return deco
@@ -140,12 +155,15 @@ def load_entry_points(group: str = ENTRY_POINT_GROUP) -> list[str]:
     """
     done = []
     for ep in importlib.metadata.entry_points(group=group):
+        dist = getattr(getattr(ep, "dist", None), "name", "?")
+        _LOADING.append(f"entry point {ep.name!r} = {ep.value!r} of distribution {dist!r}")
         try:
             ep.load()
         except Exception as e:
-            dist = getattr(getattr(ep, "dist", None), "name", "?")
             raise ImportError(f"problem plugin {ep.name!r} = {ep.value!r} (entry point group {group!r}, "
                               f"distribution {dist!r}) failed to import: {type(e).__name__}: {e}") from e
+        finally:
+            _LOADING.pop()
         done.append(ep.name)
     return done
 
@@ -174,11 +192,14 @@ def load_problem_module(path: str) -> Any:
     spec_ = importlib.util.spec_from_file_location(name, full)
     mod = importlib.util.module_from_spec(spec_)
     sys.modules[name] = mod
+    _LOADING.append(f"--problem-module {full}")
     try:
         spec_.loader.exec_module(mod)
     except Exception as e:
         del sys.modules[name]
         raise ImportError(f"problem module {path!r} failed to import: {type(e).__name__}: {e}") from e
+    finally:
+        _LOADING.pop()
     if not set(_REGISTRY) - before:
         raise ValueError(f"problem module {path!r} registers no problem: decorate a factory with "
                          f"@problems.register(NAME) (see docs/tutorial.md)")

@@ -189,6 +189,9 @@ def test_config_file_sets_flags_and_the_command_line_overrides_it(tmp_path):
     ("greedy = 1\n", "greedy = 1: must be true or false"),
     ("sims = [1, 2]\n", "must be a single value"),
     ("sims = \n", "is not valid TOML"),
+    ('problem = "no-such"\n', "problem = 'no-such': unknown problem; known problems:"),
+    ('problem = 3\n', "problem = 3: must be a problem name"),
+    ('problem-module = "nowhere.py"\n', "problem-module: problem module 'nowhere.py': no such file"),
 ])
 def test_bad_config_files_give_clear_errors(tmp_path, capsys, text, message):
     cfg = tmp_path / "bad.toml"

@@ -66,7 +66,7 @@ def test_local_sweep_writes_one_file_per_point_and_a_summary(tmp_path):
         side = json.loads((d1 / (name + ".config.json")).read_text())
         sims, root = name[len("tmaze__sims="):-len(".jsonl")].split("__root_action=")
         assert side["search"]["simulations"] == int(sims) and side["search"]["root_action"] == root
-        assert side["sweep"]["point"] == {"sims": sims, "root_action": root}
+        assert side["sweep"]["point"] == {"sims": int(sims), "root_action": root}  # typed as the flags type them
     rows = list(csv.DictReader((d1 / "summary.csv").open()))
     assert len(rows) == 4 and {r["sims"] for r in rows} == {"8", "24"}
     for r in rows:

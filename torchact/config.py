@@ -33,7 +33,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
 
-__all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_keys", "file_values",
+__all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_keys", "file_values", "file_problem",
+           "file_problem_module",
            "positive_int", "nonneg_int", "float_in", "DEFAULT_THREADS", "DEFAULT_PROBLEM", "MAX_SEED",
            "MAX_PRECISION", "MAX_PARALLEL", "ConfigError", "load_config_file", "sidecar_path", "write_sidecar",
            "read_sidecar", "resume_mismatch", "RESUME_KEYS", "search_memory", "check_search_budget",
@@ -287,9 +288,16 @@ class RunConfig:
     @classmethod
     def from_toml(cls, path: str, **changes: Any) -> "RunConfig":
         """The config a TOML file describes (the keys of :func:`config_keys`), then ``changes`` by key."""
+        import problems as problem_registry
+
         flat = load_config_file(path)
-        problem = str(flat.get("problem", DEFAULT_PROBLEM))
-        values = file_values(flat, path, problem)
+        module = file_problem_module(flat, path)
+        if module is not None:
+            try:
+                problem_registry.load_problem_module(module)
+            except (OSError, ImportError, ValueError) as e:
+                raise ConfigError(f"{path}: problem-module: {e}") from None
+        values = file_values(flat, path, file_problem(flat, path))
         return cls.from_values({**values, "config": path}).with_values(**changes)
 
     @classmethod
@@ -342,6 +350,11 @@ class RunConfig:
             check_out_path(self.out, resume=self.resume, overwrite=self.overwrite)  # ResultsError: a ValueError
         if self.log_images and not self.logdir:
             raise ValueError("--log-images needs --logdir DIR")
+        if self.log_images:  # before the run: not a traceback at the first decision and an empty results file
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                raise ValueError("--log-images needs matplotlib: pip install 'torchact[plots]'") from None
 
     # -- reading ----------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -443,6 +456,35 @@ def config_keys(problem: Optional[str] = None) -> dict[str, ConfigKey]:
                       metavar=None if o.choices else o.name.upper())
             out[o.name] = ConfigKey(o.name, "problem", o.name, fl, o.default)
     return out
+
+
+def file_problem_module(cfg: Mapping[str, Any], source: Optional[str]) -> Optional[str]:
+    """A config file's ``problem-module`` (or ``problem_module``) key: the plugin file to import before its
+    ``problem`` is resolved (None when absent)."""
+    given = [k for k in ("problem-module", "problem_module") if k in cfg]
+    if len(given) > 1:
+        raise ConfigError(f"{source}: key 'problem-module' is given twice (as problem-module and problem_module)")
+    if not given:
+        return None
+    v = cfg[given[0]]
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{source}: problem-module = {v!r}: must be the path of a Python file (a string)")
+    return v
+
+
+def file_problem(cfg: Mapping[str, Any], source: Optional[str]) -> str:
+    """A config file's ``problem`` key (the default problem when absent); an unknown name is a
+    :class:`ConfigError` listing the known ones (import a plugin's file first: :func:`file_problem_module`)."""
+    import problems as problem_registry
+
+    name = cfg.get("problem", DEFAULT_PROBLEM)
+    if not isinstance(name, str):
+        raise ConfigError(f"{source}: problem = {name!r}: must be a problem name (a string)")
+    if name not in problem_registry.names():
+        raise ConfigError(f"{source}: problem = {name!r}: unknown problem; known problems: "
+                          f"{', '.join(problem_registry.names())} (a plugin needs problem-module = \"FILE.py\" "
+                          f"or --problem-module)")
+    return name
 
 
 def file_values(cfg: Mapping[str, Any], source: str, problem: Optional[str]) -> dict[str, Any]:

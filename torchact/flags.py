@@ -19,8 +19,8 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import problems as problem_registry
 
-from .config import (DEFAULT_PROBLEM, GROUPS, ConfigKey, RunConfig, SearchOptions, config_keys, file_values,
-                     load_config_file)
+from .config import (DEFAULT_PROBLEM, GROUPS, ConfigKey, RunConfig, SearchOptions, config_keys, file_problem,
+                     file_problem_module, file_values, load_config_file)
 
 __all__ = ["UsageError", "RunParser", "build_parser", "parse_args", "add_search_flags", "add_problem_flags",
            "search_options", "problem_options", "search_config", "config_from_args", "config_from_argv"]
@@ -143,13 +143,14 @@ def config_from_args(args: argparse.Namespace, *, demo: bool = False) -> RunConf
 # ---------------------------------------------------------------------------------------------------
 def _pre_parse(argv: Sequence[str]) -> argparse.Namespace:
     """The problem name, --config and --problem-module from argv, ignoring everything else (errors are left
-    to the full parse)."""
+    to the full parse). ``problem`` is None where argv names none (so a config file's ``problem`` counts)."""
     pre = build_parser(None)
+    pre.set_defaults(problem=None)
     pre.raise_errors = True
     try:
         known, _ = pre.parse_known_args([a for a in argv if a not in ("-h", "--help")])
     except UsageError:
-        known = argparse.Namespace(problem=None, config=None)
+        known = argparse.Namespace(problem=None, config=None, problem_module=None)
     return known
 
 
@@ -165,9 +166,10 @@ def _pomdp_shorthand(argv: list[str]) -> list[str]:
     return argv
 
 
-def _load_problem_module(path: Optional[str], raise_errors: bool) -> None:
-    """``--problem-module FILE.py``: import the file before the problem name is resolved, so its ``@register``
-    problems are known here and in ``NAME --help`` (worker processes: ``workers.build``)."""
+def _load_problem_module(path: Optional[str], raise_errors: bool, where: str = "--problem-module") -> None:
+    """``--problem-module FILE.py`` (or a config file's ``problem-module`` key): import the file before the
+    problem name is resolved, so its ``@register`` problems are known here and in ``NAME --help`` (worker
+    processes: ``workers.build``)."""
     if path is None:
         return
     try:
@@ -175,24 +177,33 @@ def _load_problem_module(path: Optional[str], raise_errors: bool) -> None:
     except (OSError, ImportError, ValueError) as e:
         parser = build_parser(None)
         parser.raise_errors = raise_errors
-        parser.error(f"--problem-module: {e}")
+        parser.error(f"{where}: {e}")
 
 
 def parse_args(argv: Sequence[str], *, raise_errors: bool = False,
                demo: Optional[bool] = None) -> tuple[RunParser, RunConfig]:
     """Parse ``argv`` (with ``--config FILE`` read first; the command line overrides it) into a checked
     :class:`RunConfig`; returns the parser too (for errors found later). A config file that cannot be used
-    raises :class:`~torchact.config.ConfigError`. ``demo``: whether this is the demo (default: no arguments)."""
+    raises :class:`~torchact.config.ConfigError`. ``demo``: whether this is the demo (default: no arguments).
+
+    A config file's ``problem`` and ``problem-module`` keys work as the positional problem and
+    ``--problem-module`` do: the module is imported first (the flag's, else the file's; a relative path is
+    relative to the current directory, as the flag's), then the problem is the command line's, else the
+    file's, else the default, and the file's keys are checked against that problem's options."""
     argv = _pomdp_shorthand(list(argv))
     known = _pre_parse(argv)
-    _load_problem_module(getattr(known, "problem_module", None), raise_errors)
     cfg, source = {}, None
     if known.config:
         source = known.config
         cfg = load_config_file(known.config)  # ConfigError: the caller reports it
+    module = getattr(known, "problem_module", None)
+    file_module = file_problem_module(cfg, source) if cfg else None
+    if module is not None:
+        _load_problem_module(module, raise_errors)
+    _load_problem_module(file_module, raise_errors, f"{source}: problem-module")
     name = known.problem if known.problem and known.problem in problem_registry.names() else None
     if name is None:
-        name = str(cfg.get("problem", DEFAULT_PROBLEM))
+        name = file_problem(cfg, source) if cfg else DEFAULT_PROBLEM
     parser = build_parser(name)
     parser.raise_errors = raise_errors
     if cfg:

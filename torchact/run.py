@@ -31,6 +31,7 @@ from .agent import EpisodeRecord, first_belief
 from .config import MAX_PARALLEL, ConfigError, RunConfig, environment_info, now_iso  # noqa: F401
 from .flags import UsageError, build_parser, parse_args, search_config  # noqa: F401
 from .results import ResultsError, ResultsSink, no_sigint, read_records
+from .search_base import SearchConfig
 from .workers import (Built, bounded_imap, build, decision_hooks, episode_task, process_pool,  # noqa: F401
                       run_one, threads_per_worker)
 
@@ -198,7 +199,7 @@ class Runner:
             print(f"{built.problem.model.describe()}")
             w = (f"threads {torch.get_num_threads()}" if a.workers == 1 else
                  f"workers {a.workers} x threads {threads_per_worker(a, a.workers)}")
-            print(f"planner {a.planner}, evaluator {a.evaluator}, {built.config}, {w}")
+            print(planner_line(a, built, w))
             if done:
                 print(f"resume: {len(done)} episodes already in {a.out}, {n_todo} to run")
         bars = bars_enabled(a.quiet)
@@ -276,6 +277,16 @@ def ignore_sigint() -> Callable[[], None]:
         return lambda: None
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     return lambda: signal.signal(signal.SIGINT, old)
+
+
+def planner_line(config: RunConfig, built: Built, where: str) -> str:
+    """What the run plans with: the planner's own config where it has one that is not AcT's ``SearchConfig``
+    (POMCP's ``POMCPConfig``, UCT's ``UCTConfig``: the settings it really uses), else the evaluator and the
+    ``SearchConfig``."""
+    own = getattr(built.planner, "config", None)
+    if own is not None and not isinstance(own, SearchConfig):
+        return f"planner {config.planner}, {own}, {where}"
+    return f"planner {config.planner}, evaluator {config.evaluator}, {built.config}, {where}"
 
 
 def _check_writable(path: str, flag: str) -> None:

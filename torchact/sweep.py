@@ -109,7 +109,7 @@ class Point:
     """One grid point: its values (as given), its run config and its results file."""
 
     index: int
-    values: dict[str, str]
+    values: dict[str, Any]  # typed as their flags parse them (ints, floats, bools, strings)
     config: RunConfig
     out: str
     resolved: dict
@@ -117,6 +117,7 @@ class Point:
     decisions: dict = field(default_factory=dict)  # episode -> decision stats, until its record is written
     logger: Any = None
     step: int = 0
+    given: dict[str, str] = field(default_factory=dict)  # the values as written on the command line (file names)
 
     @property
     def done(self) -> list:
@@ -124,7 +125,7 @@ class Point:
 
     @property
     def name(self) -> str:
-        return "__".join(f"{k}={v}" for k, v in self.values.items())
+        return "__".join(f"{k}={v}" for k, v in (self.given or self.values).items())
 
 
 def check_ray_address(address: str, timeout: float = 5.0) -> None:
@@ -173,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logdir", default=None, help="TensorBoard: one run per grid point under DIR")
     p.add_argument("--quiet", action=on_off, default=False, help="print only the summary table")
     p.add_argument("--plot", action=on_off, default=True, help="draw summary.png (with matplotlib)")
+    p.add_argument("--metric", nargs="+", default=[], metavar="KEY",
+                   help="summary columns: the mean over episodes of each KEY of the problem's info() (e.g. "
+                        "rocksample's good_sampled), beside the return")
     return p
 
 
@@ -253,16 +257,32 @@ SUMMARY_KEYS = ("episodes", "discounted_return_mean", "discounted_return_sd", "d
                 "steps_mean", "simulations_mean", "seconds_per_decision")
 
 
-def summary_rows(points: Sequence[Point]) -> list[dict]:
+def metric_mean(records: Sequence[dict], key: str) -> float:
+    """The mean of a problem's ``info()`` entry ``key`` over episode records (bools count as 0/1; NaN with no
+    records); a missing or non-numeric entry is a :class:`SweepError` naming the key."""
+    vals = []
+    for r in records:
+        v = r.get(key)
+        if isinstance(v, bool) or isinstance(v, (int, float)):
+            vals.append(float(v))
+        else:
+            raise SweepError(f"--metric {key}: episode {r.get('episode')} has {key} = {v!r}, not a number")
+    return sum(vals) / len(vals) if vals else float("nan")
+
+
+def summary_rows(points: Sequence[Point], metrics: Sequence[str] = ()) -> list[dict]:
     rows = []
     for p in points:
-        s = runner.summarise(sorted(p.done, key=lambda r: r["episode"]))
-        rows.append({**p.values, **{k: s[k] for k in SUMMARY_KEYS}, "file": os.path.basename(p.out)})
+        done = sorted(p.done, key=lambda r: r["episode"])
+        s = runner.summarise(done)
+        rows.append({**p.values, **{k: s[k] for k in SUMMARY_KEYS}, **{f"{m}_mean": metric_mean(done, m) for m in metrics},
+                     "file": os.path.basename(p.out)})
     return rows
 
 
-def format_table(rows: Sequence[dict], keys: Sequence[str]) -> str:
+def format_table(rows: Sequence[dict], keys: Sequence[str], metrics: Sequence[str] = ()) -> str:
     cols = list(keys) + ["episodes", "discounted_return_mean", "discounted_return_se", "steps_mean", "simulations_mean"]
+    cols += [f"{m}_mean" for m in metrics]
     fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else str(v)  # noqa: E731
     cells = [[fmt(r[c]) for c in cols] for r in rows]
     w = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(cols)]
@@ -280,10 +300,12 @@ def plot_summary(rows: Sequence[dict], keys: Sequence[str], path: str, problem: 
         return False
     x_key, rest = keys[0], list(keys[1:])
 
-    def num(v: str):
+    def num(v: Any):
+        if isinstance(v, bool):
+            return None
         try:
             return float(v)
-        except ValueError:
+        except (TypeError, ValueError):
             return None
     xs_all = [r[x_key] for r in rows]
     numeric = all(num(v) is not None for v in xs_all)
@@ -315,8 +337,9 @@ def plot_summary(rows: Sequence[dict], keys: Sequence[str], path: str, problem: 
     return True
 
 
-def write_summary(points: Sequence[Point], keys: Sequence[str], out_dir: str, problem: str, plot: bool) -> str:
-    rows = summary_rows(points)
+def write_summary(points: Sequence[Point], keys: Sequence[str], out_dir: str, problem: str, plot: bool,
+                  metrics: Sequence[str] = ()) -> str:
+    rows = summary_rows(points, metrics)
     with open(os.path.join(out_dir, "summary.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -325,7 +348,7 @@ def write_summary(points: Sequence[Point], keys: Sequence[str], out_dir: str, pr
         json.dump({"grid": list(keys), "rows": rows}, f, indent=2)
     if plot:
         plot_summary(rows, keys, os.path.join(out_dir, "summary.png"), problem)
-    return format_table(rows, keys)
+    return format_table(rows, keys, metrics)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -346,24 +369,39 @@ def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[
     points = []
     for i, (combo, typed) in enumerate(zip(itertools.product(*[vals for _, vals in grid]),
                                            itertools.product(*[vals for _, vals in parsed]))):
-        values = dict(zip(names, combo))
-        name = "__".join(f"{k}={v}" for k, v in values.items())
+        given = dict(zip(names, combo))
+        values = dict(zip(names, typed))
+        name = "__".join(f"{k}={v}" for k, v in given.items())
         out = os.path.join(out_dir, _safe(f"{problem}__{name}") + ".jsonl")
         config = base_config.with_values(**dict(zip(names, typed)))
         try:
             config.check()  # its results file is checked by main, for the whole sweep
         except ValueError as e:
-            raise GridError(f"grid point {', '.join(f'{k}={v}' for k, v in values.items())}: {e}") from None
+            raise GridError(f"grid point {', '.join(f'{k}={v}' for k, v in given.items())}: {e}") from None
         config = config.with_values(out=out, resume=sw.resume, overwrite=sw.overwrite)
         try:
             built = workers_.build(config)
         except (ValueError, TypeError) as e:
             raise GridError(f"grid point {name}: {e}") from None
+        if i == 0:
+            _check_metrics(sw.metric, built.problem)
         resolved = runner.resolved_config(config, built, base)
-        resolved["sweep"] = {"grid": dict(grid), "point": values, "backend": sw.backend}
-        points.append(Point(i, values, config, out, resolved))
+        resolved["sweep"] = {"grid": dict(parsed), "point": values, "backend": sw.backend}
+        points.append(Point(i, values, config, out, resolved, given=given))
         del built
     return points
+
+
+def _check_metrics(metrics: Sequence[str], problem: Any) -> None:
+    """Every ``--metric`` must be a key of the problem's ``info()`` (read after ``reset(0)``), before any run."""
+    if not metrics:
+        return
+    problem.env.reset(0)
+    info = problem.env.info()
+    bad = [m for m in metrics if m not in info]
+    if bad:
+        raise SweepError(f"--metric {bad[0]}: not a key of {problem.name}'s info(); its keys: "
+                         f"{', '.join(sorted(info)) or '(none)'}")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -471,7 +509,12 @@ def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> i
             if pt.logger is not None:
                 pt.logger.summary(pt.step, runner.summarise(pt.done))
                 pt.logger.close()
-    table = write_summary(points, keys, out_dir, points[0].config.problem, plot=sw.plot)
+    try:
+        table = write_summary(points, keys, out_dir, points[0].config.problem, plot=sw.plot, metrics=sw.metric)
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        table = write_summary(points, keys, out_dir, points[0].config.problem, plot=sw.plot)
+        failed = failed or str(e)
     if failed:
         print(f"error: {failed}", file=sys.stderr)
     if interrupted:
