@@ -116,19 +116,23 @@ class POMCPConfig:
 # --------------------------------------------------------------------------------------------------
 def _preference_reward(problem) -> RewardModel:
     """Fallback: the model's log-preferences ``ln C`` (the EFE's extrinsic term) as the reward: ``ln C_m(o_m)``
-    of every observed modality, and ``E[ln C_m | s, a]`` of every pre-action one."""
+    of every observed modality, and ``E[ln C_m | s, a]`` of every pre-action one, read on the modality's
+    parents (any factors, in any order) of every joint state."""
     m = problem.model
+    U, J = m.num_actions, m.num_states
+    strides = np.cumprod([1] + list(m.sizes[::-1]))[-2::-1]          # C-order strides of the joint state
+    joint = np.arange(J)
     sa = None
     obs = []
     for mod, cond, lnc in zip(m.modalities, m.A, m.lnC):
         if mod.pre_action:
-            if cond.parents != tuple(range(len(m.sizes))):                # its P index must be the joint state
-                raise ValueError(f"POMCP's preference reward needs pre-action modality {mod.name!r} to depend "
-                                 f"on every factor in order")
             tab = cond.table
-            ex = (tab.prob * lnc[tab.index]).sum(-1)
-            ex = ex.expand(m.num_actions, -1).numpy() if ex.shape[0] == 1 else ex.numpy()
-            sa = ex if sa is None else sa + ex
+            ex = (tab.prob * lnc[tab.index]).sum(-1).to(torch.float64).numpy()   # [U', P]: P over the parents
+            p = np.zeros(J, dtype=np.int64)
+            for q in cond.parents:                                   # the parents' flat index of every joint state
+                p = p * m.sizes[q] + (joint // strides[q]) % m.sizes[q]
+            ex = np.broadcast_to(ex[:, p], (U, J))
+            sa = ex.copy() if sa is None else sa + ex
             obs.append(None)
         else:
             obs.append(lnc.tolist())
