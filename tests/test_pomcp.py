@@ -47,11 +47,52 @@ def test_tiger_reward_and_exploration_constant():
     r = reward_model(prob)
     assert r.sa == [[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]]   # R(s, a): listen, open-left, open-right
     assert r.bounds() == (-100.0, 10.0)
-    res = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5)).plan(
-        prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5))
+    gen = lambda: torch.Generator().manual_seed(0)                          # noqa: E731
+    res = pl.plan(prob.model.initial_belief(), generator=gen())
     horizon = (1 - 0.95 ** 18) / (1 - 0.95)                                 # d_max = 18 (eps 0.4)
     assert res.stats["exploration_c"] == pytest.approx(0.5 * 110 * horizon)  # kappa (R_hi - R_lo) sum gamma^t
     assert res.stats["simulations"] == 50 and res.policy.sum() == pytest.approx(1.0)
+    # exploration="observed": kappa times the range of the returns this search saw (below the a-priori bound)
+    observed = POMCPPlanner(prob, dataclasses.replace(pl.config, exploration="observed"))
+    res = observed.plan(prob.model.initial_belief(), generator=gen())
+    assert 0 < res.stats["exploration_c"] < 0.5 * 110 * horizon
+
+
+def test_expected_rollout_value_is_the_uniform_rollouts_closed_form():
+    """Tiger under the uniform rollout policy: every action's expected reward is (-1 + 10 - 100) / 3 in either
+    state, so ``V_k = r (1 - gamma^k) / (1 - gamma)``; a sampled rollout estimates the same number."""
+    from torchact.pomcp import expected_rollout_values
+    prob = tiger()
+    sim = Simulator(prob.model, reward_model(prob))
+    V = expected_rollout_values(sim, 0.95, 18)
+    r = (-1 + 10 - 100) / 3
+    for k in (0, 1, 6, 18):
+        assert V[k] == pytest.approx([r * (1 - 0.95 ** k) / (1 - 0.95)] * 2)
+    rng, n, tot = random.Random(0), 4000, 0.0
+    for _ in range(n):
+        s, disc = [0], 1.0
+        for _ in range(6):
+            s, _, rew, _ = sim.step(s, rng.randrange(3), rng.random)
+            tot += disc * rew
+            disc *= 0.95
+    sd = 49.5 * math.sqrt((1 - 0.95 ** 12) / (1 - 0.95 ** 2))               # per-step sd 49.5, 6 discounted steps
+    assert abs(tot / n - V[6][0]) < 4 * sd / math.sqrt(n)
+
+
+def test_tiger_decisions_that_the_rollout_noise_used_to_decide():
+    """One listen heard the tiger left (P = 0.85): listening is worth 13.9, opening the right door 4.4 (value
+    iteration, 20 steps); at 500 simulations POMCP with the expected rollout value (``leaf="expected"``)
+    listens in at least 18 of 20 seeded decisions (with one sampled rollout per new history, the default, in
+    22 of 30), and from the prior it never opens."""
+    from torchact.model import Belief
+    prob = tiger()
+    base = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.95))
+    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="expected"))
+    for p, need in ((0.5, 20), (0.85, 18), (0.15, 18)):
+        b = Belief([torch.tensor([[p, 1 - p]], dtype=prob.model.dtype)], [None])
+        acts = [pl.plan(b, generator=torch.Generator().manual_seed(s)).action for s in range(20)]
+        assert acts.count(LISTEN) >= need, (p, acts)
 
 
 def test_particle_filter_matches_exact_belief():
@@ -152,8 +193,26 @@ def test_rocksample_preferred_rollout_and_terminal():
     of_state, acts = pl.rollout
     assert len(of_state) == prob.model.num_states and all(acts)
     res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
-    assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] > 0
+    assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] > 0 and pl.leaf_values is None
     assert sum(res.tree.aN[:prob.model.num_actions]) == 300
+    expected = POMCPPlanner(prob, dataclasses.replace(pl.config, leaf="expected"))      # no rollout is sampled
+    res = expected.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
+    assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] == 0
+    # the tabulated leaf value is the preferred-action rollout's expected return (a sampled mean agrees)
+    from torchact.pomcp import expected_rollout_values
+    V = expected_rollout_values(pl.sim, 0.95, 18, pl.rollout)
+    assert V == expected.leaf_values
+    rng, j0 = random.Random(0), 0
+    tot, n = 0.0, 3000
+    for _ in range(n):
+        s, disc, term, d = pl.sim.unflat(j0), 1.0, False, 0
+        while d < 5 and not term:
+            a = acts[of_state[pl.sim.flat(s)]]
+            s, _, rew, term = pl.sim.step(s, a[rng.randrange(len(a))], rng.random)
+            tot += disc * rew
+            disc *= 0.95
+            d += 1
+    assert abs(tot / n - V[5][j0]) < 4 * 10 * math.sqrt(5) / math.sqrt(n)   # |r| <= 10: sd <= 10 sqrt(5)
     sim = pl.sim
     exit_state = [prob.model.num_states - 1]
     assert sim.terminal(exit_state)

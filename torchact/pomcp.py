@@ -16,7 +16,9 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
 4. **Rollout** from it: actions from the rollout policy (uniform, or the problem's preferred actions)
    until a terminal state or the horizon ``d_max`` (in the runner AcT's ``ceil(ln eps / ln delta)``; Silver &
-   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here).
+   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here). With ``leaf="expected"`` the rollout is
+   not sampled: the new history's value is the rollout policy's expected return from its state
+   (:func:`expected_rollout_values`, tabulated once; docs/peers.md section 3b says when that helps).
 5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
    ``V(ha) += (R - V(ha)) / N(ha)``.
 
@@ -72,6 +74,13 @@ class POMCPConfig:
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
         planner's own particle filter, see :meth:`POMCPPlanner.observe`).
     particles: size of the particle filter's set.
+    leaf: the value of a new history: ``"expected"``, the rollout policy's expected return from its state,
+        tabulated once per planner (:func:`expected_rollout_values`; sampled rollouts where the joint table
+        is too large), or ``"sampled"``, one sampled rollout (Silver & Veness). The same quantity, without
+        the rollout's sampling noise (issue 25: on Tiger that noise, not the tree, decided the actions).
+    exploration: ``c`` of UCB1: ``"observed"``, ``kappa`` times the range of the returns seen so far in this
+        search (Silver & Veness's rule, their ``R_hi - R_lo`` of returns, taken online; the bound below until
+        two returns differ), or ``"bound"``, ``kappa`` times the a-priori bound of :func:`exploration_constant`.
     """
 
     simulations: Optional[int] = 1000
@@ -81,6 +90,8 @@ class POMCPConfig:
     max_depth: int = 90
     root: Literal["exact", "particles"] = "exact"
     particles: int = 1000
+    leaf: Literal["expected", "sampled"] = "sampled"
+    exploration: Literal["observed", "bound"] = "bound"
 
     def __post_init__(self):
         if self.simulations is None and self.seconds is None:
@@ -99,6 +110,10 @@ class POMCPConfig:
             raise ValueError(f"root must be 'exact' or 'particles', got {self.root!r}")
         if not isinstance(self.particles, int) or self.particles < 1:
             raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
+        if self.leaf not in ("expected", "sampled"):
+            raise ValueError(f"leaf must be 'expected' or 'sampled', got {self.leaf!r}")
+        if self.exploration not in ("observed", "bound"):
+            raise ValueError(f"exploration must be 'observed' or 'bound', got {self.exploration!r}")
 
     @classmethod
     def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
@@ -120,7 +135,6 @@ def _preference_reward(problem) -> RewardModel:
     parents (any factors, in any order) of every joint state."""
     m = problem.model
     U, J = m.num_actions, m.num_states
-    strides = np.cumprod([1] + list(m.sizes[::-1]))[-2::-1]          # C-order strides of the joint state
     joint = np.arange(J)
     sa = None
     obs = []
@@ -128,10 +142,7 @@ def _preference_reward(problem) -> RewardModel:
         if mod.pre_action:
             tab = cond.table
             ex = (tab.prob * lnc[tab.index]).sum(-1).to(torch.float64).numpy()   # [U', P]: P over the parents
-            p = np.zeros(J, dtype=np.int64)
-            for q in cond.parents:                                   # the parents' flat index of every joint state
-                p = p * m.sizes[q] + (joint // strides[q]) % m.sizes[q]
-            ex = np.broadcast_to(ex[:, p], (U, J))
+            ex = np.broadcast_to(ex[:, _parent_index(m, cond.parents, joint)], (U, J))
             sa = ex.copy() if sa is None else sa + ex
             obs.append(None)
         else:
@@ -326,6 +337,77 @@ def preferred_rollout(problem, sim: Simulator, chunk: int = 4096) -> Optional[tu
     return of_state, actions
 
 
+#: the largest ``joint states x actions x joint successors`` for which :func:`expected_rollout_values` tabulates
+MAX_EXPECTED_ROLLOUT = 4_000_000
+
+
+def _parent_index(model: GenerativeModel, parents, joint: np.ndarray) -> np.ndarray:
+    """The flat index over ``parents`` (C order) of every joint state in ``joint``."""
+    strides = np.cumprod([1] + list(model.sizes[::-1]))[-2::-1]
+    p = np.zeros(len(joint), dtype=np.int64)
+    for q in parents:
+        p = p * model.sizes[q] + (joint // strides[q]) % model.sizes[q]
+    return p
+
+
+def expected_rollout_values(sim: Simulator, gamma: float, depth: int,
+                            rollout: Optional[tuple[list, list]] = None) -> Optional[list]:
+    """The expected return of the rollout policy (uniform, or uniform over the preferred actions of
+    :func:`preferred_rollout`) from every joint state, for every number of steps left: ``V[k][s]``,
+    ``V_0 = 0``, ``V_k(s) = sum_u pi(u | s) [R(s, u) + sum_s' T(s' | s, u) (R_o(s', u) + gamma [s' not
+    terminal] V_{k-1}(s'))]`` (``R_o``: the expected reward of the observation). It is what a sampled rollout
+    estimates, without its sampling noise. None when the joint transition is larger than
+    :data:`MAX_EXPECTED_ROLLOUT` entries (then rollouts are sampled)."""
+    m = sim.model
+    J, U = m.num_states, sim.U
+    joint = np.arange(J)
+    strides = np.cumprod([1] + list(m.sizes[::-1]))[-2::-1]
+    width = 1
+    for c in m.B:
+        width *= c.table.index.shape[-1]
+    if J * U * width > MAX_EXPECTED_ROLLOUT:
+        return None
+    nxt, prob = [], []                                            # per action: [J, width] successors and probabilities
+    for u in range(U):
+        n_u, p_u = np.zeros((J, 1), dtype=np.int64), np.ones((J, 1))
+        for f, c in enumerate(m.B):
+            idx, pr = c.table.index.numpy(), c.table.prob.to(torch.float64).numpy()
+            row = _parent_index(m, c.parents, joint)
+            a = u if idx.shape[0] > 1 else 0
+            n_u = (n_u[:, :, None] + idx[a][row][:, None, :] * strides[f]).reshape(J, -1)
+            p_u = (p_u[:, :, None] * pr[a][row][:, None, :]).reshape(J, -1)
+        nxt.append(n_u)
+        prob.append(p_u)
+    r_o = np.zeros((U, J))                                        # expected reward of the observation after u, at s'
+    for c, mi in zip(sim.A, sim.observed):
+        ro = sim.reward.obs[mi]
+        if ro is None:
+            continue
+        tab = m.A[mi].table
+        idx, pr = tab.index.numpy(), tab.prob.to(torch.float64).numpy()
+        row = _parent_index(m, m.A[mi].parents, joint)
+        ro = np.asarray(ro, dtype=np.float64)
+        for u in range(U):
+            a = u if idx.shape[0] > 1 else 0
+            r_o[u] += (pr[a][row] * ro[idx[a][row]]).sum(-1)
+    r_sa = np.asarray(sim.r_sa, dtype=np.float64) if sim.r_sa is not None else np.zeros((U, J))
+    alive = np.array([not sim.terminal(sim.unflat(j)) for j in range(J)], dtype=np.float64)
+    pi = np.full((J, U), 1.0 / U)
+    if rollout is not None:
+        of_state, actions = rollout
+        pi = np.zeros((J, U))
+        for j, k in enumerate(of_state):
+            pi[j, actions[k]] = 1.0 / len(actions[k])
+    V = [np.zeros(J)]
+    for _ in range(depth):
+        cont = np.zeros((J, U))
+        for u in range(U):
+            after = r_o[u] + gamma * alive * V[-1]               # [J] over s'
+            cont[:, u] = r_sa[u] + (prob[u] * after[nxt[u]]).sum(-1)
+        V.append((pi * cont).sum(-1))
+    return [v.tolist() for v in V]
+
+
 # --------------------------------------------------------------------------------------------------
 # The tree and the search
 # --------------------------------------------------------------------------------------------------
@@ -388,11 +470,13 @@ def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
 
 
 def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
-                 rollout: Optional[tuple[list, list]] = None) -> POMCPResult:
+                 rollout: Optional[tuple[list, list]] = None, leaf_values: Optional[list] = None) -> POMCPResult:
     """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
     t0 = time.perf_counter()
     U, gamma, dmax = sim.U, config.discount, config.max_depth
-    c = exploration_constant(sim, config)
+    c = c0 = exploration_constant(sim, config)
+    observed_c = config.exploration == "observed"
+    lo_ret, hi_ret = math.inf, -math.inf
     tree = POMCPTree(U)
     tree.add(0)
     hN, aN, aV, children, depth = tree.hN, tree.aN, tree.aV, tree.children, tree.depth
@@ -440,6 +524,9 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
             nxt = children.get(e)
             if nxt is None:                                          # expansion, then rollout
                 children[e] = tree.add(d)
+                if leaf_values is not None:                          # the rollout's expected return
+                    ret = leaf_values[dmax - d][flat(s)]
+                    break
                 disc = 1.0
                 while d < dmax and not term:
                     if of_state is None:
@@ -455,13 +542,18 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
                 break
             h = nxt
         # backup: R = r + gamma R' along the path ------------------------------------------------
-        hs = 0
         for i in range(len(path_a) - 1, -1, -1):
             ret = path_r[i] + gamma * ret
             j = path_a[i]
             aN[j] += 1
             aV[j] += (ret - aV[j]) / aN[j]
             hN[j // U] += 1
+        if observed_c:
+            if ret < lo_ret:
+                lo_ret = ret
+            if ret > hi_ret:
+                hi_ret = ret
+            c = config.kappa * (hi_ret - lo_ret) if hi_ret > lo_ret else c0
     # acting: the highest value among the visited root actions -------------------------------------
     q = torch.full((U,), math.nan, dtype=torch.float64)
     for a in range(U):
@@ -517,6 +609,8 @@ class POMCPPlanner:
         self.reward = reward if reward is not None else reward_model(problem)
         self.sim = Simulator(self.model, self.reward)
         self.rollout = preferred_rollout(problem, self.sim) if rollout == "problem" else None
+        self.leaf_values = (expected_rollout_values(self.sim, config.discount, config.max_depth, self.rollout)
+                            if config.leaf == "expected" else None)
         self.rng = random.Random(0)
         self.particles: Optional[list] = None
 
@@ -550,7 +644,7 @@ class POMCPPlanner:
         else:
             self.model.check_belief(belief)
             root = _RootSampler(self.model, belief)
-        res = pomcp_search(self.sim, root, self.config, rng, self.rollout)
+        res = pomcp_search(self.sim, root, self.config, rng, self.rollout, self.leaf_values)
         if progress is not None:
             progress(res.stats["simulations"])
         return res

@@ -1,0 +1,62 @@
+"""POMCP against its budget (issue 25): Tiger and the key-and-door plugin, with the leaf value and the
+exploration constant as arms (``POMCPConfig.leaf``, ``.exploration``). One JSONL record per episode.
+
+    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100 --leaf expected --exploration bound
+    python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 20
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+
+import numpy as np
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def make(problem: str):
+    import problems
+    if problem == "tiger":
+        return problems.make("pomdp", file=os.path.join(ROOT, "examples", "tiger.pomdp")), 0.95, 18, 20
+    problems.load_problem_module(os.path.join(ROOT, "examples", "key_door.py"))
+    return problems.make("key-door"), 0.9, 9, 30        # the runner's POMCP settings: delta, d_max, max_steps
+
+
+def main(argv=None) -> None:
+    from torchact.agent import run_episode
+    from torchact.pomcp import POMCPConfig, POMCPPlanner
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("problem", choices=("tiger", "key-door"))
+    ap.add_argument("--sims", default="100,500,5000")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--leaf", default="sampled", choices=("sampled", "expected"))
+    ap.add_argument("--exploration", default="bound", choices=("bound", "observed"))
+    ap.add_argument("--out-dir", default="docs/results/pomcp_budget")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    prob, gamma, depth, steps = make(a.problem)
+    os.makedirs(a.out_dir, exist_ok=True)
+    for sims in map(int, a.sims.split(",")):
+        cfg = POMCPConfig(simulations=sims, discount=gamma, max_depth=depth, leaf=a.leaf, exploration=a.exploration)
+        planner = POMCPPlanner(prob, cfg)
+        out = os.path.join(a.out_dir, f"{a.problem}_{a.leaf}_{a.exploration}_{sims}sims.jsonl")
+        done = [json.loads(x) for x in open(out)] if os.path.exists(out) else []
+        with open(out, "a") as f:
+            for ep in range(len(done), a.episodes):
+                rec = run_episode(prob.env, prob.model, planner, seed=ep, max_steps=steps).to_dict()
+                rec["episode"], rec["config"] = ep, cfg.to_dict()
+                f.write(json.dumps(rec) + "\n")
+                f.flush()
+                done.append(rec)
+        r = np.array([x["discounted_return"] for x in done])
+        se = r.std(ddof=1) / math.sqrt(len(r)) if len(r) > 1 else float("nan")
+        print(f"{a.problem} leaf={a.leaf} exploration={a.exploration} sims={sims}: {r.mean():.2f} ± {se:.2f} "
+              f"(N={len(r)}) -> {out}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
