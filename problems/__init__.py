@@ -44,6 +44,9 @@ class Problem:
         :class:`~torchact.reward.RewardModel` (``R(s, a)`` as ``[U, S]``, and/or per modality a list of
         outcome rewards), or a function of nothing that builds one when a planner asks. ``None``: the
         problem gives none (POMCP then plans for the preferences ``ln C``).
+    belief: the belief this problem prefers when ``--belief`` is not given (``"joint"`` or ``"mean-field"``),
+        or ``None`` for the rule of :func:`torchact.joint.choose_belief` (joint for several factors with at
+        most 10^5 joint states). RockSample says mean-field: there it is exact (module docstring there).
     """
 
     name: str
@@ -54,6 +57,7 @@ class Problem:
     prior: Optional[Callable] = None
     params: dict = field(default_factory=dict)
     reward: Optional[RewardHook] = None
+    belief: Optional[str] = None
 
     def __post_init__(self):
         from torchact.search_base import SearchConfig
@@ -62,6 +66,8 @@ class Problem:
             raise TypeError(f"problem {self.name!r}: reward must be a torchact.reward.RewardModel or a function "
                             f"of nothing returning one, got {type(self.reward).__name__}")
 
+        if self.belief not in (None, "joint", "mean-field"):
+            raise TypeError(f"problem {self.name!r}: belief must be 'joint', 'mean-field' or None, got {self.belief!r}")
         bad = sorted(set(self.defaults) - set(SearchConfig.__dataclass_fields__))
         if bad:
             raise TypeError(f"problem {self.name!r}: defaults {bad} are not search settings (SearchConfig fields: "

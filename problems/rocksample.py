@@ -724,7 +724,11 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior, params={"layout_cells": lay.to_dict()},
                    reward=lambda: RewardModel(reward_table(lay, m.num_states, m.num_actions).tolist(),
-                                              [None] * len(m.modalities), "rocksample: R(s, a) of the environment"))
+                                              [None] * len(m.modalities), "rocksample: R(s, a) of the environment"),
+                   # the rover's position is known at every step (a one-hot belief), and given it each rock's
+                   # reading and sampling involve that rock alone, so one marginal per factor is the exact
+                   # posterior; the joint would only cost (RS(7,8): 12,544 joint states; docs/tutorial.md)
+                   belief="mean-field")
 
 
 def reward_table(layout: Layout, num_states: int, num_actions: int) -> np.ndarray:

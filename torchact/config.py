@@ -42,7 +42,7 @@ __all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_ke
 #: flags that cannot be set from a config file
 _NOT_IN_FILE = {"help", "config"}
 #: resolved-config entries that must agree for ``--resume`` to continue a file (same seeds, same results)
-RESUME_KEYS = ("problem", "problem_options", "planner", "evaluator", "search", "seed", "max_steps")
+RESUME_KEYS = ("problem", "problem_options", "planner", "evaluator", "search", "seed", "max_steps", "belief")
 
 
 #: a config file larger than this is not a config file (read no further)
@@ -255,10 +255,17 @@ class RunConfig:
                                     type=positive_int("--max-steps"))
     out: Optional[str] = flag(None, "--out", "write one JSON object per episode", metavar="FILE.jsonl")
     quiet: bool = flag(False, "--quiet", "print only the summary", switch=True)
+    verbose: bool = flag(False, "--verbose", "print every decision's principal variation (the most likely "
+                         "action-outcome path of the tree, with Q and beliefs)", switch=True)
     plot_tree: Optional[str] = flag(None, "--plot-tree", "save a picture of the search tree after each decision "
                                     "(the last one stays; needs matplotlib)", metavar="FILE.png")
     planner: str = flag("act", "--planner", "planner: {planners} (default act)", group="search")
     search: SearchOptions = field(default_factory=SearchOptions)
+    belief: Optional[str] = flag(None, "--belief", "beliefs: 'joint' (one factor over the product of the model's "
+                                 "factors: exact Bayes) or 'mean-field' (one marginal per factor, eq. 4); default "
+                                 "joint for several factors with at most 10^5 joint states, else the problem's "
+                                 "choice or mean-field (docs/tutorial.md)", choices=("joint", "mean-field"),
+                                 group="search")
     evaluator: str = flag("exact", "--evaluator", "leaf evaluator: exact, or NAME:ARG (default exact)",
                           group="search")
     threads: int = flag(DEFAULT_THREADS, "--threads", f"torch intra-op threads (default {DEFAULT_THREADS}: the "
@@ -561,6 +568,8 @@ def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     diffs = []
     for k in RESUME_KEYS:
         a, b = _canon(old.get(k)), _canon(new.get(k))
+        if k == "belief" and a is None:  # a file from before --belief: every run was mean-field
+            a = "mean-field"
         if isinstance(a, dict) and isinstance(b, dict):
             if k == "search":
                 a = {**{kk: v for kk, v in ADDED_SEARCH_KEYS.items() if kk in b}, **a}

@@ -84,6 +84,7 @@ def resolved_config(config: RunConfig, built: Built, argv: Sequence[str]) -> dic
         "search": built.config.to_dict(),
         "seed": config.seed,
         "max_steps": built.max_steps,
+        "belief": built.belief,
         "episodes": config.episodes,
         "workers": config.workers,
         "threads": config.threads,
@@ -196,6 +197,9 @@ class Runner:
             if a.demo:
                 print("demo: T-maze with a greedy AcT agent (see --help for options)")
             print(f"{built.problem.model.describe()}")
+            if len(built.problem.model.sizes) > 1 or built.belief == "joint":
+                print(f"belief {built.belief}" + (" (exact: one factor over the joint states)" if built.belief == "joint"
+                      else " (one marginal per factor, eq. 4)"))
             w = (f"threads {torch.get_num_threads()}" if a.workers == 1 else
                  f"workers {a.workers} x threads {threads_per_worker(a, a.workers)}")
             print(f"planner {a.planner}, evaluator {a.evaluator}, {built.config}, {w}")

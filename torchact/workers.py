@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -25,6 +26,7 @@ import problems as problem_registry
 from .agent import run_episode
 from .config import RunConfig, check_search_budget
 from .evaluators import make_evaluator
+from .joint import choose_belief, joint_model
 from .planners import make_planner, reports_progress
 from .results import no_sigint
 from .search import SearchConfig
@@ -37,7 +39,8 @@ __all__ = ["Built", "build", "decision_hooks", "run_one", "episode_task", "threa
 @dataclass
 class Built:
     """What a run plans with (built from the config by :func:`build`). ``progress``: whether the planner
-    declares that its ``plan`` takes ``progress=`` (:func:`torchact.planners.reports_progress`)."""
+    declares that its ``plan`` takes ``progress=`` (:func:`torchact.planners.reports_progress`). ``belief``:
+    ``"joint"`` when the problem's model was rewritten over its joint states (:mod:`torchact.joint`)."""
 
     problem: Any
     config: SearchConfig
@@ -45,6 +48,7 @@ class Built:
     planner: Any
     max_steps: int
     progress: bool = False
+    belief: str = "mean-field"
 
 
 def build(config: RunConfig) -> Built:
@@ -56,6 +60,12 @@ def build(config: RunConfig) -> Built:
     if config.problem_module:  # a spawned worker has not seen the parent's --problem-module import
         problem_registry.load_problem_module(config.problem_module)
     problem = problem_registry.make(config.problem, **config.problem_options)
+    belief = choose_belief(problem.model, config.belief, prefer=problem.belief)
+    if belief == "joint":  # --belief joint: perception and the search on the exact joint belief
+        if problem.prior is not None:
+            raise ValueError(f"--belief joint: problem {config.problem!r}'s heuristic prior reads the factorised "
+                             f"belief; use --belief mean-field, or drop the heuristic")
+        problem = dataclasses.replace(problem, model=joint_model(problem.model))
     search = config.search.resolve(problem.defaults)
     check_search_budget(problem.model, search)  # depth from delta/eps, batch, nodes: before any allocation
     evaluator = make_evaluator(config.evaluator, problem)
@@ -64,7 +74,7 @@ def build(config: RunConfig) -> Built:
         check(search)
     planner = make_planner(config.planner, problem, search, evaluator)
     return Built(problem, search, evaluator, planner, config.max_steps or problem.max_steps,
-                 reports_progress(config.planner, planner))
+                 reports_progress(config.planner, planner), belief)
 
 
 def decision_hooks(config: RunConfig, built: Built, episode: int) -> list[Callable]:
