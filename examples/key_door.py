@@ -17,7 +17,9 @@ Observations, three modalities:
     glimpse: ``none`` away from c1 and c3; there ``glint`` with probability ``accuracy`` (0.8) when the key
              lies in this cell (and is not held), with ``1 - accuracy`` when it does not; else ``dark``;
     hand:    ``empty`` / ``key`` (exact).
-Preferences: ``C[where] = utility`` (4 nats) for ``out``, 0 elsewhere.
+Preferences: ``C[where] = utility`` (4 nats) for ``out``, 0 elsewhere; ``C[hand] = key_utility`` (2 nats) for
+holding the key (a sub-goal: without it a search of ~1,000 simulations from c0 sees no preference at all,
+the door being 6 steps away and the tree 4-ary).
 Environment reward: +1 on going through the door; discount 0.95.
 
 Why it is the tutorial's example: with one marginal per factor (``--belief mean-field``), a failed pick-up
@@ -74,7 +76,7 @@ def glimpse_probs(pos: int, key: int, holding: int, accuracy: float) -> np.ndarr
     return p
 
 
-def build_model(accuracy: float = 0.8, utility: float = 4.0) -> GenerativeModel:
+def build_model(accuracy: float = 0.8, utility: float = 4.0, key_utility: float = 2.0) -> GenerativeModel:
     """The agent's model: three factors, three modalities, transitions coupled across factors."""
     U = len(ACTIONS)
     B_pos = np.zeros((U, 6, 6, 2))               # [u, next position, position, holding]
@@ -100,7 +102,7 @@ def build_model(accuracy: float = 0.8, utility: float = 4.0) -> GenerativeModel:
                      Transition(2, B_hold, parents=(0, 1, 2))],
         modalities=[Modality("where", 6, np.eye(6), (0,), C=C_where, labels=list(POSITIONS)),
                     Modality("glimpse", 3, A_glimpse, (0, 1, 2), labels=list(GLIMPSES)),
-                    Modality("hand", 2, np.eye(2), (2,), labels=list(HOLDING))],
+                    Modality("hand", 2, np.eye(2), (2,), C=[0.0, key_utility], labels=list(HOLDING))],
         D=[np.eye(6)[0], [0.5, 0.5], [1.0, 0.0]],
         absorbing=[np.arange(6) == OUT, None, None],
         name="key-door")
@@ -142,12 +144,13 @@ class KeyDoorEnv:
 @register("key-door", options=(
     Option("accuracy", float, 0.8, "probability that the glimpse in c1/c3 tells correctly whether the key is there"),
     Option("utility", float, 4.0, "preference for being through the door (C[where][out]), nats"),
+    Option("key_utility", float, 2.0, "preference for holding the key (C[hand][key]), nats"),
 ))
-def make_key_door(accuracy: float = 0.8, utility: float = 4.0) -> Problem:
+def make_key_door(accuracy: float = 0.8, utility: float = 4.0, key_utility: float = 2.0) -> Problem:
     """A 5-cell corridor, the key in c1 or c3, a door at c4 that opens only with the key (docs/tutorial.md)."""
     if not 0.5 <= accuracy <= 1:
         raise ValueError(f"accuracy must be in [0.5, 1], got {accuracy}")
-    return Problem(name="key-door", env=KeyDoorEnv(accuracy), model=build_model(accuracy, utility),
+    return Problem(name="key-door", env=KeyDoorEnv(accuracy), model=build_model(accuracy, utility, key_utility),
                    defaults={"search": "sophisticated", "simulations": 1000, "delta": 0.9, "epsilon": 0.3, "greedy": True},
                    max_steps=20,
                    reward=RewardModel(None, [[0.0] * 5 + [1.0], None, None], "key-door: +1 through the door"))

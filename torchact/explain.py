@@ -28,7 +28,11 @@ import torch
 from .efe import EPS, joint, propagate
 from .model import Belief, GenerativeModel
 
-__all__ = ["Explanation", "explain", "one_step_terms", "main"]
+__all__ = ["Explanation", "explain", "one_step_terms", "main", "PVStep", "principal_variation", "format_pv",
+           "flat_root_q", "FLAT_Q_REL"]
+
+#: Root values closer than this (relative to their magnitude) are "the same" to :func:`flat_root_q`.
+FLAT_Q_REL = 1e-3
 
 
 def one_step_terms(model: GenerativeModel, belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
@@ -74,6 +78,7 @@ class Explanation:
     policy: Optional[torch.Tensor] = None
     settings: dict = field(default_factory=dict)
     title: str = ""
+    pv: list = field(default_factory=list)
 
     @property
     def G(self) -> torch.Tensor:
@@ -107,14 +112,17 @@ class Explanation:
         if self.settings:
             text.append("search: " + ", ".join(f"{k}={v}" for k, v in self.settings.items()))
         text += [line(heads), line(["-" * w for w in width])] + [line(c) for c in cells]
+        if self.pv:
+            text.append(format_pv(self.pv))
         return "\n".join(text)
 
 
 def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner: Any = None, config: Any = None,
-            seed: int = 0, title: str = "") -> Explanation:
-    """Each action's one-step ``G`` split into risk and ambiguity per modality, with the root values of one
-    search from ``belief`` (default: ``D``) by ``planner`` (or an :class:`~torchact.search.ActPlanner` with
-    ``config``; neither: no search)."""
+            seed: int = 0, title: str = "", result: Any = None) -> Explanation:
+    """Each action's one-step ``G`` split into risk and ambiguity per modality, with the root values and the
+    principal variation of one search from ``belief`` (default: ``D``) by ``planner`` (or an
+    :class:`~torchact.search.ActPlanner` with ``config``; neither: no search). ``result``: a search already
+    made from ``belief`` (e.g. an episode's own decision), used instead of planning again."""
     belief = model.initial_belief() if belief is None else belief
     risk, amb = one_step_terms(model, belief)
     q = policy = None
@@ -122,8 +130,13 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
     if planner is None and config is not None:
         from .search import ActPlanner
         planner = ActPlanner(model, config)
-    if planner is not None:
-        res = planner.plan(belief, generator=torch.Generator().manual_seed(int(seed)))
+    pv: list = []
+    if planner is not None or result is not None:
+        res = result if result is not None else planner.plan(belief, generator=torch.Generator().manual_seed(int(seed)))
+        try:
+            pv = principal_variation(res.tree, model)
+        except TypeError:  # a planner without a tree of ours
+            pv = []
         q = None if getattr(res, "q", None) is None else res.q.detach().to(torch.float64)
         policy = res.policy.detach().to(torch.float64)
         cfg = getattr(planner, "config", config)
@@ -132,7 +145,129 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
             settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
                         "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}
     return Explanation(list(model.actions), [m.name for m in model.modalities], risk, amb, q, policy, settings,
-                       title)
+                       title, pv)
+
+
+# --------------------------------------------------------------------------------------------------
+# the principal variation: the plan the tree holds
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class PVStep:
+    """One step of the principal variation: the best action at a node and the most likely outcome after it.
+
+    q: the action's value at the node (``Q(b, a)`` of the sophisticated search; the child's path-integrated
+    ``G`` in the paper's, lower is better); G1: its one-step ``G`` (the sophisticated search's edge; the
+    node's own ``G`` in the paper's); outcome: the most likely outcome's label per observed modality and
+    ``p`` its probability ``P(o | b, a)`` (``None``/1 in the paper's tree, which does not branch on outcomes);
+    belief: the most probable state of each factor at the node reached, with its probability.
+    """
+
+    depth: int
+    action: str
+    q: float
+    G1: float
+    visits: float
+    outcome: Optional[dict] = None
+    p: float = 1.0
+    belief: dict = field(default_factory=dict)
+
+
+def _belief_summary(model: GenerativeModel, belief: Belief) -> dict:
+    marg = model.marginals(belief) if hasattr(model, "marginals") else belief.dense(model.sizes)
+    factors = model.parts.factors if hasattr(model, "parts") else model.factors
+    out = {}
+    for f, m in zip(factors, marg):
+        s = int(torch.argmax(m[0]))
+        out[f.name] = ((f.labels[s] if f.labels else str(s)), float(m[0, s]))
+    return out
+
+
+def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 50) -> list[PVStep]:
+    """The tree's most likely action-outcome path from the root: at each node the expanded action of least
+    value (the search's greedy choice), then that action's most probable outcome child (the sophisticated
+    search's AND-OR tree) or its one child (the paper's tree), until a node with nothing expanded.
+    ``model`` is the model the search ran on (it names actions, outcomes and states)."""
+    from .efe import observed_modalities
+    from .tree import ROOT, UNVISITED, AndOrTree, Tree
+
+    out: list[PVStep] = []
+    if isinstance(tree, AndOrTree):
+        obs = observed_modalities(model)
+        node = ROOT
+        while len(out) < max_steps:
+            edges = tree.edge[node]
+            edges = edges[edges != UNVISITED]
+            if edges.numel() == 0:
+                break
+            e = int(edges[torch.argmin(tree.Q[edges])])
+            start, n = int(tree.child_start[e]), int(tree.n_child[e])
+            if n == 0:
+                out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+                                  float(tree.G1[e]), float(tree.e_visits[e])))
+                break
+            child = start + int(torch.argmax(tree.prob[start:start + n]))
+            o = tree.outcome[child].tolist()
+            names = {}
+            for k, m in enumerate(obs):
+                lab = model.modalities[m].labels
+                names[model.modalities[m].name] = lab[o[k]] if lab else str(o[k])
+            out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+                              float(tree.G1[e]), float(tree.e_visits[e]), names, float(tree.prob[child]),
+                              _belief_summary(model, tree.read_beliefs(torch.tensor([child])))))
+            node = child
+        return out
+    if isinstance(tree, Tree):
+        node = ROOT
+        G = tree.G
+        while len(out) < max_steps:
+            ch = tree.children[node]
+            ch = ch[ch != UNVISITED]
+            if ch.numel() == 0:
+                break
+            c = int(ch[torch.argmin(G[ch])])
+            out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.action[c])], float(G[c]),
+                              float(tree.G_node[c]), float(tree.visits[c]),
+                              belief=_belief_summary(model, tree.read_beliefs(torch.tensor([c])))))
+            node = c
+        return out
+    raise TypeError(f"principal_variation: no principal variation for a {type(tree).__name__} tree")
+
+
+def format_pv(pv: Sequence[PVStep]) -> str:
+    """The principal variation, one line per step: ``depth action Q=.. G1=.. -> outcome (p) | belief``."""
+    if not pv:
+        return "principal variation: (the root has no expanded action)"
+    lines = [f"principal variation ({len(pv)} steps; Q lower is better):"]
+    for s in pv:
+        o = "" if s.outcome is None else " -> " + ", ".join(f"{k}={v}" for k, v in s.outcome.items()) + \
+            f" (p {s.p:.3f})"
+        b = "; ".join(f"{k}={v} {p:.2f}" for k, (v, p) in s.belief.items())
+        lines.append(f"  {s.depth:>2} {s.action}  Q={s.q:.4f} G1={s.G1:.4f} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
+    return "\n".join(lines)
+
+
+def flat_root_q(q: Optional[torch.Tensor], rel: float = FLAT_Q_REL) -> bool:
+    """Whether every expanded root value lies within ``rel`` (relative) of the others (two or more of them):
+    the search sees no difference between the actions (e.g. a tree too shallow to reach any preference)."""
+    if q is None:
+        return False
+    v = q[~torch.isnan(q)].to(torch.float64)
+    if v.numel() < 2:
+        return False
+    spread = float(v.max() - v.min())
+    return spread <= rel * max(float(v.abs().max()), 1e-12)
+
+
+def flat_q_warning(t: int, res: Any) -> Optional[str]:
+    """The one-line warning for a decision whose root values are all the same (:func:`flat_root_q`), or None."""
+    q = getattr(res, "q", None)
+    if not flat_root_q(q):
+        return None
+    v = q[~torch.isnan(q)]
+    st = getattr(res, "stats", {}) or {}
+    return (f"warning: step {t}: every root Q lies within {FLAT_Q_REL:g} relative of the others "
+            f"(Q ~ {float(v.mean()):.4g}, tree depth {int(st.get('max_depth', 0))}, {int(st.get('simulations', 0))} "
+            f"simulations): the search sees no difference between the actions; raise --sims or the horizon")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -142,23 +277,63 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if "-h" in argv or "--help" in argv:
-        print("python -m torchact.explain PROBLEM [flags]: each action's one-step G split into risk and ambiguity "
-              "per modality, next to the root values of one search from the first decision's belief. It takes "
-              "the flags of python -m torchact.run (--seed picks the episode; the other episode and output flags are ignored):\n")
+        print("python -m torchact.explain PROBLEM [--step N] [flags]: each action's one-step G split into risk and "
+              "ambiguity per modality, next to the root values and the principal variation of the search at "
+              "decision N (default 0, the first) of the seeded episode. It takes the flags of python -m "
+              "torchact.run (--seed picks the episode; the other episode and output flags are ignored):\n")
+    argv, step = _step_flag(argv)
     parser, args = parse_args(argv)
     parser.prog = "python -m torchact.explain"
     try:
         built = build(args)
         prob = built.problem
-        _, belief = first_belief(prob.env, prob.model, args.seed)  # the agent's first belief
-        ex = explain(prob.model, belief, planner=built.planner, seed=args.seed,
-                     title=f"{args.problem} ({prob.model.describe()}), first decision of seed {args.seed}")
+        if step is None:
+            _, belief = first_belief(prob.env, prob.model, args.seed)  # the agent's first belief
+            res, what = None, "first decision"
+        else:
+            belief, res = decision_at(built, args.seed, step)
+            what = f"decision {step}"
+        ex = explain(prob.model, belief, planner=built.planner, seed=args.seed, result=res,
+                     title=f"{args.problem} ({prob.model.describe()}), {what} of seed {args.seed}")
         if not ex.settings:
             ex.settings = {"search": built.config.search, "simulations": built.config.simulations}
     except (ValueError, TypeError, ImportError, OSError) as e:
         parser.error(str(e) or type(e).__name__)
     print(ex)
     return 0
+
+
+def _step_flag(argv: list) -> tuple[list, Optional[int]]:
+    """``--step N`` (or ``--step=N``) taken out of ``argv``: ``(rest, N or None)``; a bad N exits 2."""
+    for k, a in enumerate(argv):
+        if a == "--step" or a.startswith("--step="):
+            text = a.split("=", 1)[1] if "=" in a else (argv[k + 1] if k + 1 < len(argv) else "")
+            rest = argv[:k] + argv[k + (1 if "=" in a else 2):]
+            if not text.isdigit():
+                print(f"python -m torchact.explain: error: --step needs a decision number N >= 0, got {text!r}",
+                      file=sys.stderr)
+                raise SystemExit(2)
+            return rest, int(text)
+    return argv, None
+
+
+def decision_at(built: Any, seed: int, step: int) -> tuple[Belief, Any]:
+    """The belief and the search result of decision ``step`` of the seeded episode ``seed`` (the same episode
+    as ``python -m torchact.run ... --seed SEED``); ``ValueError`` when the episode ends before it."""
+    from .agent import run_episode
+
+    got: dict = {}
+
+    def keep(t, res, belief):
+        if t == step:
+            got["at"] = (belief, res)
+
+    prob = built.problem
+    rec = run_episode(prob.env, prob.model, built.planner, seed=seed, max_steps=step + 1, on_decision=keep)
+    if "at" not in got:
+        raise ValueError(f"--step {step}: the episode of seed {seed} ends after {rec.steps} decisions "
+                         f"(0 .. {rec.steps - 1})")
+    return got["at"]
 
 
 if __name__ == "__main__":

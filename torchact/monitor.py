@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import torch
 
@@ -38,10 +38,17 @@ def run_name(problem: str, tag: str, seed: int, t: Optional[float] = None) -> st
     return f"{safe(problem)}__{safe(tag)}__{seed}__{int(time.time() if t is None else t)}"
 
 
-def decision_stats(res: Any, *, images: Optional[dict] = None) -> dict[str, Any]:
+def tag_name(name: str) -> str:
+    """An action name as a TensorBoard tag part (``/`` and spaces would nest or split the tag)."""
+    return "".join(c if c.isalnum() or c in "-_.:" else "_" for c in str(name)) or "_"
+
+
+def decision_stats(res: Any, *, images: Optional[dict] = None, actions: Optional[Sequence[str]] = None
+                   ) -> dict[str, Any]:
     """The numbers logged for one decision, from a planner's result (``.policy``, ``.stats``, ``.tree``).
 
     ``visits`` is ``[U]``: the visit count of the root's child per action (0 where not expanded).
+    ``actions``: the model's action names (TensorBoard's ``search/root_q/<name>`` tags), kept as ``actions``.
     """
     st = res.stats
     p = res.policy.to(torch.float64)
@@ -64,6 +71,8 @@ def decision_stats(res: Any, *, images: Optional[dict] = None) -> dict[str, Any]
     for k in ("tree_edges", "outcomes_per_edge", "dropped_mass"):  # the sophisticated search's own
         if k in st:
             d[k] = float(st[k])
+    if actions is not None:
+        d["actions"] = list(actions)
     if images:
         d["images"] = images
     return d
@@ -108,9 +117,10 @@ class RunLogger:
                   "outcomes_per_edge", "dropped_mass"):
             if k in d:
                 w.add_scalar(f"search/{k}", d[k], step)
+        names = d.get("actions")
         for a, qa in enumerate(d.get("q") or []):
             if qa is not None:
-                w.add_scalar(f"search/root_q/{a}", qa, step)
+                w.add_scalar(f"search/root_q/{tag_name(names[a]) if names else a}", qa, step)
         sec = max(d["seconds"], 1e-9)
         w.add_scalar("perf/simulations_per_s", d["simulations"] / sec, step)
         w.add_scalar("perf/evaluations_per_s", d["evaluations"] / sec, step)

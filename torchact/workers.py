@@ -78,11 +78,37 @@ def build(config: RunConfig) -> Built:
 
 
 def decision_hooks(config: RunConfig, built: Built, episode: int) -> list[Callable]:
-    """Extra ``on_decision(t, result, belief)`` callbacks for one episode (none by default)."""
+    """Extra ``on_decision(t, result, belief)`` callbacks for one episode: the flat-root-Q warning (the first
+    such decision of the episode, on stderr, unless ``--quiet``), ``--verbose``'s principal variation (stdout)
+    and ``--plot-tree``'s picture."""
+    import sys
+
+    from .explain import flat_q_warning, format_pv, principal_variation
+
+    hooks: list[Callable] = []
+    model = built.problem.model
+    if not config.quiet:
+        warned = []
+
+        def warn_flat(t, res, belief):
+            if not warned:
+                msg = flat_q_warning(t, res)
+                if msg is not None:
+                    warned.append(t)
+                    print(f"episode {episode}: {msg}", file=sys.stderr)
+        hooks.append(warn_flat)
+    if config.verbose:
+        def show_pv(t, res, belief):
+            try:
+                pv = format_pv(principal_variation(res.tree, model))
+            except TypeError as e:  # a planner whose tree has no principal variation here
+                pv = str(e)
+            print(f"episode {episode} step {t}: {model.actions[res.action]}\n{pv}", flush=True)
+        hooks.append(show_pv)
     if config.plot_tree:  # --plot-tree: overwrite the picture after every decision
         from .viz import LastTreePlot
-        return [LastTreePlot(config.plot_tree, built.problem.model, built.config, autosave=True)]
-    return []
+        hooks.append(LastTreePlot(config.plot_tree, model, built.config, autosave=True))
+    return hooks
 
 
 def run_one(config: RunConfig, built: Built, episode: int, *,
@@ -105,7 +131,7 @@ def run_one(config: RunConfig, built: Built, episode: int, *,
                 pics = {"root_belief": belief_image(built.problem.model, belief)}
                 if isinstance(res.tree, Tree):  # pictures draw the paper search's tree
                     pics["tree"] = tree_image(res.tree)
-            stats(decision_stats(res, images=pics))
+            stats(decision_stats(res, images=pics, actions=built.problem.model.actions))
         calls.append(log_decision)
 
     def on_decision(t, res, belief):

@@ -1,0 +1,121 @@
+"""See the plan (issue 25 item 5): the principal variation in explain (--step N) and --verbose runs, the
+flat-root-Q warning, action names in TensorBoard tags, tree pictures of the sophisticated search."""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from torchact.agent import first_belief
+from torchact.explain import flat_root_q, format_pv, one_step_terms, principal_variation
+from torchact.flags import config_from_argv
+from torchact.workers import build
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class _Out:
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def _cli(module, *args):
+    """``python -m MODULE ARGS`` in this process (a subprocess per call made the file take minutes)."""
+    import contextlib
+    import importlib
+    import io
+
+    main = importlib.import_module(module).main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main([*args, "--threads", "1"])
+        except SystemExit as e:
+            rc = e.code
+    return _Out(rc, out.getvalue(), err.getvalue())
+
+
+def tmaze_first_decision(search):
+    built = build(config_from_argv(["tmaze", "--search", search]))
+    model = built.problem.model
+    _, belief = first_belief(built.problem.env, model, 0)
+    res = built.planner.plan(belief, generator=torch.Generator().manual_seed(0))
+    return model, belief, res
+
+
+def test_pv_on_the_tmaze_matches_the_closed_form():
+    """Sophisticated search, first decision: the cue, then either cue (P = 1/2, the context prior), then the
+    cued arm, whose reward outcome has P = reward_prob = 0.9; each step's G1 is the one-step G of eq. (8)."""
+    model, belief, res = tmaze_first_decision("sophisticated")
+    pv = principal_variation(res.tree, model)
+    assert [s.action for s in pv] == ["go-cue", "go-left"]
+    assert pv[0].outcome == {"outcome": "cue:cue-left"} and pv[0].p == pytest.approx(0.5, abs=1e-12)
+    assert pv[1].outcome == {"outcome": "left:reward"} and pv[1].p == pytest.approx(0.9, abs=1e-12)
+    risk, amb = one_step_terms(model, belief)
+    assert pv[0].G1 == pytest.approx(float((risk + amb).sum(1)[3]), abs=1e-9)
+    assert pv[0].q == pytest.approx(float(res.q.min()), abs=1e-12) and pv[0].q == float(res.q[3])
+    assert pv[1].belief["state"] == ("left/left", pytest.approx(1.0))
+    text = format_pv(pv)
+    assert "go-cue" in text and "cue:cue-left (p 0.500)" in text and "left:reward (p 0.900)" in text
+
+
+def test_pv_of_the_paper_tree_follows_the_least_G_child():
+    model, _, res = tmaze_first_decision("paper")
+    pv = principal_variation(res.tree, model)
+    tree = res.tree
+    assert pv and pv[0].action == model.actions[int(torch.argmin(res.q.nan_to_num(float("inf"))))]
+    G = tree.G
+    node = 0
+    for s in pv:  # every step is the least-G expanded child of the step before
+        ch = [int(c) for c in tree.children[node] if int(c) >= 0]
+        best = min(ch, key=lambda c: float(G[c]))
+        assert model.actions[int(tree.action[best])] == s.action and s.q == float(G[best])
+        node = best
+    assert all(int(c) < 0 for c in tree.children[node])
+
+
+def test_flat_root_q():
+    assert flat_root_q(torch.tensor([35.0, 35.01, 35.02, float("nan")]))
+    assert not flat_root_q(torch.tensor([35.0, 35.1]))
+    assert not flat_root_q(torch.tensor([1.0, float("nan")]))         # one value: nothing to compare
+    assert flat_root_q(torch.tensor([0.0, 0.0]))
+    assert not flat_root_q(None)
+
+
+def test_explain_step_n_is_the_episode_decision():
+    r = _cli("torchact.explain", "tmaze", "--search", "sophisticated", "--step", "1", "--seed", "0")
+    assert r.returncode == 0, r.stderr
+    assert "decision 1 of seed 0" in r.stdout and "principal variation" in r.stdout
+    # decision 1 of seed 0: the agent is at the cue, context left (the run's own episode), so the plan is go-left
+    assert "0 go-left" in r.stdout and "left:reward (p 0.900)" in r.stdout
+    run = _cli("torchact.run", "tmaze", "--search", "sophisticated", "--seed", "0", "--verbose")
+    assert run.returncode == 0 and "episode 0 step 1: go-left" in run.stdout
+    bad = _cli("torchact.explain", "tmaze", "--step", "9")
+    assert bad.returncode == 2 and "--step 9: the episode of seed 0 ends after 2 decisions" in bad.stderr
+    bad = _cli("torchact.explain", "tmaze", "--step", "x")
+    assert bad.returncode == 2 and "error: --step needs a decision number" in bad.stderr
+
+
+def test_flat_q_warning_is_one_line_per_episode():
+    r = _cli("torchact.run", "key-door", "--problem-module", "examples/key_door.py", "--sims", "8", "--max-steps", "3")
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "every root Q lies within 0.001 relative" in ln]
+    assert len(lines) == 1 and lines[0].startswith("episode 0: warning: step ")
+    quiet = _cli("torchact.run", "key-door", "--problem-module", "examples/key_door.py", "--sims", "8",
+                 "--max-steps", "3", "--quiet")
+    assert "warning" not in quiet.stderr
+
+
+def test_tensorboard_root_q_tags_carry_action_names(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    r = _cli("torchact.run", "tmaze", "--search", "sophisticated", "--logdir", str(tmp_path), "--quiet")
+    assert r.returncode == 0, r.stderr
+    (run,) = list(tmp_path.iterdir())
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"search/root_q/go-cue", "search/root_q/go-left"} <= tags
+    assert not any(t.startswith("search/root_q/") and t[-1].isdigit() for t in tags)
