@@ -50,6 +50,7 @@ def test_python_blocks_run(tutorial_dir, capsys):
     assert "['go-hint', 'go-right'] [[0, 0], [2, 0], [0, 1]] [0.0, 1.0] {'context': 'right-better'}" in out
     assert "go-hint   2.8735      0.4055           0.3251        2.1429             0.0000    2.8735" in out
     assert "factor 'phase' lies on its absorbing states ['over']" in out
+    assert "P(key in c1) after the failed pick-up: mean-field 0.500, joint 0.000" in out  # section 10
     assert os.path.getsize("runs/tree.png") > 0 and os.path.getsize("runs/hint_first.png") > 0
     assert any(f.startswith("events.out.tfevents") for f in os.listdir("runs/tb/hint-bandit__custom"))
 
@@ -99,6 +100,8 @@ def test_shell_blocks_run(tutorial_dir, capsys):
             _run_line(ln)
     out = capsys.readouterr().out
     assert "--hint-accuracy HINT_ACCURACY" in out  # the plugin's option in NAME --help
+    assert "belief mean-field (one marginal per factor" in out and "principal variation (" in out  # section 10
+    assert "decision 1 of seed 0" in out
     recs = [json.loads(x) for x in open("runs/hb.jsonl")]
     assert [r["episode"] for r in recs] == [0, 1, 2, 3]          # --workers 2 ran all four
     assert all(len(r["observations"]) == r["steps"] + 1 for r in recs)

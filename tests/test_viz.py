@@ -110,3 +110,21 @@ def test_cli_plot_tree_refuses_the_sophisticated_tree(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["tmaze", "--search", "sophisticated", "--sims", "4", "--plot-tree", str(tmp_path / "x.png"), "--quiet"])
     assert "--search paper" in capsys.readouterr().err
+
+
+def test_big_tree_keeps_labels_on_its_most_reached_nodes(big):
+    """Above 40 drawn nodes the 40 nodes the plan most likely reaches keep their action names (issue 25)."""
+    from matplotlib.figure import Figure
+    from torchact.viz import LABELS_SHOWN, draw_tree
+
+    model, res = big
+    tree = res.tree
+    ax = Figure().add_subplot(1, 1, 1)
+    draw_tree(ax, tree, action_labels=model.actions, colorbar=False)
+    reach = tree.reach_probabilities(tree.branch_probabilities())
+    drawn = select_nodes(tree, reach, max_depth=4, max_nodes=200)
+    assert len(drawn) > LABELS_SHOWN
+    texts = [t.get_text() for t in ax.texts if t.get_text() in model.actions]
+    assert len(texts) == LABELS_SHOWN
+    best = max((v for v in drawn if v != 0), key=lambda v: float(reach[v]))
+    assert model.actions[int(tree.action[best])] in texts

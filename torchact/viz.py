@@ -28,6 +28,10 @@ __all__ = ["select_nodes", "tree_layout", "draw_tree", "plot_tree", "save_tree",
            "require_matplotlib"]
 
 
+#: Drawn nodes that get an action label by default (beyond it, the most reached ones keep theirs).
+LABELS_SHOWN = 40
+
+
 def require_matplotlib():
     """Import matplotlib (its object API and the Agg canvas) or fail with how to install it."""
     try:
@@ -103,7 +107,9 @@ def draw_tree(ax: Any, tree: Tree, *, action_labels: Optional[Sequence[str]] = N
     rule / gamma / kappa: branch probabilities (:meth:`~torchact.tree.Tree.branch_probabilities`); an edge's
         width is ``0.3 + max_width * p``.
     color: ``"G"`` (path-integrated, ``G_sum / N``) or ``"G_node"`` (the node's own EFE, undiscounted).
-    labels: write the action under each node (default: when at most 40 nodes are drawn).
+    labels: write the action under each node; default: under every node when at most :data:`LABELS_SHOWN` (40)
+        are drawn, else under the 40 nodes the plan most likely reaches (``reach_probabilities``), so a big
+        tree keeps the names along its likely paths.
     """
     require_matplotlib()
     if color not in ("G", "G_node"):
@@ -144,11 +150,14 @@ def draw_tree(ax: Any, tree: Tree, *, action_labels: Optional[Sequence[str]] = N
         if mask.any():
             sc = ax.scatter(xs[mask], ys[mask], c=vals[mask], cmap=cmap, vmin=lo, vmax=hi, s=60, marker=marker,
                             edgecolors="k", linewidths=0.5, zorder=2)
-    if labels is None:
-        labels = len(nodes) <= 40
+    labelled = set(nodes)
+    if labels is None:  # every node up to LABELS_SHOWN drawn nodes, beyond them the LABELS_SHOWN most reached
+        labels = True
+        if len(nodes) > LABELS_SHOWN:
+            labelled = set(sorted(nodes, key=lambda v: -float(reach[v]))[:LABELS_SHOWN + 1])
     if labels:
         for v in nodes:
-            if v != ROOT:
+            if v != ROOT and v in labelled:
                 ax.annotate(names[int(tree.action[v])], pos[v], xytext=(0, -9), textcoords="offset points",
                             ha="center", va="top", fontsize=6, zorder=3)
     dmax = int(tree.depth[:n].max())
