@@ -15,11 +15,11 @@ PACKAGES = ("torchact", "problems", "train")
 #: ``*`` is a package and everything in it. The core is every layer below ``problems``.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("format", ("torchact.version", "torchact.model", "torchact.reward", "torchact.types", "torchact.pomdp_file",
-                "torchact.pymdp_io")),
+                "torchact.pymdp_io", "torchact.joint")),
     ("efe", ("torchact.efe",)),
     ("search", ("torchact.action_selection", "torchact.tree", "torchact.evaluators", "torchact.search_base",
                 "torchact.paper_search", "torchact.sophisticated", "torchact.search", "torchact.amortised")),
-    ("agent", ("torchact.agent", "torchact.explain")),
+    ("agent", ("torchact.agent", "torchact.explain", "torchact.plan")),
     ("planners", ("torchact.planners", "torchact.uct", "torchact.pomcp")),
     ("problems", ("problems*",)),
     ("run", ("torchact.config", "torchact.flags", "torchact.results", "torchact.workers", "torchact.run",

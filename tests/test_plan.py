@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from torchact.agent import first_belief
-from torchact.explain import flat_root_q, format_pv, one_step_terms, principal_variation
+from torchact.explain import one_step_terms
+from torchact.plan import flat_root_q, format_pv, principal_variation
 from torchact.flags import config_from_argv
 from torchact.workers import build
 

@@ -105,11 +105,35 @@ def test_cli_plot_tree(tmp_path):
         main(["tmaze", "--search", "paper", "--sims", "4", "--plot-tree", str(tmp_path / "cli.nope"), "--quiet"])
 
 
-def test_cli_plot_tree_refuses_the_sophisticated_tree(tmp_path, capsys):
+def test_cli_plot_tree_draws_the_sophisticated_and_pomcp_trees(tmp_path):
+    """--plot-tree draws the sophisticated search's AND-OR tree and POMCP's history tree (issue 25)."""
     from torchact.run import main
-    with pytest.raises(SystemExit):
-        main(["tmaze", "--search", "sophisticated", "--sims", "4", "--plot-tree", str(tmp_path / "x.png"), "--quiet"])
-    assert "--search paper" in capsys.readouterr().err
+    for name, extra in (("soph", ["--search", "sophisticated", "--sims", "16"]),
+                        ("pomcp", ["--planner", "pomcp", "--sims", "100"])):
+        out = tmp_path / f"{name}.png"
+        assert main(["tmaze", *extra, "--plot-tree", str(out), "--quiet"]) == 0
+        data = out.read_bytes()
+        assert data[:4] == b"\x89PNG" and len(data) > 20000
+
+
+def test_and_or_picture_shows_outcome_probabilities():
+    """The T-maze's first sophisticated tree: the cue's two outcomes at 1/2 each, the cued arm's reward at 0.9,
+    written on the edges; action nodes named and the value's direction on the colour bar."""
+    from matplotlib.figure import Figure
+    from torchact.viz import and_or_graph, draw_and_or
+
+    model = problems.make("tmaze").model
+    res = search(model, model.initial_belief(), config=SearchConfig(search="sophisticated", simulations=16),
+                 generator=torch.Generator().manual_seed(0))
+    g = and_or_graph(res.tree)
+    cue = [e for e, d in g["edges"].items() if d["action"] == 3 and g["depth"][int(res.tree.e_node[e])] == 0]
+    assert [round(p, 12) for _, p in g["edges"][cue[0]]["children"]] == [0.5, 0.5]
+    fig = Figure()
+    ax = fig.add_subplot(1, 1, 1)
+    draw_and_or(ax, res.tree, action_labels=model.actions)
+    texts = [t.get_text() for t in ax.texts]
+    assert "go-cue" in texts and "0.50" in texts and "0.90" in texts
+    assert fig.axes[-1].get_ylabel() == "Q (nats, lower is better)"
 
 
 def test_big_tree_keeps_labels_on_its_most_reached_nodes(big):

@@ -323,8 +323,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             from .viz import LastTreePlot
             LastTreePlot(config.plot_tree)
             _check_writable(config.plot_tree, "--plot-tree")
-            if built.config.search != "paper":
-                raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
         first_belief(built.problem.env, built.problem.model, config.seed)  # a terminal start: an error, not 0 steps
     except (ValueError, TypeError, ImportError, OSError) as e:  # ModelError, ConfigError, CheckpointError too
         parser.error(str(e) or type(e).__name__)

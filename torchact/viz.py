@@ -12,7 +12,9 @@ change), so this module costs nothing to import and works without a display.
 Entry points: :func:`plot_tree` (a ``matplotlib.figure.Figure``), :func:`draw_tree` (into a given axes),
 :func:`save_tree` (a PNG/PDF/SVG file), :func:`tree_image` (an RGB ``uint8`` array ``[H, W, 3]`` for
 TensorBoard's ``add_image(tag, img, dataformats="HWC")``) and :class:`LastTreePlot` (the CLI's
-``--plot-tree FILE.png``).
+``--plot-tree FILE.png``). The sophisticated search's AND-OR tree and POMCP's history tree are drawn by
+:func:`draw_and_or` (the same entry points dispatch to it): belief nodes, action nodes coloured by value,
+outcome probabilities on the edges.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import torch
 from .tree import ROOT, Tree
 
 __all__ = ["select_nodes", "tree_layout", "draw_tree", "plot_tree", "save_tree", "tree_image", "LastTreePlot",
-           "require_matplotlib"]
+           "require_matplotlib", "and_or_graph", "draw_and_or"]
 
 
 #: Drawn nodes that get an action label by default (beyond it, the most reached ones keep theirs).
@@ -112,6 +114,9 @@ def draw_tree(ax: Any, tree: Tree, *, action_labels: Optional[Sequence[str]] = N
         tree keeps the names along its likely paths.
     """
     require_matplotlib()
+    if not isinstance(tree, Tree):  # the sophisticated search's AND-OR tree, POMCP's history tree
+        return draw_and_or(ax, tree, action_labels=action_labels, gamma=gamma, title=title, colorbar=colorbar,
+                           max_depth=3 if max_depth == 4 else max_depth, max_nodes=max_nodes)
     if color not in ("G", "G_node"):
         raise ValueError(f"color must be 'G' or 'G_node', got {color!r}")
     if tree.num_nodes < 1:
@@ -263,3 +268,160 @@ class LastTreePlot:
         kw = dict(self.kw)
         kw["title"] = kw.get("title") or f"last decision (step {t + 1}): {act}"
         return save_tree(res.tree, self.path, **kw)
+
+
+# --------------------------------------------------------------------------------------------------
+# AND-OR trees: the sophisticated search's (torchact.tree.AndOrTree) and POMCP's (torchact.pomcp.POMCPTree)
+# --------------------------------------------------------------------------------------------------
+def and_or_graph(tree: Any, *, gamma: float = 1.0) -> dict:
+    """The tree as a plain AND-OR graph, for :func:`draw_and_or`: ``or_children[v] = [edge, ...]`` (action
+    nodes under belief/history ``v``), per edge ``action``, ``value`` and ``share`` (the chance of taking
+    it at its node: ``softmax(-gamma Q)`` for the sophisticated search, visit share for POMCP) and
+    ``children = [(node, p)]`` with ``p`` the outcome probability ``P(o | b, a)`` (sophisticated) or the
+    share of the action's visits that went to that observation (POMCP); ``value_name`` says what the values
+    are and which way is better."""
+    from .tree import UNVISITED, AndOrTree
+
+    out: dict = {"or_children": {}, "edges": {}, "depth": {}}
+    if isinstance(tree, AndOrTree):
+        n = tree.num_nodes
+        out["value_name"] = "Q (nats, lower is better)"
+        for v in range(n):
+            out["depth"][v] = int(tree.depth[v])
+            es = [int(e) for e in tree.edge[v].tolist() if e != UNVISITED]
+            out["or_children"][v] = es
+            if not es:
+                continue
+            share = torch.softmax(-gamma * tree.Q[es], 0).tolist()
+            for e, s in zip(es, share):
+                start, k = int(tree.child_start[e]), int(tree.n_child[e])
+                out["edges"][e] = {"action": int(tree.e_action[e]), "value": float(tree.Q[e]), "share": s,
+                                   "children": [(c, float(tree.prob[c])) for c in range(start, start + k)]}
+        return out
+    if hasattr(tree, "aN") and hasattr(tree, "hN"):  # POMCP's history tree
+        U = tree.num_actions
+        out["value_name"] = "V (return, higher is better)"
+        kids: dict = {}
+        for (anode, _key), h in tree.children.items():
+            kids.setdefault(anode, []).append(h)
+        for v in range(tree.num_nodes):
+            out["depth"][v] = int(tree.depth[v])
+            es = [v * U + a for a in range(U) if tree.aN[v * U + a] > 0]
+            out["or_children"][v] = es
+            tot = sum(tree.aN[e] for e in es) or 1
+            for e in es:
+                ch = sorted(kids.get(e, []))
+                out["edges"][e] = {"action": e % U, "value": float(tree.aV[e]), "share": tree.aN[e] / tot,
+                                   "children": [(h, tree.hN[h] / max(tree.aN[e], 1)) for h in ch]}
+        return out
+    raise TypeError(f"no AND-OR picture for a {type(tree).__name__}")
+
+
+def draw_and_or(ax: Any, tree: Any, *, action_labels: Optional[Sequence[str]] = None, gamma: float = 1.0,
+                max_depth: Optional[int] = 3, max_nodes: Optional[int] = 120, cmap: str = "viridis_r",
+                title: Optional[str] = None, colorbar: bool = True, **_: Any) -> Any:
+    """Draw an AND-OR tree (:func:`and_or_graph`) into ``ax``: belief/history nodes as circles, action nodes
+    as squares coloured by their value and labelled with the action, the edge into an action as wide as its
+    share at the node, and each outcome edge labelled with its probability. The drawn part is the
+    ``max_nodes`` belief nodes most likely reached (product of shares and outcome probabilities) down to
+    ``max_depth`` decisions. Other keywords (``rule``, ``kappa``: the paper tree's) are ignored."""
+    require_matplotlib()
+    g = and_or_graph(tree, gamma=gamma)
+    if not g["or_children"]:
+        raise ValueError("the tree is empty")
+    U = max([e["action"] for e in g["edges"].values()] + [0]) + 1
+    names = list(action_labels) if action_labels is not None else [f"u{u}" for u in range(U)]
+    reach = {ROOT: 1.0}
+    order = [ROOT]
+    frontier = [ROOT]
+    while frontier:  # breadth first; children are never more likely than their parents
+        nxt = []
+        for v in frontier:
+            if max_depth is not None and g["depth"][v] >= max_depth:
+                continue
+            for e in g["or_children"].get(v, []):
+                ed = g["edges"][e]
+                for c, p in ed["children"]:
+                    reach[c] = reach[v] * ed["share"] * p
+                    nxt.append(c)
+        order += nxt
+        frontier = nxt
+    keep = set(sorted(order, key=lambda v: (-reach[v], g["depth"][v], v))[:max_nodes or len(order)])
+    keep.add(ROOT)
+    pos_or: dict = {}
+    pos_and: dict = {}
+    next_x = [0.0]
+
+    def place(v: int) -> float:
+        xs = []
+        for e in g["or_children"].get(v, []):
+            ch = [c for c, _ in g["edges"][e]["children"] if c in keep]
+            if v in keep and (max_depth is None or g["depth"][v] < max_depth):
+                cx = [place(c) for c in ch]
+                if cx:
+                    x = (cx[0] + cx[-1]) / 2
+                else:
+                    x = next_x[0]
+                    next_x[0] += 1.0
+                pos_and[e] = (x, -2.0 * g["depth"][v] - 1)
+                xs.append(x)
+        if xs:
+            x = (xs[0] + xs[-1]) / 2
+        else:
+            x = next_x[0]
+            next_x[0] += 1.0
+        pos_or[v] = (x, -2.0 * g["depth"][v])
+        return x
+
+    place(ROOT)
+    from matplotlib.collections import LineCollection
+
+    segs, widths, texts = [], [], []
+    for v, pv in pos_or.items():
+        for e in g["or_children"].get(v, []):
+            if e not in pos_and:
+                continue
+            ed = g["edges"][e]
+            segs.append([pv, pos_and[e]])
+            widths.append(0.3 + 4.0 * ed["share"])
+            for c, p in ed["children"]:
+                if c in pos_or:
+                    segs.append([pos_and[e], pos_or[c]])
+                    widths.append(0.5)
+                    mid = ((pos_and[e][0] + pos_or[c][0]) / 2, (pos_and[e][1] + pos_or[c][1]) / 2)
+                    texts.append((mid, f"{p:.2f}"))
+    if segs:
+        ax.add_collection(LineCollection(segs, linewidths=widths, colors="0.4", zorder=1))
+    es = list(pos_and)
+    vals = np.array([g["edges"][e]["value"] for e in es]) if es else np.zeros(0)
+    if "higher" in g["value_name"] and cmap.endswith("_r"):  # the good end keeps its colour (yellow)
+        cmap = cmap[:-2]
+    sc = None
+    if es:
+        sc = ax.scatter([pos_and[e][0] for e in es], [pos_and[e][1] for e in es], c=vals, cmap=cmap, marker="s",
+                        s=40, edgecolors="k", linewidths=0.5, zorder=2)
+    ax.scatter([p[0] for p in pos_or.values()], [p[1] for p in pos_or.values()], c="white", marker="o", s=30,
+               edgecolors="k", linewidths=0.6, zorder=2)
+    labelled = set(sorted(es, key=lambda e: -g["edges"][e]["share"])[:LABELS_SHOWN]) if len(es) > LABELS_SHOWN \
+        else set(es)
+    for e in es:
+        if e in labelled:
+            ax.annotate(names[g["edges"][e]["action"]], pos_and[e], xytext=(6, 0), textcoords="offset points",
+                        ha="left", va="center", fontsize=6, zorder=3)
+    for xy, t in texts[:4 * LABELS_SHOWN]:
+        ax.annotate(t, xy, ha="center", va="center", fontsize=5, color="0.2", zorder=3,
+                    bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.8})
+    info = f"{len(pos_or)}/{len(g['or_children'])} belief nodes, {len(es)} action nodes"
+    ax.set_title(f"{title}\n{info}" if title else info, fontsize=8)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    xs = [p[0] for p in pos_or.values()]
+    ax.set_xlim(min(xs) - 0.8, max(xs) + 0.8)
+    ax.set_ylim(min(p[1] for p in pos_or.values()) - 0.6, 0.5)
+    for s in ("top", "right", "bottom", "left"):
+        ax.spines[s].set_visible(False)
+    if colorbar and sc is not None:
+        cb = ax.figure.colorbar(sc, ax=ax, fraction=0.05, pad=0.02)
+        cb.set_label(g["value_name"], fontsize=6)
+        cb.ax.tick_params(labelsize=6)
+    return sc

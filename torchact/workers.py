@@ -27,6 +27,7 @@ from .agent import run_episode
 from .config import RunConfig, check_search_budget
 from .evaluators import make_evaluator
 from .joint import choose_belief, joint_model
+from .plan import flat_q_warning, format_pv, principal_variation
 from .planners import make_planner, reports_progress
 from .results import no_sigint
 from .search import SearchConfig
@@ -83,7 +84,6 @@ def decision_hooks(config: RunConfig, built: Built, episode: int) -> list[Callab
     and ``--plot-tree``'s picture."""
     import sys
 
-    from .explain import flat_q_warning, format_pv, principal_variation
 
     hooks: list[Callable] = []
     model = built.problem.model

@@ -1,0 +1,140 @@
+"""The plan a search tree holds, in words: the principal variation (the most likely action-outcome path
+from the root, with Q and beliefs) and the warning for a decision whose root values are all the same.
+
+Read by ``python -m torchact.explain`` (the PV of any decision, ``--step N``), by ``--verbose`` runs and by the
+run layer's per-decision hooks (:func:`torchact.workers.decision_hooks`). Works on both AcT trees
+(:class:`~torchact.tree.Tree`, :class:`~torchact.tree.AndOrTree`) and on a model rewritten by
+:func:`torchact.joint.joint_model` (its beliefs shown per original factor).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence
+
+import torch
+
+from .model import Belief, GenerativeModel
+
+__all__ = ["PVStep", "principal_variation", "format_pv", "flat_root_q", "flat_q_warning", "FLAT_Q_REL"]
+
+#: Root values closer than this (relative to their magnitude) are "the same" to :func:`flat_root_q`.
+FLAT_Q_REL = 1e-3
+
+
+@dataclass
+class PVStep:
+    """One step of the principal variation: the best action at a node and the most likely outcome after it.
+
+    q: the action's value at the node (``Q(b, a)`` of the sophisticated search; the child's path-integrated
+    ``G`` in the paper's, lower is better); G1: its one-step ``G`` (the sophisticated search's edge; the
+    node's own ``G`` in the paper's); outcome: the most likely outcome's label per observed modality and
+    ``p`` its probability ``P(o | b, a)`` (``None``/1 in the paper's tree, which does not branch on outcomes);
+    belief: the most probable state of each factor at the node reached, with its probability.
+    """
+
+    depth: int
+    action: str
+    q: float
+    G1: float
+    visits: float
+    outcome: Optional[dict] = None
+    p: float = 1.0
+    belief: dict = field(default_factory=dict)
+
+
+def _belief_summary(model: GenerativeModel, belief: Belief) -> dict:
+    marg = model.marginals(belief) if hasattr(model, "marginals") else belief.dense(model.sizes)
+    factors = model.parts.factors if hasattr(model, "parts") else model.factors
+    out = {}
+    for f, m in zip(factors, marg):
+        s = int(torch.argmax(m[0]))
+        out[f.name] = ((f.labels[s] if f.labels else str(s)), float(m[0, s]))
+    return out
+
+
+def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 50) -> list[PVStep]:
+    """The tree's most likely action-outcome path from the root: at each node the expanded action of least
+    value (the search's greedy choice), then that action's most probable outcome child (the sophisticated
+    search's AND-OR tree) or its one child (the paper's tree), until a node with nothing expanded.
+    ``model`` is the model the search ran on (it names actions, outcomes and states)."""
+    from .efe import observed_modalities
+    from .tree import ROOT, UNVISITED, AndOrTree, Tree
+
+    out: list[PVStep] = []
+    if isinstance(tree, AndOrTree):
+        obs = observed_modalities(model)
+        node = ROOT
+        while len(out) < max_steps:
+            edges = tree.edge[node]
+            edges = edges[edges != UNVISITED]
+            if edges.numel() == 0:
+                break
+            e = int(edges[torch.argmin(tree.Q[edges])])
+            start, n = int(tree.child_start[e]), int(tree.n_child[e])
+            if n == 0:
+                out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+                                  float(tree.G1[e]), float(tree.e_visits[e])))
+                break
+            child = start + int(torch.argmax(tree.prob[start:start + n]))
+            o = tree.outcome[child].tolist()
+            names = {}
+            for k, m in enumerate(obs):
+                lab = model.modalities[m].labels
+                names[model.modalities[m].name] = lab[o[k]] if lab else str(o[k])
+            out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+                              float(tree.G1[e]), float(tree.e_visits[e]), names, float(tree.prob[child]),
+                              _belief_summary(model, tree.read_beliefs(torch.tensor([child])))))
+            node = child
+        return out
+    if isinstance(tree, Tree):
+        node = ROOT
+        G = tree.G
+        while len(out) < max_steps:
+            ch = tree.children[node]
+            ch = ch[ch != UNVISITED]
+            if ch.numel() == 0:
+                break
+            c = int(ch[torch.argmin(G[ch])])
+            out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.action[c])], float(G[c]),
+                              float(tree.G_node[c]), float(tree.visits[c]),
+                              belief=_belief_summary(model, tree.read_beliefs(torch.tensor([c])))))
+            node = c
+        return out
+    raise TypeError(f"principal_variation: no principal variation for a {type(tree).__name__} tree")
+
+
+def format_pv(pv: Sequence[PVStep]) -> str:
+    """The principal variation, one line per step: ``depth action Q=.. G1=.. -> outcome (p) | belief``."""
+    if not pv:
+        return "principal variation: (the root has no expanded action)"
+    lines = [f"principal variation ({len(pv)} steps; Q lower is better):"]
+    for s in pv:
+        o = "" if s.outcome is None else " -> " + ", ".join(f"{k}={v}" for k, v in s.outcome.items()) + \
+            f" (p {s.p:.3f})"
+        b = "; ".join(f"{k}={v} {p:.2f}" for k, (v, p) in s.belief.items())
+        lines.append(f"  {s.depth:>2} {s.action}  Q={s.q:.4f} G1={s.G1:.4f} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
+    return "\n".join(lines)
+
+
+def flat_root_q(q: Optional[torch.Tensor], rel: float = FLAT_Q_REL) -> bool:
+    """Whether every expanded root value lies within ``rel`` (relative) of the others (two or more of them):
+    the search sees no difference between the actions (e.g. a tree too shallow to reach any preference)."""
+    if q is None:
+        return False
+    v = q[~torch.isnan(q)].to(torch.float64)
+    if v.numel() < 2:
+        return False
+    spread = float(v.max() - v.min())
+    return spread <= rel * max(float(v.abs().max()), 1e-12)
+
+
+def flat_q_warning(t: int, res: Any) -> Optional[str]:
+    """The one-line warning for a decision whose root values are all the same (:func:`flat_root_q`), or None."""
+    q = getattr(res, "q", None)
+    if not flat_root_q(q):
+        return None
+    v = q[~torch.isnan(q)]
+    st = getattr(res, "stats", {}) or {}
+    return (f"warning: step {t}: every root Q lies within {FLAT_Q_REL:g} relative of the others "
+            f"(Q ~ {float(v.mean()):.4g}, tree depth {int(st.get('max_depth', 0))}, {int(st.get('simulations', 0))} "
+            f"simulations): the search sees no difference between the actions; raise --sims or the horizon")
