@@ -93,10 +93,10 @@ def key_door():
 
 
 def failed_pick_up(model):
-    """Key in c3: step right to c1 (a dark glimpse), pick up (a glint, by chance), the hand stays empty."""
-    b = perceive(model, model.initial_belief(), None, [0, 0, 0])
-    b = perceive(model, b, 1, [1, 2, 0])
-    return perceive(model, b, 2, [1, 1, 0])
+    """Key in c3: step right to c1, pick up, the hand stays empty (observations: [cell, holding])."""
+    b = perceive(model, model.initial_belief(), None, [0, 0])
+    b = perceive(model, b, 1, [1, 0])
+    return perceive(model, b, 2, [1, 0])
 
 
 def test_key_door_failed_pick_up():
@@ -105,7 +105,7 @@ def test_key_door_failed_pick_up():
     p_joint = float(jm.marginals(failed_pick_up(jm))[1][0, 0])
     p_mf = float(failed_pick_up(m).dense(m.sizes)[1][0, 0])
     assert p_joint == 0.0                                  # exact: the key cannot have been in c1
-    assert p_mf == pytest.approx(0.5, abs=1e-9)            # mean-field: dark then glint, 0.2*0.8 / (2*0.2*0.8)
+    assert p_mf == pytest.approx(0.5, abs=1e-9)            # mean-field: "hand" reads only "holding", key stays 1/2
 
 
 def test_key_door_absorbing_and_reward_carried():

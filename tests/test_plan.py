@@ -98,14 +98,32 @@ def test_explain_step_n_is_the_episode_decision():
     assert bad.returncode == 2 and "error: --step needs a decision number" in bad.stderr
 
 
-def test_flat_q_warning_is_one_line_per_episode():
-    r = _cli("torchact.run", "key-door", "--problem-module", "examples/key_door.py", "--sims", "8", "--max-steps", "3")
-    assert r.returncode == 0, r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if "every root Q lies within 0.001 relative" in ln]
-    assert len(lines) == 1 and lines[0].startswith("episode 0: warning: step ")
-    quiet = _cli("torchact.run", "key-door", "--problem-module", "examples/key_door.py", "--sims", "8",
-                 "--max-steps", "3", "--quiet")
-    assert "warning" not in quiet.stderr
+def test_flat_q_warning_is_one_line_per_episode(capsys):
+    """Two actions with the same B and A: the search sees no difference, and the run layer's hook says so once
+    per episode (and not under --quiet)."""
+    import numpy as np
+    from types import SimpleNamespace
+
+    from torchact import GenerativeModel, SearchConfig, search
+    from torchact.plan import flat_q_warning
+    from torchact.workers import Built, decision_hooks
+
+    model = GenerativeModel.from_dense(A=[np.full((2, 2), 0.5)], B=np.stack([np.eye(2)] * 2), C=[[0.0, 1.0]],
+                                       D=[0.5, 0.5], actions=["a", "b"])
+    cfg = SearchConfig(search="sophisticated", simulations=20)
+    res = search(model, model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
+    assert float(res.q[0]) == pytest.approx(float(res.q[1]), rel=1e-12)
+    msg = flat_q_warning(3, res)
+    assert msg.startswith("warning: step 3: every root Q lies within 0.001 relative of the others")
+    built = Built(SimpleNamespace(model=model), cfg, None, None, 5)
+    for quiet, want in ((False, 1), (True, 0)):
+        hooks = decision_hooks(config_from_argv(["tmaze"] + (["--quiet"] if quiet else [])), built, 0)
+        for t in range(3):
+            for h in hooks:
+                h(t, res, None)
+        err = capsys.readouterr().err
+        assert err.count("every root Q lies within") == want
+        assert want == 0 or err.startswith("episode 0: warning: step 0:")
 
 
 def test_tensorboard_root_q_tags_carry_action_names(tmp_path):

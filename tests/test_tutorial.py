@@ -50,7 +50,7 @@ def test_python_blocks_run(tutorial_dir, capsys):
     assert "['go-hint', 'go-right'] [[0, 0], [2, 0], [0, 1]] [0.0, 1.0] {'context': 'right-better'}" in out
     assert "go-hint   2.8735      0.4055           0.3251        2.1429             0.0000    2.8735" in out
     assert "factor 'phase' lies on its absorbing states ['over']" in out
-    assert "P(key in c1) after the failed pick-up: mean-field 0.500, joint 0.000" in out  # section 10
+    assert "P(key at 1) after the failed pick-up: mean-field 0.500, joint 0.000" in out  # section 10
     assert os.path.getsize("runs/tree.png") > 0 and os.path.getsize("runs/hint_first.png") > 0
     assert any(f.startswith("events.out.tfevents") for f in os.listdir("runs/tb/hint-bandit__custom"))
 
