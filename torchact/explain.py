@@ -27,6 +27,7 @@ import torch
 
 from .efe import modality_terms, propagate
 from .model import Belief, GenerativeModel
+from .plan import format_pv, principal_variation
 
 __all__ = ["Explanation", "explain", "one_step_terms", "main"]
 
@@ -62,6 +63,7 @@ class Explanation:
     policy: Optional[torch.Tensor] = None
     settings: dict = field(default_factory=dict)
     title: str = ""
+    pv: list = field(default_factory=list)
 
     @property
     def G(self) -> torch.Tensor:
@@ -95,14 +97,17 @@ class Explanation:
         if self.settings:
             text.append("search: " + ", ".join(f"{k}={v}" for k, v in self.settings.items()))
         text += [line(heads), line(["-" * w for w in width])] + [line(c) for c in cells]
+        if self.pv:
+            text.append(format_pv(self.pv))
         return "\n".join(text)
 
 
 def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner: Any = None, config: Any = None,
-            seed: int = 0, title: str = "") -> Explanation:
-    """Each action's one-step ``G`` split into risk and ambiguity per modality, with the root values of one
-    search from ``belief`` (default: ``D``) by ``planner`` (or an :class:`~torchact.search.ActPlanner` with
-    ``config``; neither: no search)."""
+            seed: int = 0, title: str = "", result: Any = None) -> Explanation:
+    """Each action's one-step ``G`` split into risk and ambiguity per modality, with the root values and the
+    principal variation of one search from ``belief`` (default: ``D``) by ``planner`` (or an
+    :class:`~torchact.search.ActPlanner` with ``config``; neither: no search). ``result``: a search already
+    made from ``belief`` (e.g. an episode's own decision), used instead of planning again."""
     belief = model.initial_belief() if belief is None else belief
     risk, amb = one_step_terms(model, belief)
     q = policy = None
@@ -110,8 +115,13 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
     if planner is None and config is not None:
         from .search import ActPlanner
         planner = ActPlanner(model, config)
-    if planner is not None:
-        res = planner.plan(belief, generator=torch.Generator().manual_seed(int(seed)))
+    pv: list = []
+    if planner is not None or result is not None:
+        res = result if result is not None else planner.plan(belief, generator=torch.Generator().manual_seed(int(seed)))
+        try:
+            pv = principal_variation(res.tree, model)
+        except TypeError:  # a planner without a tree of ours
+            pv = []
         q = None if getattr(res, "q", None) is None else res.q.detach().to(torch.float64)
         policy = res.policy.detach().to(torch.float64)
         cfg = getattr(planner, "config", config)
@@ -120,7 +130,7 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
             settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
                         "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}
     return Explanation(list(model.actions), [m.name for m in model.modalities], risk, amb, q, policy, settings,
-                       title)
+                       title, pv)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -130,23 +140,63 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if "-h" in argv or "--help" in argv:
-        print("python -m torchact.explain PROBLEM [flags]: each action's one-step G split into risk and ambiguity "
-              "per modality, next to the root values of one search from the first decision's belief. It takes "
-              "the flags of python -m torchact.run (--seed picks the episode; the other episode and output flags are ignored):\n")
+        print("python -m torchact.explain PROBLEM [--step N] [flags]: each action's one-step G split into risk and "
+              "ambiguity per modality, next to the root values and the principal variation of the search at "
+              "decision N (default 0, the first) of the seeded episode. It takes the flags of python -m "
+              "torchact.run (--seed picks the episode; the other episode and output flags are ignored):\n")
+    argv, step = _step_flag(argv)
     parser, args = parse_args(argv)
     parser.prog = "python -m torchact.explain"
     try:
         built = build(args)
         prob = built.problem
-        _, belief = first_belief(prob.env, prob.model, args.seed)  # the agent's first belief
-        ex = explain(prob.model, belief, planner=built.planner, seed=args.seed,
-                     title=f"{args.problem} ({prob.model.describe()}), first decision of seed {args.seed}")
+        if step is None:
+            _, belief = first_belief(prob.env, prob.model, args.seed)  # the agent's first belief
+            res, what = None, "first decision"
+        else:
+            belief, res = decision_at(built, args.seed, step)
+            what = f"decision {step}"
+        ex = explain(prob.model, belief, planner=built.planner, seed=args.seed, result=res,
+                     title=f"{args.problem} ({prob.model.describe()}), {what} of seed {args.seed}")
         if not ex.settings:
             ex.settings = {"search": built.config.search, "simulations": built.config.simulations}
     except (ValueError, TypeError, ImportError, OSError) as e:
         parser.error(str(e) or type(e).__name__)
     print(ex)
     return 0
+
+
+def _step_flag(argv: list) -> tuple[list, Optional[int]]:
+    """``--step N`` (or ``--step=N``) taken out of ``argv``: ``(rest, N or None)``; a bad N exits 2."""
+    for k, a in enumerate(argv):
+        if a == "--step" or a.startswith("--step="):
+            text = a.split("=", 1)[1] if "=" in a else (argv[k + 1] if k + 1 < len(argv) else "")
+            rest = argv[:k] + argv[k + (1 if "=" in a else 2):]
+            if not text.isdigit():
+                print(f"python -m torchact.explain: error: --step needs a decision number N >= 0, got {text!r}",
+                      file=sys.stderr)
+                raise SystemExit(2)
+            return rest, int(text)
+    return argv, None
+
+
+def decision_at(built: Any, seed: int, step: int) -> tuple[Belief, Any]:
+    """The belief and the search result of decision ``step`` of the seeded episode ``seed`` (the same episode
+    as ``python -m torchact.run ... --seed SEED``); ``ValueError`` when the episode ends before it."""
+    from .agent import run_episode
+
+    got: dict = {}
+
+    def keep(t, res, belief):
+        if t == step:
+            got["at"] = (belief, res)
+
+    prob = built.problem
+    rec = run_episode(prob.env, prob.model, built.planner, seed=seed, max_steps=step + 1, on_decision=keep)
+    if "at" not in got:
+        raise ValueError(f"--step {step}: the episode of seed {seed} ends after {rec.steps} decisions "
+                         f"(0 .. {rec.steps - 1})")
+    return got["at"]
 
 
 if __name__ == "__main__":

@@ -85,6 +85,7 @@ def resolved_config(config: RunConfig, built: Built, argv: Sequence[str]) -> dic
         "search": built.config.to_dict(),
         "seed": config.seed,
         "max_steps": built.max_steps,
+        "belief": built.belief,
         "episodes": config.episodes,
         "workers": config.workers,
         "threads": config.threads,
@@ -197,6 +198,9 @@ class Runner:
             if a.demo:
                 print("demo: T-maze with a greedy AcT agent (see --help for options)")
             print(f"{built.problem.model.describe()}")
+            if len(built.problem.model.sizes) > 1 or built.belief == "joint":
+                print(f"belief {built.belief}" + (" (exact: one factor over the joint states)" if built.belief == "joint"
+                      else " (one marginal per factor, eq. 4)"))
             w = (f"threads {torch.get_num_threads()}" if a.workers == 1 else
                  f"workers {a.workers} x threads {threads_per_worker(a, a.workers)}")
             print(planner_line(a, built, w))
@@ -330,8 +334,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             from .viz import LastTreePlot
             LastTreePlot(config.plot_tree)
             _check_writable(config.plot_tree, "--plot-tree")
-            if built.config.search != "paper":
-                raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
         first_belief(built.problem.env, built.problem.model, config.seed)  # a terminal start: an error, not 0 steps
     except (ValueError, TypeError, ImportError, OSError) as e:  # ModelError, ConfigError, CheckpointError too
         parser.error(str(e) or type(e).__name__)

@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -25,6 +26,8 @@ import problems as problem_registry
 from .agent import run_episode
 from .config import RunConfig, check_search_budget
 from .evaluators import make_evaluator
+from .joint import choose_belief, joint_model
+from .plan import flat_q_warning, format_pv, principal_variation
 from .planners import make_planner, reports_progress
 from .results import no_sigint
 from .search import SearchConfig
@@ -37,7 +40,8 @@ __all__ = ["Built", "build", "decision_hooks", "run_one", "episode_task", "threa
 @dataclass
 class Built:
     """What a run plans with (built from the config by :func:`build`). ``progress``: whether the planner
-    declares that its ``plan`` takes ``progress=`` (:func:`torchact.planners.reports_progress`)."""
+    declares that its ``plan`` takes ``progress=`` (:func:`torchact.planners.reports_progress`). ``belief``:
+    ``"joint"`` when the problem's model was rewritten over its joint states (:mod:`torchact.joint`)."""
 
     problem: Any
     config: SearchConfig
@@ -45,6 +49,7 @@ class Built:
     planner: Any
     max_steps: int
     progress: bool = False
+    belief: str = "mean-field"
 
 
 def build(config: RunConfig) -> Built:
@@ -56,6 +61,12 @@ def build(config: RunConfig) -> Built:
     if config.problem_module:  # a spawned worker has not seen the parent's --problem-module import
         problem_registry.load_problem_module(config.problem_module)
     problem = problem_registry.make(config.problem, **config.problem_options)
+    belief = choose_belief(problem.model, config.belief, prefer=problem.belief)
+    if belief == "joint":  # --belief joint: perception and the search on the exact joint belief
+        if problem.prior is not None:
+            raise ValueError(f"--belief joint: problem {config.problem!r}'s heuristic prior reads the factorised "
+                             f"belief; use --belief mean-field, or drop the heuristic")
+        problem = dataclasses.replace(problem, model=joint_model(problem.model))
     search = config.search.resolve(problem.defaults)
     check_search_budget(problem.model, search)  # depth from delta/eps, batch, nodes: before any allocation
     evaluator = make_evaluator(config.evaluator, problem)
@@ -64,15 +75,40 @@ def build(config: RunConfig) -> Built:
         check(search)
     planner = make_planner(config.planner, problem, search, evaluator)
     return Built(problem, search, evaluator, planner, config.max_steps or problem.max_steps,
-                 reports_progress(config.planner, planner))
+                 reports_progress(config.planner, planner), belief)
 
 
 def decision_hooks(config: RunConfig, built: Built, episode: int) -> list[Callable]:
-    """Extra ``on_decision(t, result, belief)`` callbacks for one episode (none by default)."""
+    """Extra ``on_decision(t, result, belief)`` callbacks for one episode: the flat-root-Q warning (the first
+    such decision of the episode, on stderr, unless ``--quiet``), ``--verbose``'s principal variation (stdout)
+    and ``--plot-tree``'s picture."""
+    import sys
+
+
+    hooks: list[Callable] = []
+    model = built.problem.model
+    if not config.quiet:
+        warned = []
+
+        def warn_flat(t, res, belief):
+            if not warned:
+                msg = flat_q_warning(t, res)
+                if msg is not None:
+                    warned.append(t)
+                    print(f"episode {episode}: {msg}", file=sys.stderr)
+        hooks.append(warn_flat)
+    if config.verbose:
+        def show_pv(t, res, belief):
+            try:
+                pv = format_pv(principal_variation(res.tree, model))
+            except TypeError as e:  # a planner whose tree has no principal variation here
+                pv = str(e)
+            print(f"episode {episode} step {t}: {model.actions[res.action]}\n{pv}", flush=True)
+        hooks.append(show_pv)
     if config.plot_tree:  # --plot-tree: overwrite the picture after every decision
         from .viz import LastTreePlot
-        return [LastTreePlot(config.plot_tree, built.problem.model, built.config, autosave=True)]
-    return []
+        hooks.append(LastTreePlot(config.plot_tree, model, built.config, autosave=True))
+    return hooks
 
 
 def run_one(config: RunConfig, built: Built, episode: int, *,
@@ -95,7 +131,7 @@ def run_one(config: RunConfig, built: Built, episode: int, *,
                 pics = {"root_belief": belief_image(built.problem.model, belief)}
                 if isinstance(res.tree, Tree):  # pictures draw the paper search's tree
                     pics["tree"] = tree_image(res.tree)
-            stats(decision_stats(res, images=pics))
+            stats(decision_stats(res, images=pics, actions=built.problem.model.actions))
         calls.append(log_decision)
 
     def on_decision(t, res, belief):
