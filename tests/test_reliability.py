@@ -215,22 +215,33 @@ def usage_error_sweep(fn, argv, capsys) -> str:
     return err
 
 
-def test_workers_under_sigint_print_the_summary_and_keep_whole_episodes(tmp_path):
+def test_workers_under_sigint_print_the_summary_and_keep_whole_episodes(tmp_path, capsys):
+    """Ctrl-C with workers, and a second run on the file while the first holds it (issue 24). No sleep and no
+    timeout: the run's own episode lines on stdout are the readiness signal (issue 24 item 7)."""
     out = tmp_path / "r.jsonl"
-    cmd = [sys.executable, "-m", "torchact.run", *FAST, "--episodes", "5000", "--workers", "2", "--threads", "1",
-           "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "torchact.run", "tmaze", "--sims", "8", "--episodes", "5000", "--workers", "2",
+           "--threads", "1", "--out", str(out)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1",
+           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # its own process group: Ctrl-C reaches every worker too
     try:
-        t0 = time.time()
-        while time.time() - t0 < 90 and not (out.exists() and out.read_text().count("\n") >= 2):
-            time.sleep(0.05)
+        seen = 0
+        for line in proc.stdout:  # one line per episode written: ready once two are in the file
+            seen += line.startswith("episode ")
+            if seen >= 2:
+                break
+        assert seen >= 2, proc.stderr.read()
+        # a second writer while the first holds the file: one line naming the holder, the file untouched
+        msg = usage_error([*FAST, "--episodes", "5000", "--out", str(out), "--resume"], capsys)
+        assert f"is being written by process {proc.pid}" in msg, msg
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
-        stdout, stderr = proc.communicate(timeout=60)
+        rest, stderr = proc.communicate()
+        stdout = line + rest
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     assert proc.returncode == 130 and "Traceback" not in stderr, stderr
     recs = _lines(out)
     assert f"summary: {len(recs)} episodes" in stdout
@@ -272,8 +283,7 @@ def _pomdp(tmp_path, text) -> str:
     (["pomdp", "--reward-scale", "1e5"], "C[reward]: value -1e+07 at index 0 exceeds"),
     (["--delta", "0.999999999"], "d_max=916290758"),
     (["--delta", "0.9999999"], "selection noise per iteration"),
-    (["--batch", "100000000"], "batch K=100000000"),
-    (["--sims", str(10**9)], "the search tree would hold 1000000065 nodes"),
+    (["--batch", "100000000", "--sims", "100000000"], "batch K=100000000"),
     (["rocksample", "--n", "30", "--k", "14", "--layout", "random"], "14745600 joint states"),
     (["rocksample", "--n", "100", "--k", "14", "--layout", "random"], "163840000 joint states"),
     (["rocksample", "--n", "3", "--k", "100000", "--layout", "random", "--model", "factorised"], "9 * 2^100000"),

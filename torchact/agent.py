@@ -36,6 +36,8 @@ class EpisodeRecord:
     seconds: list[float] = field(default_factory=list)
     done: bool = False
     info: dict = field(default_factory=dict)
+    dropped_mass: Optional[float] = None  # sophisticated search: the most outcome mass an edge dropped
+    memory_stops: int = 0  # decisions whose search stopped at the tree's memory budget
     discount: float = 1.0
 
     @property
@@ -65,6 +67,8 @@ class EpisodeRecord:
             "rewards": list(self.rewards),
             "observations": [list(o) for o in self.observations],
             "done": self.done,
+            **({"dropped_mass": self.dropped_mass} if self.dropped_mass is not None else {}),
+            **({"memory_stops": self.memory_stops} if self.memory_stops else {}),
             **self.info,
         }
 
@@ -137,6 +141,10 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
         rec.rewards.append(float(step.reward))
         rec.simulations.append(int(res.stats.get("simulations", 0)))
         rec.evaluations.append(int(res.stats.get("evaluations", 0)))
+        if res.stats.get("dropped_mass") is not None:
+            rec.dropped_mass = max(rec.dropped_mass or 0.0, float(res.stats["dropped_mass"]))
+        if res.stats.get("stopped") is not None:
+            rec.memory_stops += 1
         rec.seconds.append(dt)
         rec.observations.append(_plain(step.observation))
         if step.done:

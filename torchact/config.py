@@ -500,6 +500,10 @@ def check_out_path(path: str, *, resume: bool, overwrite: bool) -> None:
     parent = os.path.dirname(os.path.abspath(path))
     if os.path.exists(parent) and not os.path.isdir(parent):
         raise ResultsError(f"--out {path}: {parent} is not a directory")
+    side = sidecar_path(path)
+    if not os.path.exists(path) and os.path.exists(side) and not overwrite:
+        raise ResultsError(f"--out {path} is new, but {side} exists (a resolved config without its results "
+                           f"file, not this run's); move it away, or add --overwrite to replace it")
 
 
 def sidecar_path(out: str) -> str:
@@ -575,48 +579,56 @@ def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
-
 # ---------------------------------------------------------------------------------------------------
 # memory budget of one search (checked before anything is allocated)
 # ---------------------------------------------------------------------------------------------------
-def _budget_from_env(default: int) -> int:
-    raw = os.environ.get("TORCHACT_SEARCH_MEMORY", "").strip()
-    if not raw:
-        return default
-    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}.get(raw[-1].upper(), 1)
+def _budget_from_env() -> int:
+    from .search_base import search_memory_budget
+
     try:
-        v = float(raw[:-1] if mult > 1 else raw) * mult
-    except ValueError:
-        raise ConfigError(f"TORCHACT_SEARCH_MEMORY={raw!r}: expected bytes, e.g. 8G or 500M") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise ConfigError(f"TORCHACT_SEARCH_MEMORY={raw!r}: must be a positive size")
-    return int(v)
+        return search_memory_budget()
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
-#: Default memory budget of one search (tree + per-iteration buffers); ``TORCHACT_SEARCH_MEMORY=8G`` raises it.
+#: The per-iteration buffers (the selection noise) of one search may take this much, or the tree's budget
+#: where ``TORCHACT_SEARCH_MEMORY`` sets a larger one. The tree itself grows with use up to its own budget
+#: (:func:`torchact.search_base.search_memory_budget`) and stops the search there.
 SEARCH_MEMORY_BUDGET = 2 * 2**30
 
 
 def search_memory(model: Any, config: Any) -> dict[str, int]:
-    """An estimate, in bytes, of what one AcT search allocates before it can grow (torchact.search):
+    """An estimate, in bytes, of what one AcT search must allocate in its first iteration (torchact.search):
 
-    ``noise``: the per-iteration Gumbel draws ``[d_max + 2, K, U]`` float64 at their peak, three arrays of
-    that size (the uniform draw and the temporaries of ``-log(-log u)``; measured on the T-maze at
-    delta = 0.999999: +1.49 GB of peak memory for a 0.47 GB array, 3.2x); ``tree``: the preallocated
-    tree, ``(simulations or 4096) + 1 + K U`` nodes, each with 9 int64/float64 fields, a bool, the
-    ``[U]`` children and prior rows and its belief (``S_f`` numbers per dense factor, a pair per sparse one).
+    ``noise``: the per-iteration Gumbel draws ``[d_max + 2, k, U]`` float64 (``k = min(K, simulations)``) at
+    their peak, three arrays of that size (the uniform draw and the temporaries of ``-log(-log u)``;
+    measured on the T-maze at delta = 0.999999: +1.49 GB of peak memory for a 0.47 GB array, 3.2x);
+    ``tree``: the first iteration's tree, ``1 + k U`` nodes of ``per_node`` real bytes (9 int64/float64
+    fields, a bool, the ``[U]`` children and prior rows and the belief: ``S_f`` numbers per dense factor,
+    an (index, value) pair per slot of a sparse one, as many slots as the initial belief's support);
+    ``outcomes``: the sophisticated search's enumeration of the root's ``U`` edges' outcomes from the model's
+    ``D`` (:func:`torchact.search_base.outcome_space`). The tree grows past this with use, up to its budget.
     Also returns the sizes it used (``depth``, ``batch``, ``nodes``).
     """
     U = int(model.num_actions)
     K = int(config.batch)
+    k = min(K, int(config.simulations)) if config.simulations is not None else K
     depth = int(config.max_depth)
-    nodes = int(config.simulations if config.simulations is not None else 4096) + 1 + K * U
+    nodes = 1 + k * U
     item = torch_itemsize(model.dtype)
-    belief = sum(int(S) * item if dense else 16 for S, dense in zip(model.sizes, model.dense))
+    belief = 0
+    for f, (S, dense) in enumerate(zip(model.sizes, model.dense)):
+        belief += int(S) * item if dense else int((model.D[f] > 0).sum()) * (item + 8)
     per_node = 9 * 8 + 1 + 16 * U + belief
-    array = (depth + 2) * K * U * 8
-    return {"noise": 3 * array, "noise_array": array, "tree": nodes * per_node, "depth": depth, "batch": K,
-            "nodes": nodes, "per_node": per_node}
+    array = (depth + 2) * k * U * 8
+    out = {"noise": 3 * array, "noise_array": array, "tree": nodes * per_node, "depth": depth, "batch": k,
+           "nodes": nodes, "per_node": per_node, "outcomes": 0}
+    if getattr(config, "search", "paper") == "sophisticated":  # the root's U edges, from the model's D
+        from .search_base import outcome_space
+
+        sp = outcome_space(model, model.initial_belief())
+        out.update(outcomes=sp["bytes"] * U, outcome_count=sp["outcomes"], outcome_width=sp["width"])
+    return out
 
 
 def torch_itemsize(dtype: Any) -> int:
@@ -626,29 +638,38 @@ def torch_itemsize(dtype: Any) -> int:
 
 
 def check_search_budget(model: Any, config: Any, budget: Optional[int] = None) -> dict[str, int]:
-    """Raise ``ValueError`` naming the sizes when :func:`search_memory` exceeds ``budget`` bytes
-    (default :data:`SEARCH_MEMORY_BUDGET`, or ``TORCHACT_SEARCH_MEMORY``); returns the estimate.
+    """Raise ``ValueError`` naming the sizes when the first iteration of a search (:func:`search_memory`)
+    cannot fit: its noise in :data:`SEARCH_MEMORY_BUDGET` (or the tree's budget where larger), its tree and
+    one edge's outcome enumeration in the tree's budget (``budget``, default ``TORCHACT_SEARCH_MEMORY`` or
+    :func:`torchact.search_base.search_memory_budget`'s default); returns the estimate.
 
     The depth ``d_max = ceil(ln eps / ln delta)`` grows without bound as delta -> 1 (delta = 0.999999999 gives
-    d_max ~ 9e8), the batch K and the simulation budget scale the tree: each is checked here, before the
-    search allocates, so a bad flag is an error message instead of a MemoryError minutes later.
+    d_max ~ 9e8), the batch K scales the noise and the first iteration: each is checked here, before the
+    search allocates, so a bad flag is an error message instead of a MemoryError minutes later. The
+    simulation budget is not: the tree grows with use and stops the search at its budget.
     """
-    budget = _budget_from_env(SEARCH_MEMORY_BUDGET) if budget is None else int(budget)
+    budget = _budget_from_env() if budget is None else int(budget)
+    noise_budget = max(budget, SEARCH_MEMORY_BUDGET)
     try:
         est = search_memory(model, config)
     except OverflowError:  # d_max beyond an int
         raise ValueError(f"delta={config.delta}, epsilon={config.epsilon}: the depth limit ceil(ln eps / ln delta) "
                          f"is too large to represent; lower --delta or raise --epsilon") from None
     gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
-    if est["noise"] > budget:
+    if est["noise"] > noise_budget:
         raise ValueError(f"the search would draw {gib(est['noise_array'])} of selection noise per iteration "
                          f"([d_max + 2, K, U] float64 with depth limit d_max={est['depth']} from delta={config.delta}, "
                          f"epsilon={config.epsilon}; batch K={est['batch']}; U={model.num_actions} actions), "
-                         f"{gib(est['noise'])} at its peak, more than the budget of {gib(budget)}; lower --delta, raise "
-                         f"--epsilon or lower --batch (or raise the budget with TORCHACT_SEARCH_MEMORY=8G)")
-    if est["tree"] + est["noise"] > budget:
-        raise ValueError(f"the search tree would hold {est['nodes']} nodes of {est['per_node']} bytes "
-                         f"({gib(est['tree'])}; simulations + 1 + batch K={est['batch']} x U={model.num_actions}), more "
-                         f"than the budget of {gib(budget)}; lower --sims or --batch (or raise the budget with "
+                         f"{gib(est['noise'])} at its peak, more than the budget of {gib(noise_budget)}; lower --delta, "
+                         f"raise --epsilon or lower --batch (or raise the budget with TORCHACT_SEARCH_MEMORY=8G)")
+    if est["tree"] > budget:
+        raise ValueError(f"the search's first iteration would hold {est['nodes']} nodes of {est['per_node']} bytes "
+                         f"({gib(est['tree'])}; 1 + batch K={est['batch']} x U={model.num_actions}), more "
+                         f"than the tree's budget of {gib(budget)}; lower --batch (or raise the budget with "
                          f"TORCHACT_SEARCH_MEMORY=8G)")
+    if est["outcomes"] > budget:
+        raise ValueError(f"the sophisticated search would enumerate up to {est['outcome_count']} outcomes x "
+                         f"{est['outcome_width']} belief entries per edge for the root's {model.num_actions} edges "
+                         f"({gib(est['outcomes'])}), more than the search's memory budget of {gib(budget)}; use "
+                         f"--search paper (no outcome branching), or raise the budget with TORCHACT_SEARCH_MEMORY=8G")
     return est

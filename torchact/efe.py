@@ -346,6 +346,27 @@ class OutcomeBranches:
     dropped: torch.Tensor
 
 
+def kept_by_mass(P_o: torch.Tensor, row: torch.Tensor, M: int, threshold: float) -> torch.Tensor:
+    """Which outcomes an edge keeps: its outcomes in descending ``P(o | b, a)`` (ties in outcome order), each
+    kept while the mass kept before it is below ``1 - threshold`` of the edge's total, so the kept mass is
+    ``>= 1 - threshold`` and the most probable outcome is always kept (issue 24: a threshold on each outcome
+    dropped 99.9 % of a near-uniform modality's mass). ``P_o`` ``[R]`` with the edge ``row`` ``[R]`` of each."""
+    if not P_o.numel():
+        return torch.zeros(0, dtype=torch.bool)
+    o1 = torch.argsort(-P_o, stable=True)
+    order = o1[torch.argsort(row[o1], stable=True)]                      # by edge, then descending P
+    p, r = P_o[order], row[order]
+    total = torch.zeros(M, dtype=P_o.dtype).index_add_(0, row, P_o)
+    excl = torch.cumsum(p, 0) - p                                        # mass before each, over all edges
+    first = torch.ones_like(r, dtype=torch.bool)
+    first[1:] = r[1:] != r[:-1]
+    seg = torch.cummax(torch.where(first, torch.arange(r.numel()), 0), 0).values   # the edge's first entry
+    before = excl - excl[seg]                                            # the edge's mass before it (0 at the first)
+    keep = torch.zeros_like(P_o, dtype=torch.bool)
+    keep[order] = before < (1.0 - threshold) * total[r]
+    return keep
+
+
 def observed_modalities(model: GenerativeModel) -> list[int]:
     """The modalities the agent observes after acting (every one but the pre-action, reward-like ones)."""
     return [m for m, mod in enumerate(model.modalities) if not mod.pre_action]
@@ -357,8 +378,8 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
 
     ``predicted`` is ``x' = B(u) b`` (batch ``[M]``). ``P(o | b, u) = sum_s' prod_m A_m(o_m | s', u) x'(s')``
     over the mean-field joint of the factors the observed modalities read (eq. 9's ``o = A x``, jointly over
-    modalities). Outcomes with ``P < threshold`` are dropped and the rest renormalised (the most probable
-    outcome of an edge is always kept). The posterior is exact Bayes on that joint, ``P(s' | o) ∝
+    modalities). The most probable outcomes are kept until their mass is ``>= 1 - threshold``
+    (:func:`kept_by_mass`) and renormalised (the most probable outcome of an edge is always kept). The posterior is exact Bayes on that joint, ``P(s' | o) ∝
     prod_m A_m(o_m | s') x'(s')`` (eq. 5, first line), returned as its factor marginals: for one factor this
     is eq. (5) exactly; with several factors it is the moment-matched mean-field posterior, which equals
     :func:`perceive`'s fixed point whenever the posterior factorises (RockSample, where the position is
@@ -418,9 +439,8 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
     uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
     P_o = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, wk.to(torch.float64))
     orow = uniq // n_codes
-    # threshold: drop outcomes below it (never an edge's most probable one), renormalise the rest
-    best = torch.full((M,), -1.0, dtype=torch.float64).scatter_reduce_(0, orow, P_o, "amax")
-    kept = (P_o >= threshold) | (P_o >= best[orow])
+    # threshold: keep the most probable outcomes up to mass 1 - threshold, renormalise them
+    kept = kept_by_mass(P_o, orow, M, threshold)
     total = torch.zeros(M, dtype=torch.float64).index_add_(0, orow, P_o)
     kept_mass = torch.zeros(M, dtype=torch.float64).index_add_(0, orow[kept], P_o[kept])
     dropped = (total - kept_mass).clamp_min(0) / total
@@ -525,8 +545,7 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
         code = (code.unsqueeze(1) * O + torch.arange(O))[keep]
         P_o = (P_o.unsqueeze(1) * pm)[keep]
         choice = torch.cat([choice.unsqueeze(1).expand(-1, O, -1)[keep], o.unsqueeze(1)], 1)
-    best = torch.full((M,), -1.0, dtype=dt).scatter_reduce_(0, row, P_o, "amax")
-    kept = (P_o >= threshold) | (P_o >= best[row])
+    kept = kept_by_mass(P_o, row, M, threshold)
     total = torch.zeros(M, dtype=dt).index_add_(0, row, P_o)
     kept_mass = torch.zeros(M, dtype=dt).index_add_(0, row[kept], P_o[kept])
     dropped = (total - kept_mass).clamp_min(0) / total

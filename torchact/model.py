@@ -554,6 +554,9 @@ class GenerativeModel:
                 raise ModelError(f"{where}: expected a [batch, {S if i is None else 'K'}] tensor, got {shape}")
             if not v.is_floating_point():
                 raise ModelError(f"{where}: probabilities must be floating point, got {v.dtype}")
+            if v.dtype != self.dtype:
+                raise ModelError(f"{where}: dtype {v.dtype}, the model's is {self.dtype}; convert it with "
+                                 f".to({self.dtype}) (or build the model in {v.dtype})")
             if batch is None:
                 batch = v.shape[0]
             if v.shape[0] != batch or v.shape[0] < 1:

@@ -38,9 +38,9 @@ from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
-                          expansion_actions, gumbel_noise)
-from .tree import ROOT, UNVISITED, Tree
+from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_root, checked_prior,
+                          checked_values, expansion_actions, gumbel_noise, search_memory_budget)
+from .tree import INITIAL_NODES, ROOT, UNVISITED, Tree, TreeFull
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["search_paper"]
@@ -84,7 +84,10 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
     one evaluator call, ``G_Delta = delta^tau G(v_tau)``. Returns the new node ids."""
     M = parents_np.size
     n0 = tree.num_nodes
-    tree.ensure_capacity(n0 + M)
+    acts = torch.from_numpy(acts_np)
+    pb = tree.read_beliefs(torch.from_numpy(parents_np))
+    cb = propagate(model, pb, acts)                                      # x' = B(u') x
+    tree.ensure_capacity(n0 + M, cb)  # TreeFull (nothing written) where the memory budget is reached
     tree.num_nodes = n0 + M
     new_ids = np.arange(n0, n0 + M)
     ids = slice(n0, n0 + M)  # the new nodes are contiguous: slice writes, no index tensors
@@ -95,9 +98,7 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
     tree.depth.numpy()[ids] = depth_np
     tree.children.numpy()[parents_np, acts_np] = new_ids
     np.add.at(tree.n_children.numpy(), parents_np, 1)
-    acts, depth = torch.from_numpy(acts_np), torch.from_numpy(depth_np)
-    pb = tree.read_beliefs(torch.from_numpy(parents_np))
-    cb = propagate(model, pb, acts)                                      # x' = B(u') x
+    depth = torch.from_numpy(depth_np)
     tree.write_beliefs(ids, cb)
     term = depth_np >= config.max_depth
     if config.absorbing == "terminal":
@@ -148,7 +149,10 @@ def search_paper(model: GenerativeModel, root: Belief, *, config: SearchConfig, 
     U, K, dmax = model.num_actions, config.batch, config.max_depth
     budget = config.simulations
     t0 = time.perf_counter()
-    tree = Tree.empty(model, (budget if budget is not None else 4096) + 1 + K * U)
+    # the tree starts small and grows with use, up to the memory budget (issue 24)
+    tree = Tree.empty(model, min(budget if budget is not None else INITIAL_NODES, INITIAL_NODES) + 1 + K * U)
+    tree.memory_limit = search_memory_budget()
+    tree.ensure_capacity(1, root)
     tree.write_beliefs(torch.tensor([ROOT]), root)
     tree.num_nodes = 1
     if prior is not None:
@@ -156,6 +160,7 @@ def search_paper(model: GenerativeModel, root: Belief, *, config: SearchConfig, 
         tree.n_allowed[ROOT] = int((tree.ln_heuristic[ROOT] > -math.inf).sum())
     ln_E = ln_action_prior(model)
     sims = evals = iters = 0
+    stopped = None
     gumbel_rows = dmax + 2  # selection levels (<= d_max + 1) and one row for expansion
 
     while True:
@@ -177,8 +182,12 @@ def search_paper(model: GenerativeModel, root: Belief, *, config: SearchConfig, 
                                                     noise[-1], config.expand)
             if room is not None and parents_np.size > room:
                 parents_np, acts_np = parents_np[:room], acts_np[:room]
-            new_ids = _expand_and_evaluate(model, tree, parents_np, acts_np, config=config,   # 2. and 3.
-                                           evaluator=evaluator, prior=prior)
+            try:
+                new_ids = _expand_and_evaluate(model, tree, parents_np, acts_np, config=config,   # 2. and 3.
+                                               evaluator=evaluator, prior=prior)
+            except TreeFull:  # the memory budget: decide with the tree built (nothing of this batch written)
+                stopped = MEMORY_STOP
+                break
             evals += new_ids.size
         leaves = np.concatenate([term_leaves, new_ids])
         if room is not None and term_leaves.size > budget - sims:
@@ -199,5 +208,5 @@ def search_paper(model: GenerativeModel, root: Belief, *, config: SearchConfig, 
     seconds = time.perf_counter() - t0
     stats = SearchStats(simulations=sims, evaluations=evals, iterations=iters, seconds=seconds, tree_nodes=n,
                         max_depth=int(tree.depth[:n].max()), root_G=float(tree.G[ROOT]),
-                        threads=torch.get_num_threads())
+                        threads=torch.get_num_threads(), stopped=stopped, tree_bytes=tree.nbytes)
     return SearchResult(action=action, policy=policy, tree=tree, stats=stats, q=q)

@@ -13,11 +13,17 @@ Rules (docs/running.md, "Results files"):
   (a complete junk line, binary data) is left in place and reported.
 - Records are written whole (Ctrl-C is held during a write) and in episode order: :meth:`ResultsSink.put`
   keeps a record that arrives early (from a pool or Ray) until the episodes before it are written.
+- One writer per file: :meth:`ResultsSink.open` takes an advisory ``fcntl.flock`` on the results file
+  before it reads, cuts or writes anything, and holds it for the run; a second run on the same file (to
+  resume it, replace it or start it) gets one line naming the holder's pid, and neither file nor sidecar
+  is touched. (Two runs meeting on one file used to both exit 0 with a file of mixed, repeated and half
+  records, issue 24.)
 - Every failure is a :class:`ResultsError` (a ``ValueError``) whose message names the file and the fault;
   the runner turns it into one ``error:`` line and exit status 2.
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import multiprocessing
 import os
@@ -28,7 +34,8 @@ from typing import Any, Iterator, Optional
 from .config import (ConfigError, ResultsError, check_out_path, now_iso, read_sidecar, resume_mismatch, sidecar_path,
                      write_sidecar)
 
-__all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record"]
+__all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record", "lock_file",
+           "lock_holder"]
 
 
 #: what the summary reads from every record (a line without them cannot be resumed)
@@ -126,6 +133,51 @@ def _show(line: bytes, n: int = 60) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------
+# one writer per file
+# ---------------------------------------------------------------------------------------------------
+def lock_holder(path: str) -> Optional[int]:
+    """The pid holding an ``flock`` on ``path`` (from ``/proc/locks``, Linux), or None if it cannot be told."""
+    try:
+        st = os.stat(path)
+        with open("/proc/locks") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    for line in lines:  # "1: FLOCK  ADVISORY  WRITE 12345 08:01:1234567 0 EOF"
+        parts = line.split()
+        if len(parts) >= 6 and parts[1] == "FLOCK":
+            try:
+                ino = int(parts[5].split(":")[-1])
+            except ValueError:
+                continue
+            if ino == st.st_ino:
+                try:
+                    return int(parts[4])
+                except ValueError:
+                    return None
+    return None
+
+
+def lock_file(path: str, what: str = "--out") -> int:
+    """Open ``path`` (created empty if missing, never truncated) and take an exclusive, non-blocking ``flock``
+    on it; returns the descriptor, which holds the lock until it is closed (children forked after this share
+    it). A file another process holds is a :class:`ResultsError` naming the holder's pid."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise ResultsError(f"{what} {path}: cannot open ({e.strerror or e})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        pid = lock_holder(path)
+        who = f"process {pid}" if pid is not None else "another process"
+        raise ResultsError(f"{what} {path} is being written by {who} (it holds the file's lock); wait for it to "
+                           f"finish or give another file") from None
+    return fd
+
+
+# ---------------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------------
 @contextmanager
@@ -170,6 +222,7 @@ class ResultsSink:
         self._next = 0          # the next episode to write
         self._pending: dict[int, dict] = {}
         self._file = None
+        self._lock: Optional[int] = None
 
     # -- opening ----------------------------------------------------------------------------------
     def open(self) -> "ResultsSink":
@@ -177,6 +230,21 @@ class ResultsSink:
             return self
         check_out_path(self.path, resume=self.resume, overwrite=self.overwrite)
         side = sidecar_path(self.path)
+        parent = os.path.dirname(self.path)
+        if parent:
+            try:
+                os.makedirs(parent, exist_ok=True)
+            except OSError as e:
+                raise ResultsError(f"--out {self.path}: cannot write ({e.strerror or e}: cannot create {parent})") from None
+        self._lock = lock_file(self.path)  # before anything is read, cut or written: one writer per file
+        try:
+            self._open_locked(side)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _open_locked(self, side: str) -> None:
         if self.resume and os.path.exists(self.path) and os.path.getsize(self.path) > 0:
             try:
                 old = read_sidecar(side)
@@ -196,15 +264,11 @@ class ResultsSink:
                 self.resolved["run_name"] = old["run_name"]
         self._have = {r["episode"] for r in self.done}
         self._advance()
-        parent = os.path.dirname(self.path)
         try:
-            if parent:
-                os.makedirs(parent, exist_ok=True)
             self.write_sidecar()
             self._file = open(self.path, "a" if self.resume else "w")
         except OSError as e:
             raise ResultsError(f"--out {self.path}: cannot write ({e.strerror or e})") from None
-        return self
 
     def write_sidecar(self) -> None:
         """(Re)write the resolved config (e.g. once the TensorBoard run name is known)."""
@@ -259,3 +323,6 @@ class ResultsSink:
             except OSError:
                 pass  # the failed write was already reported
             self._file = None
+        if self._lock is not None:
+            os.close(self._lock)  # releases the flock
+            self._lock = None

@@ -59,14 +59,26 @@ def summarise(records: Sequence[dict]) -> dict:
         "steps_mean": steps / max(n, 1),
         "simulations_mean": sum(x["simulations"] for x in records) / max(n, 1),
         "seconds_per_decision": sum(x["seconds"] for x in records) / max(steps, 1),
+        **({"dropped_mass_max": max(x["dropped_mass"] for x in records if "dropped_mass" in x)}
+           if any("dropped_mass" in x for x in records) else {}),
+        **({"memory_stops": sum(x.get("memory_stops", 0) for x in records)}
+           if any(x.get("memory_stops") for x in records) else {}),
     }
 
 
 def format_summary(s: dict) -> str:
+    if not s["episodes"]:
+        return "summary: 0 episodes"
+    extra = ""
+    if s.get("dropped_mass_max"):
+        extra += f" | outcome mass dropped <= {s['dropped_mass_max']:.3g} per edge"
+    if s.get("memory_stops"):
+        extra += f" | {s['memory_stops']} decisions stopped at the memory budget"
     return (f"summary: {s['episodes']} episodes | discounted return {s['discounted_return_mean']:.4f} "
             f"± {s['discounted_return_sd']:.4f} sd (± {s['discounted_return_se']:.4f} s.e.) | "
             f"return {s['return_mean']:.4f} | steps {s['steps_mean']:.2f} | "
-            f"simulations/episode {s['simulations_mean']:.1f} | seconds/decision {s['seconds_per_decision']:.4f}")
+            f"simulations/episode {s['simulations_mean']:.1f} | seconds/decision {s['seconds_per_decision']:.4f}"
+            + extra)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -243,6 +255,11 @@ class Runner:
             restore = ignore_sigint()  # the first Ctrl-C stops the run; a second must not lose the summary
         except ResultsError as e:  # e.g. the disk filled up: what is in the file stays, whole
             failed = str(e)
+        except (ValueError, TypeError, ArithmeticError, ImportError, MemoryError) as e:
+            # an episode failed (a plugin, an evaluator, a model that meets an observation it calls impossible):
+            # the episodes before it are in the file, whole; one line says why
+            msg = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            failed = f"an episode failed, the {len(records)} before it are kept: {type(e).__name__}: {msg}"
         finally:
             with no_sigint():
                 if pool is not None:

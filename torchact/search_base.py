@@ -17,14 +17,43 @@ from typing import Any, Literal, Optional
 import numpy as np
 import torch
 
-from .efe import is_terminal
+from .efe import is_terminal, observed_modalities
 from .model import LN_FLOOR, LN_FLOOR_OUTCOME, Belief, GenerativeModel
 from .tree import UNVISITED
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["SEARCHES", "SearchConfig", "SearchResult", "SearchStats", "max_depth", "check_root", "checked_prior",
            "checked_values", "gumbel_noise", "walker_ranks", "expansion_actions", "default_threads",
-           "TWO_THREADS_FROM_BATCH"]
+           "TWO_THREADS_FROM_BATCH", "search_memory_budget", "DEFAULT_MEMORY_FRACTION", "DEFAULT_MEMORY_CAP",
+           "MEMORY_STOP", "outcome_space", "check_outcome_space"]
+
+#: the default memory budget of one search's tree: this fraction of the machine's physical memory ...
+DEFAULT_MEMORY_FRACTION = 1 / 16
+#: ... and at most this many bytes (``TORCHACT_SEARCH_MEMORY=8G`` raises both)
+DEFAULT_MEMORY_CAP = 512 * 2**20
+#: ``SearchStats.stopped`` of a search that stopped at its memory budget
+MEMORY_STOP = "memory"
+
+
+def search_memory_budget() -> int:
+    """The bytes one search's tree may hold: ``TORCHACT_SEARCH_MEMORY`` (``8G``, ``500M``, bytes) or the
+    default, :data:`DEFAULT_MEMORY_FRACTION` of the machine's physical memory and at most
+    :data:`DEFAULT_MEMORY_CAP`. A one-line ``ValueError`` for a value that is not a positive size."""
+    raw = os.environ.get("TORCHACT_SEARCH_MEMORY", "").strip()
+    if not raw:
+        try:
+            phys = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            phys = 8 * 2**30
+        return int(min(DEFAULT_MEMORY_CAP, phys * DEFAULT_MEMORY_FRACTION))
+    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}.get(raw[-1].upper(), 1)
+    try:
+        v = float(raw[:-1] if mult > 1 else raw) * mult
+    except ValueError:
+        raise ValueError(f"TORCHACT_SEARCH_MEMORY={raw!r}: expected bytes, e.g. 8G or 500M") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise ValueError(f"TORCHACT_SEARCH_MEMORY={raw!r}: must be a positive size")
+    return int(v)
 
 #: the searches :func:`torchact.search.search` dispatches to (``SearchConfig.search``)
 SEARCHES = ("paper", "sophisticated")
@@ -37,6 +66,48 @@ def max_depth(delta: float, epsilon: float) -> int:
     if not 0 < epsilon < 1:
         raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
     return max(1, math.ceil(math.log(epsilon) / math.log(delta) - 1e-12))
+
+
+def outcome_space(model: GenerativeModel, predicted: Belief) -> dict[str, int]:
+    """An upper bound on what enumerating the outcomes of one sophisticated edge from ``predicted`` (``x' =
+    B(a) b``) holds (:func:`torchact.efe.outcome_branches`), computed from sizes alone, before enumerating:
+    ``outcomes``: joint outcomes with a chance to be non-zero, ``min(prod_m O_m, prod_m min(O_m, J_m R_m))``
+    (``O_m`` outcomes of modality m, ``J_m`` the support entries of the factors it reads, ``R_m`` the outcomes
+    its table gives one state); ``width``: the belief entries each outcome's posterior holds (the widths of
+    the factors the modalities read); ``bytes``: ``8 * outcomes * (width + 2)`` plus the ``24`` bytes a
+    (state, outcome) pair costs while enumerating, per edge."""
+    obs = observed_modalities(model)
+    if not obs:
+        return {"outcomes": 1, "width": 0, "bytes": 0}
+    fo = sorted({p for m in obs for p in model.A[m].parents})
+    w = {f: int(predicted.val[f].shape[1]) for f in fo}
+    codes = reach = pairs = 1
+    for m in obs:
+        cond = model.A[m]
+        O, R = int(model.modalities[m].size), int(cond.table.index.shape[-1])
+        J = math.prod(w[p] for p in cond.parents)
+        codes *= O
+        reach *= min(O, J * R)
+        pairs *= R
+    outcomes = min(codes, reach)
+    width = sum(w.values())
+    return {"outcomes": outcomes, "width": width,
+            "bytes": 8 * outcomes * (width + 2) + 24 * math.prod(w.values()) * pairs}
+
+
+def check_outcome_space(model: GenerativeModel, predicted: Belief, budget: Optional[int]) -> None:
+    """A one-line ``ValueError`` naming the sizes and the way out when the outcomes of the ``predicted.batch``
+    edges about to be expanded (:func:`outcome_space`) would pass ``budget`` bytes (None: no check)."""
+    if budget is None:
+        return
+    sp = outcome_space(model, predicted)
+    total = sp["bytes"] * predicted.batch
+    if total > budget:
+        gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
+        raise ValueError(f"the sophisticated search would enumerate up to {sp['outcomes']} outcomes x "
+                         f"{sp['width']} belief entries per edge for {predicted.batch} edges ({gib(total)}), more "
+                         f"than the search's memory budget of {gib(budget)}; use --search paper (no outcome "
+                         f"branching), lower --batch, or raise the budget with TORCHACT_SEARCH_MEMORY=8G")
 
 
 @dataclass(frozen=True)
@@ -144,7 +215,9 @@ class SearchStats(Mapping):
     time; tree_nodes; max_depth: the deepest node; root_G: the root's path-integrated ``G`` (paper) or
     ``V(b0)`` (sophisticated); threads: torch intra-op threads. Sophisticated only: tree_edges, root_q
     (``Q(b0, a)``, ``None`` where unexpanded), outcomes_per_edge, dropped_mass (the largest outcome mass
-    dropped by the threshold), solved (the root's value is exact).
+    dropped by the threshold), solved (the root's value is exact). stopped: :data:`MEMORY_STOP` where the
+    search stopped before its budget because the tree reached its memory budget (the decision is made with
+    the tree built), else absent; tree_bytes: what the tree's tensors hold.
     """
 
     simulations: int
@@ -160,6 +233,8 @@ class SearchStats(Mapping):
     outcomes_per_edge: Optional[float] = None
     dropped_mass: Optional[float] = None
     solved: Optional[bool] = None
+    stopped: Optional[str] = None
+    tree_bytes: Optional[int] = None
 
     def _keys(self) -> list:
         return [f.name for f in fields(self) if getattr(self, f.name) is not None]

@@ -49,9 +49,10 @@ from .action_selection import choose, ln_action_prior, selection_logits
 from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .model import Belief, GenerativeModel
-from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
-                          expansion_actions, gumbel_noise, walker_ranks)
-from .tree import ROOT, UNVISITED, AndOrTree
+from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
+                          checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
+                          walker_ranks)
+from .tree import INITIAL_NODES, ROOT, UNVISITED, AndOrTree, TreeFull
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["search_sophisticated", "exhaustive_q", "horizon_weights"]
@@ -59,8 +60,12 @@ __all__ = ["search_sophisticated", "exhaustive_q", "horizon_weights"]
 
 def horizon_weights(delta: float, dmax: int) -> np.ndarray:
     """``h[d] = sum_{j < d_max - d} delta^j`` for ``d = 0 .. d_max`` (``h[d_max] = 0``): the weight of a
-    per-step cost repeated from depth ``d`` to the horizon."""
-    return np.array([sum(delta ** j for j in range(dmax - d)) for d in range(dmax + 1)], dtype=np.float64)
+    per-step cost repeated from depth ``d`` to the horizon: ``(1 - delta^(d_max - d)) / (1 - delta)`` (``d_max - d``
+    at delta = 1), computed in O(d_max) as the running sum of the powers, so the numbers are the former
+    O(d_max^2) sums' to the bit (``--delta 0.99999``: d_max = 91,629, once per decision)."""
+    out = np.zeros(dmax + 1, dtype=np.float64)
+    out[:dmax] = np.cumsum(np.power(float(delta), np.arange(dmax, dtype=np.float64)))[::-1]
+    return out
 
 
 def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief, depth: torch.Tensor
@@ -83,8 +88,10 @@ class _Search:
         self.dmax = config.max_depth
         self.h = horizon_weights(config.delta, self.dmax)
         self.n_obs = len(observed_modalities(model))
-        budget = min(config.simulations or 1024, 1 << 14)  # the tree grows by doubling past this
+        budget = min(config.simulations or INITIAL_NODES, INITIAL_NODES)  # it grows with use (issue 24)
         self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
+        self.tree.memory_limit = search_memory_budget()
+        self.tree.ensure_capacity(1, 0, root)
         self.ln_E = ln_action_prior(model)
         self.floor = 0.0  # the "horizon" leaf rule's per-step cost: min_a G1(b0, a), set at the first expansion
         self.evaluations = 0
@@ -163,10 +170,11 @@ class _Search:
         self.evaluations += M
         if set_floor:
             self.floor = float(g1.min())
+        check_outcome_space(model, x, t.memory_limit)                        # before enumerating
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
         R = ob.row.numel()
         e0, n0 = t.num_edges, t.num_nodes
-        t.ensure_capacity(n0 + R, e0 + M)
+        t.ensure_capacity(n0 + R, e0 + M, ob.posterior)  # TreeFull (nothing written): the memory budget
         eids = torch.arange(e0, e0 + M)
         nids = torch.arange(n0, n0 + R)
         es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
@@ -279,6 +287,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     t = s.tree
     U, K, budget = model.num_actions, config.batch, config.simulations
     sims = iters = 0
+    stopped = None
     while True:
         if budget is not None and sims >= budget:
             break
@@ -301,7 +310,11 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
         parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1], expand)
         if budget is not None and parents.size > budget - sims:
             parents, acts = parents[: budget - sims], acts[: budget - sims]
-        new_edges = s.expand(parents, acts, set_floor=iters == 1)
+        try:
+            new_edges = s.expand(parents, acts, set_floor=iters == 1)
+        except TreeFull:  # the memory budget: decide with the tree built (nothing of this batch written)
+            stopped = MEMORY_STOP
+            break
         s.backup(new_edges)
         sims += new_edges.size
         if progress is not None:
@@ -321,7 +334,8 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                         root_G=float(t.V[ROOT]), threads=torch.get_num_threads(), tree_edges=m,
                         root_q=[None if math.isnan(x) else x for x in q.tolist()],
                         outcomes_per_edge=float(nc.mean()) if m else 0.0,
-                        dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]))
+                        dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]),
+                        stopped=stopped, tree_bytes=t.nbytes)
     return SearchResult(action=action, policy=policy, tree=t, stats=stats, q=q)
 
 

@@ -3,6 +3,12 @@
 Node fields are ``[N]``, edge fields ``[N, U]``; node 0 is the root, ``UNVISITED = -1`` marks a child
 that has not been expanded. Beliefs are stored per factor: dense factors as ``[N, S_f]``, sparse ones as
 padded ``(index, value)`` pairs ``[N, K_f]`` whose width grows with the largest support written.
+
+Memory (issue 24): a tree starts small (:data:`INITIAL_NODES`) and grows geometrically with use
+(``ensure_capacity``, for a simulation and a time budget alike). With a ``memory_limit`` (bytes) every
+growth is checked first against the real bytes of a row, the widest sparse belief the store holds or is
+about to hold included; a growth that would pass the limit raises :class:`TreeFull` before anything is
+allocated or written, and the search stops there with what it built.
 """
 from __future__ import annotations
 
@@ -15,11 +21,47 @@ import torch
 from .action_selection import root_policy, selection_logits
 from .model import Belief, GenerativeModel
 
-__all__ = ["Tree", "AndOrTree", "ROOT", "UNVISITED", "NO_PARENT"]
+__all__ = ["Tree", "AndOrTree", "TreeFull", "ROOT", "UNVISITED", "NO_PARENT", "INITIAL_NODES"]
 
 ROOT = 0
 UNVISITED = -1
 NO_PARENT = -1
+#: the rows a tree starts with (beyond the first iteration's): it doubles from there as it is used
+INITIAL_NODES = 256
+
+
+class TreeFull(Exception):
+    """A growth of the tree would pass its ``memory_limit``; nothing was allocated or written (the search
+    catches it, stops and decides with the tree it has)."""
+
+    def __init__(self, need: int, limit: int, rows: int):
+        self.need, self.limit, self.rows = need, limit, rows
+        super().__init__(f"the tree would need {need / 2**20:.1f} MiB for {rows} rows, more than its limit of "
+                         f"{limit / 2**20:.1f} MiB")
+
+
+def _row_bytes(tensors) -> int:
+    """Bytes of one row (first dimension) of each tensor, summed."""
+    return sum(t.element_size() * (t[0].numel() if t.shape[0] else math.prod(t.shape[1:])) for t in tensors
+               if t is not None)
+
+
+def belief_widths(belief_val: list, belief_idx: list, belief: Optional[Belief] = None) -> list:
+    """Each factor's store width after ``belief`` is written (a sparse store widens to the widest support)."""
+    out = [v.shape[1] for v in belief_val]
+    if belief is not None:
+        for f, i in enumerate(belief.idx):
+            if i is not None:
+                out[f] = max(out[f], belief.val[f].shape[1])
+    return out
+
+
+def belief_row_bytes(belief_val: list, belief_idx: list, widths: Optional[list] = None) -> int:
+    """The bytes one node's belief takes in the store at ``widths`` (default: the store's own): ``S_f``
+    numbers per dense factor, an (int64 index, value) pair per slot of a sparse one."""
+    widths = widths or [v.shape[1] for v in belief_val]
+    return sum(w * (v.element_size() + (8 if i is not None else 0))
+               for w, v, i in zip(widths, belief_val, belief_idx))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -37,15 +79,21 @@ def alloc_beliefs(model: GenerativeModel, capacity: int) -> tuple[list, list]:
     return belief_val, belief_idx
 
 
-def grow_beliefs(belief_val: list, belief_idx: list, new: int) -> None:
-    """Reallocate every factor's store to ``new`` rows (in place in the lists)."""
+def grow_beliefs(belief_val: list, belief_idx: list, new: int, widths: Optional[list] = None) -> None:
+    """Reallocate every factor's store to ``new`` rows and (sparse factors) ``widths`` slots, in place in
+    the lists; a store already that size is kept."""
+    widths = widths or [v.shape[1] for v in belief_val]
     for f in range(len(belief_val)):
-        v = torch.zeros(new, *belief_val[f].shape[1:], dtype=belief_val[f].dtype)
-        v[: belief_val[f].shape[0]] = belief_val[f]
+        old = belief_val[f]
+        if old.shape[0] == new and old.shape[1] == widths[f]:
+            continue
+        n, w = old.shape
+        v = torch.zeros(new, widths[f], dtype=old.dtype)
+        v[:n, :w] = old
         belief_val[f] = v
         if belief_idx[f] is not None:
-            i = torch.zeros(new, belief_idx[f].shape[1], dtype=torch.long)
-            i[: belief_idx[f].shape[0]] = belief_idx[f]
+            i = torch.zeros(new, widths[f], dtype=torch.long)
+            i[:n, :w] = belief_idx[f]
             belief_idx[f] = i
 
 
@@ -124,6 +172,10 @@ class Tree(_BeliefStore):
     belief_val: list[torch.Tensor]
     belief_idx: list[Optional[torch.Tensor]]
     num_nodes: int = 0
+    memory_limit: Optional[int] = None
+
+    _FIELDS = ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node", "G_delta",
+               "terminal", "ln_heuristic", "n_allowed")
 
     @classmethod
     def empty(cls, model: GenerativeModel, capacity: int) -> "Tree":
@@ -148,16 +200,28 @@ class Tree(_BeliefStore):
         n = self.num_nodes
         return self.G_sum[:n] / self.visits[:n].clamp_min(1)
 
-    def ensure_capacity(self, n: int) -> None:
-        """Grow every field (doubling) so that ``n`` nodes fit."""
-        if n <= self.capacity:
+    def row_bytes(self, belief: Optional[Belief] = None) -> int:
+        """The real bytes of one node: its fields and its belief at the store's width (after ``belief``)."""
+        return _row_bytes(getattr(self, k) for k in self._FIELDS) + belief_row_bytes(
+            self.belief_val, self.belief_idx, belief_widths(self.belief_val, self.belief_idx, belief))
+
+    @property
+    def nbytes(self) -> int:
+        """What the tree's tensors hold, in bytes."""
+        return self.capacity * self.row_bytes()
+
+    def ensure_capacity(self, n: int, belief: Optional[Belief] = None) -> None:
+        """Grow every field (doubling, up to ``memory_limit``) so that ``n`` nodes fit, and widen the sparse
+        belief stores so that ``belief`` (the nodes about to be written) fits; :class:`TreeFull` (nothing
+        allocated) where that would pass ``memory_limit``."""
+        widths = belief_widths(self.belief_val, self.belief_idx, belief)
+        wider = widths != [v.shape[1] for v in self.belief_val]
+        if n <= self.capacity and not wider:
             return
-        new = max(n, 2 * self.capacity)
-        _grow_fields(self, ("parent", "action", "depth", "children", "n_children", "visits", "G_sum", "G_node",
-                            "G_delta", "terminal", "ln_heuristic", "n_allowed"), new,
-                     {"parent": NO_PARENT, "action": UNVISITED, "children": UNVISITED,
-                      "n_allowed": self.children.shape[1]})
-        grow_beliefs(self.belief_val, self.belief_idx, new)
+        new = _grown(self.capacity, n, self.row_bytes(belief), self.memory_limit)
+        _grow_fields(self, self._FIELDS, new, {"parent": NO_PARENT, "action": UNVISITED, "children": UNVISITED,
+                                               "n_allowed": self.children.shape[1]})
+        grow_beliefs(self.belief_val, self.belief_idx, new, widths)
 
     def root_visits(self) -> torch.Tensor:
         """``[U]`` visits of the root's child per action (0 where not expanded)."""
@@ -251,10 +315,24 @@ def _summary(visits: torch.Tensor, value: torch.Tensor, policy: torch.Tensor, no
             "policy": policy.tolist(), "nodes": nodes}
 
 
+def _grown(capacity: int, n: int, row: int, limit: Optional[int], fixed: int = 0) -> int:
+    """The rows to grow to for ``n`` (double the ``capacity``, at least ``n``), at most what ``limit`` bytes
+    hold at ``row`` bytes a row besides ``fixed`` bytes; :class:`TreeFull` where even ``n`` rows do not fit."""
+    need = max(n, capacity)  # never shrink: the rows held stay
+    new = max(need, 2 * capacity if n > capacity else capacity)
+    if limit is not None:
+        if fixed + need * row > limit:
+            raise TreeFull(fixed + need * row, limit, need)
+        new = min(new, (limit - fixed) // max(row, 1))
+    return new
+
+
 def _grow_fields(obj, names: tuple, new: int, fills: dict) -> None:
     """Reallocate the ``[N, ...]`` fields ``names`` of ``obj`` to ``new`` rows, padding with ``fills``."""
     for name in names:
         old = getattr(obj, name)
+        if old.shape[0] == new:
+            continue
         t = torch.full((new, *old.shape[1:]), fills.get(name, 0), dtype=old.dtype)
         t[: old.shape[0]] = old
         setattr(obj, name, t)
@@ -306,6 +384,7 @@ class AndOrTree(_BeliefStore):
     belief_idx: list[Optional[torch.Tensor]]
     num_nodes: int = 0
     num_edges: int = 0
+    memory_limit: Optional[int] = None
 
     _NODE_FIELDS = ("parent_edge", "depth", "prob", "outcome", "visits", "V", "V0", "terminal", "solved", "edge",
                     "n_edges", "n_allowed", "ln_heuristic")
@@ -333,15 +412,38 @@ class AndOrTree(_BeliefStore):
     def edge_capacity(self) -> int:
         return self.G1.shape[0]
 
-    def ensure_capacity(self, nodes: int, edges: int) -> None:
-        """Grow the node and edge fields (doubling) so that ``nodes`` nodes and ``edges`` edges fit."""
-        if nodes > self.node_capacity:
-            new = max(nodes, 2 * self.node_capacity)
-            _grow_fields(self, self._NODE_FIELDS, new,
-                         {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1]})
-            grow_beliefs(self.belief_val, self.belief_idx, new)
-        if edges > self.edge_capacity:
-            _grow_fields(self, self._EDGE_FIELDS, max(edges, 2 * self.edge_capacity), {})
+    def node_bytes(self, belief: Optional[Belief] = None) -> int:
+        """The real bytes of one OR node: its fields and its belief at the store's width (after ``belief``)."""
+        return _row_bytes(getattr(self, k) for k in self._NODE_FIELDS) + belief_row_bytes(
+            self.belief_val, self.belief_idx, belief_widths(self.belief_val, self.belief_idx, belief))
+
+    @property
+    def edge_bytes(self) -> int:
+        return _row_bytes(getattr(self, k) for k in self._EDGE_FIELDS)
+
+    @property
+    def nbytes(self) -> int:
+        """What the tree's tensors hold, in bytes."""
+        return self.node_capacity * self.node_bytes() + self.edge_capacity * self.edge_bytes
+
+    def ensure_capacity(self, nodes: int, edges: int, belief: Optional[Belief] = None) -> None:
+        """Grow the node and edge fields (doubling, up to ``memory_limit``) so that ``nodes`` nodes and
+        ``edges`` edges fit, the sparse belief stores widened for ``belief`` (the nodes about to be written);
+        :class:`TreeFull` (nothing allocated) where that would pass ``memory_limit``."""
+        widths = belief_widths(self.belief_val, self.belief_idx, belief)
+        wider = widths != [v.shape[1] for v in self.belief_val]
+        if nodes <= self.node_capacity and edges <= self.edge_capacity and not wider:
+            return
+        e_new = max(edges, 2 * self.edge_capacity) if edges > self.edge_capacity else self.edge_capacity
+        row = self.node_bytes(belief)
+        lim = self.memory_limit
+        n_new = _grown(self.node_capacity, nodes, row, lim, fixed=max(edges, self.edge_capacity) * self.edge_bytes)
+        if lim is not None:  # the edges double too, within what the nodes leave
+            e_new = max(edges, self.edge_capacity, min(e_new, (lim - n_new * row) // max(self.edge_bytes, 1)))
+        _grow_fields(self, self._NODE_FIELDS, n_new,
+                     {"parent_edge": NO_PARENT, "edge": UNVISITED, "n_allowed": self.edge.shape[1]})
+        grow_beliefs(self.belief_val, self.belief_idx, n_new, widths)
+        _grow_fields(self, self._EDGE_FIELDS, e_new, {})
 
 
     def root_visits(self) -> torch.Tensor:

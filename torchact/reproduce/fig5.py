@@ -37,6 +37,7 @@ from torchact.search import search
 from torchact.search_base import SearchConfig
 from torchact.tree import ROOT, UNVISITED, Tree
 from torchact.uct import NO_CHILD, UCTConfig, UCTPlanner, UCTTree
+from torchact.reproduce import open_output
 
 __all__ = ["IdentityEFE", "act_occupied_node", "uct_occupied_node", "node_state", "run_fig5", "main",
            "checkpoint_grid"]
@@ -334,7 +335,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                        delta=args.delta, scale=args.scale, closed_loop=args.closed_loop)
     os.makedirs(args.out, exist_ok=True)
     jp, pp = os.path.join(args.out, f"fig5{args.tag}.json"), os.path.join(args.out, f"fig5{args.tag}.png")
-    with open(jp, "w") as fh:
+    with open_output(jp) as fh:
         json.dump(res, fh, indent=1)
     plot(res, pp)
     print(f"wrote {jp} and {pp}")

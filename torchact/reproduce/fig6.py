@@ -31,6 +31,7 @@ from torchact.search_base import SearchConfig
 from torchact.uct import UCTConfig, UCTPlanner
 
 from .fig5 import IdentityEFE
+from torchact.reproduce import open_output
 
 __all__ = ["visited_nodes", "run_fig6", "lipschitz_by_depth", "main"]
 
@@ -217,7 +218,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    seed=args.seed, batch=args.batch, scale=args.scale, uct_discounted=args.uct_discounted,
                    reward=args.reward)
     jp = os.path.join(args.out, f"fig6{args.tag}.json")
-    with open(jp, "w") as fh:
+    with open_output(jp) as fh:
         json.dump(res, fh)
     plot(res, pp, pg)
     print(f"wrote {jp}, {pp} and {pg}")

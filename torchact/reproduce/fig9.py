@@ -23,6 +23,7 @@ from problems.tmaze import LEFT, LOCATIONS, RIGHT, state
 
 from ..neuronal import EpisodeRaster, branch_probabilities, record_episode
 from ..search import SearchConfig
+from torchact.reproduce import open_output
 
 __all__ = ["main", "run", "build_parser", "unit_number"]
 
@@ -212,7 +213,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     }
     os.makedirs(args.out, exist_ok=True)
     jpath = os.path.join(args.out, "fig9.json")
-    with open(jpath, "w") as f:
+    with open_output(jpath) as f:
         json.dump(out, f, indent=1)
     written = [jpath]
     if not args.no_png:

@@ -38,6 +38,7 @@ import problems
 from torchact.agent import run_episode
 from torchact.search import ActPlanner
 from torchact.search_base import SearchConfig
+from torchact.reproduce import open_output
 
 EPSILONS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 KAPPAS = (1.0, 5.0, 10.0)
@@ -240,7 +241,7 @@ def report(out: str, tag: str = "") -> dict:
         s = summarise(rows)
         s.update(root_action=ra, backup=bk, absorbing=ab, n=rows[0]["n"], k=rows[0]["k"])
         res["readings"].append(s)
-    with open(os.path.join(out, f"rocksample{tag}.json"), "w") as f:
+    with open_output(os.path.join(out, f"rocksample{tag}.json")) as f:
         json.dump(res, f, indent=1)
     _table(res, out, tag)
     _plots(res, out, tag)
@@ -271,7 +272,7 @@ def _table(res: dict, out: str, tag: str = "") -> None:
             for s in res[part]:
                 lines.append(f"| RS({s['n']},{s['k']}) | {s[field]} | {s['episodes']} | {s['adr_mean']:.2f} ± "
                              f"{s['adr_sd']:.2f} (± {s['adr_se']:.2f}) | {s['steps_mean']:.1f} |")
-    with open(os.path.join(out, f"rocksample_table{tag}.md"), "w") as f:
+    with open_output(os.path.join(out, f"rocksample_table{tag}.md")) as f:
         f.write("\n".join(lines) + "\n")
 
 
