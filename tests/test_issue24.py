@@ -236,3 +236,23 @@ def test_a_summary_of_no_episodes_prints_no_nan():
     from torchact.run import format_summary, summarise
 
     assert format_summary(summarise([])) == "summary: 0 episodes"
+
+
+def test_pomcp_particles_falls_back_to_the_exact_belief_when_its_particles_run_out():
+    from torchact.pomcp import POMCPConfig, POMCPPlanner
+
+    p = problems.make("tmaze")
+    planner = POMCPPlanner(p, POMCPConfig(simulations=16, root="particles", particles=20))
+    hows = {}
+    for o in range(p.model.modalities[0].size):  # after go-left, most outcomes are impossible for every particle
+        planner.reset(0)
+        hows[o] = planner.observe(1, [o])
+    starved = [o for o, h in hows.items() if h == "exact"]
+    assert starved and any(h != "exact" for h in hows.values()), hows
+    planner.reset(0)
+    assert planner.observe(1, [starved[0]]) == "exact" and planner.exact_since == 1 and planner.particles is None
+    res = planner.plan(p.model.initial_belief(), generator=torch.Generator().manual_seed(0))  # the exact belief
+    assert 0 <= res.action < p.model.num_actions and res.stats["simulations"] == 16
+    assert planner.observe(0, [0]) == "exact"  # stays on the exact belief for the episode
+    planner.reset(1)
+    assert planner.exact_since is None and len(planner.particles) == 20

@@ -38,6 +38,7 @@ class EpisodeRecord:
     info: dict = field(default_factory=dict)
     dropped_mass: Optional[float] = None  # sophisticated search: the most outcome mass an edge dropped
     memory_stops: int = 0  # decisions whose search stopped at the tree's memory budget
+    exact_belief_from: Optional[int] = None  # pomcp-particles: the step from which it planned on the exact belief
     discount: float = 1.0
 
     @property
@@ -69,6 +70,7 @@ class EpisodeRecord:
             "done": self.done,
             **({"dropped_mass": self.dropped_mass} if self.dropped_mass is not None else {}),
             **({"memory_stops": self.memory_stops} if self.memory_stops else {}),
+            **({"exact_belief_from": self.exact_belief_from} if self.exact_belief_from is not None else {}),
             **self.info,
         }
 
@@ -151,7 +153,7 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
             rec.done = True
             break
         belief = perceive(model, belief, res.action, step.observation)  # eq. (5), t > 1
-        if own_belief:
-            planner.observe(res.action, step.observation)
+        if own_belief and planner.observe(res.action, step.observation) == "exact" and rec.exact_belief_from is None:
+            rec.exact_belief_from = t + 1  # the planner's own belief starved: it plans from this one from here
     rec.info = dict(env.info())
     return rec

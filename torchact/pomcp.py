@@ -515,6 +515,8 @@ class POMCPPlanner:
         self.rollout = preferred_rollout(problem, self.sim) if rollout == "problem" else None
         self.rng = random.Random(0)
         self.particles: Optional[list] = None
+        self.exact_since: Optional[int] = None  # the real step at which the filter starved (then: the exact belief)
+        self._steps = 0
 
     # the planner's own belief (root="particles") ------------------------------------------------------
     @property
@@ -526,15 +528,23 @@ class POMCPPlanner:
         """Start an episode: the particle set drawn from ``belief`` (the agent's first belief, after the first
         observation; each factor from its marginal), or from ``D``."""
         self.rng = random.Random(seed)
+        self.exact_since, self._steps = None, 0
         sample = _RootSampler(self.model, self.model.initial_belief() if belief is None else belief)
         self.particles = [self.sim.flat(sample(self.rng.random)) for _ in range(self.config.particles)]
 
     def observe(self, action: int, observation: Sequence[Optional[int]]) -> str:
         """Update the particle set with the real ``action`` and ``observation`` (one entry per modality)."""
+        self._steps += 1
+        if self.exact_since is not None:
+            return "exact"
         if self.particles is None:
             raise ValueError("call reset(seed) before observe()")
-        self.particles, how = update_particles(self.sim, self.particles, action, self.sim.obs_key(observation),
-                                               self.config.particles, self.rng)
+        try:
+            self.particles, how = update_particles(self.sim, self.particles, action, self.sim.obs_key(observation),
+                                                   self.config.particles, self.rng)
+        except ValueError:  # particle deprivation: plan from the exact belief handed to plan() from now on
+            self.particles, self.exact_since = None, self._steps
+            return "exact"
         return how
 
     def plan(self, belief: Belief, *, generator: torch.Generator, progress=None) -> POMCPResult:
