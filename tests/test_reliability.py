@@ -461,13 +461,17 @@ def test_pomdp_file_read_is_bounded(tmp_path, monkeypatch):
     (["--hidden", "0"], "give positive widths"),
     (["--data", "GARBAGE"], "is not a torchact dataset (UnpicklingError"),
     (["--out", "DIR"], "is a directory"),
+    (["--out", "POMDP"], "model.pomdp already exists (9 bytes); add --overwrite"),  # issue 24: it replaced it
+    (["--out", "/dev/full"], "/dev/full is not a regular file"),
 ])
 def test_train_cli_errors_are_one_line(tmp_path, capsys, extra, message):
     from train.amortised import main as train_main
 
     garbage = tmp_path / "g.pt"
     garbage.write_bytes(bytes(np.random.default_rng(2).integers(0, 256, 300, dtype=np.uint8)))
-    extra = [{"GARBAGE": str(garbage), "DIR": str(tmp_path)}.get(a, a) for a in extra]
+    (tmp_path / "model.pomdp").write_text("states: 2")
+    extra = [{"GARBAGE": str(garbage), "DIR": str(tmp_path), "POMDP": str(tmp_path / "model.pomdp")}.get(a, a)
+             for a in extra]
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:
         train_main(["--out", str(tmp_path / "ck.pt"), "--episodes", "1", "--sims", "4", "--epochs", "1", "--quiet",

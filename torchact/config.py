@@ -37,7 +37,7 @@ __all__ = ["RunConfig", "SearchOptions", "Flag", "flag", "ConfigKey", "config_ke
            "positive_int", "nonneg_int", "float_in", "DEFAULT_THREADS", "DEFAULT_PROBLEM", "MAX_SEED",
            "MAX_PRECISION", "MAX_PARALLEL", "ConfigError", "load_config_file", "sidecar_path", "write_sidecar",
            "read_sidecar", "resume_mismatch", "RESUME_KEYS", "search_memory", "check_search_budget",
-           "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES", "ResultsError", "check_out_path"]
+           "SEARCH_MEMORY_BUDGET", "MAX_CONFIG_BYTES", "ResultsError", "check_out_path", "check_new_output"]
 
 #: flags that cannot be set from a config file
 _NOT_IN_FILE = {"help", "config"}
@@ -504,6 +504,24 @@ def check_out_path(path: str, *, resume: bool, overwrite: bool) -> None:
     if not os.path.exists(path) and os.path.exists(side) and not overwrite:
         raise ResultsError(f"--out {path} is new, but {side} exists (a resolved config without its results "
                            f"file, not this run's); move it away, or add --overwrite to replace it")
+
+
+def check_new_output(path: str, *, overwrite: bool, flag: str = "--out", companions: Sequence[str] = ()) -> None:
+    """Refuse an output file (a checkpoint, a report) that would replace a file without ``--overwrite``, or
+    that cannot be one (a directory, a device such as ``/dev/full``, a parent that is a file); ``companions``:
+    the files written beside it (``PATH.json``), held to the same rule. Raises :class:`ResultsError`."""
+    if os.path.isdir(path):
+        raise ResultsError(f"{flag} {path} is a directory; give a file name")
+    for p in (path, *companions):
+        if os.path.exists(p):
+            if not os.path.isfile(p):
+                raise ResultsError(f"{flag} {path}: {p} is not a regular file (a device or a pipe); give a file name")
+            if not overwrite:
+                raise ResultsError(f"{flag} {path}: {p} already exists ({os.path.getsize(p)} bytes); add --overwrite "
+                                   f"to replace it, or give another file")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise ResultsError(f"{flag} {path}: {parent} is not a directory")
 
 
 def sidecar_path(out: str) -> str:

@@ -27,7 +27,7 @@ import torch
 
 import problems as problem_registry
 from torchact.amortised import TARGETS, ValueNet, save_checkpoint
-from torchact.config import check_search_budget
+from torchact.config import check_new_output, check_search_budget
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 from torchact.search_base import SearchConfig
 
@@ -226,6 +226,7 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     t.add_argument("--train-seed", type=int, default=0)
     o = p.add_argument_group("output")
     o.add_argument("--out", required=True, help="checkpoint path (PATH and PATH.json are written)")
+    o.add_argument("--overwrite", action="store_true", help="replace an existing --out (and its PATH.json)")
     o.add_argument("--logdir", default=None, help="TensorBoard directory (default runs/amortised/NAME__seed__time)")
     o.add_argument("--threads", type=int, default=None)
     o.add_argument("--quiet", action="store_true")
@@ -255,6 +256,14 @@ def _load_data(parser: argparse.ArgumentParser, path: str) -> NodeData:
         parser.error(f"dataset {path!r} is not a torchact dataset ({load_failure(e)})")
 
 
+def _written(parser, path: str, save, *args, **kw) -> None:
+    """``save(*args, **kw)``; a file that cannot be written (``/dev/full``, a full disk) is one error line."""
+    try:
+        save(*args, **kw)
+    except (OSError, RuntimeError) as e:  # torch.save reports a failed write as a RuntimeError
+        parser.error(f"--out {path}: cannot write the checkpoint ({(str(e).splitlines() or [type(e).__name__])[0]})")
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
@@ -278,8 +287,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.error("--horizon must be >= 0 and --n-min >= 1")
     if not (math.isfinite(args.lr) and args.lr > 0) or not math.isfinite(args.explore) or not 0 <= args.explore <= 1:
         parser.error("--lr must be a finite number > 0 and --explore in [0, 1]")
-    if os.path.isdir(args.out):
-        parser.error(f"--out {args.out} is a directory; give a checkpoint file name")
+    try:  # before any work: never replace a file (a .pomdp model, another checkpoint) unasked
+        check_new_output(args.out, overwrite=args.overwrite, companions=[args.out + ".json"])
+    except ValueError as e:
+        parser.error(str(e))
     try:
         problem = problem_registry.make(args.problem, **popts)
         config = search_config(problem, args)
@@ -330,10 +341,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                "baseline_rmse": hist["baseline_rmse"], "heldout_target_sd": hist["heldout_target_sd"],
                "first_heldout_loss": hist["heldout"][0], "best_heldout_loss": min(hist["heldout"]),
                "best_epoch": hist["best_epoch"], "data_seconds": gen_seconds, "train_seconds": train_seconds}
-    save_checkpoint(args.out, net, target=args.target, problem=problem, own_weight=own,
-                    search={**config.to_dict(), "horizon": args.horizon or None, "n_min": args.n_min, "explore": args.explore,
-                            "episodes": args.episodes, "seed": args.seed},
-                    extra={"training": summary, "logdir": logdir})
+    _written(parser, args.out, save_checkpoint, args.out, net, target=args.target, problem=problem, own_weight=own,
+             search={**config.to_dict(), "horizon": args.horizon or None, "n_min": args.n_min,
+                     "explore": args.explore, "episodes": args.episodes, "seed": args.seed},
+             extra={"training": summary, "logdir": logdir})
     print(json.dumps({"checkpoint": args.out, **summary}))
     return 0
 
@@ -383,8 +394,8 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
                  "labels": args.labels, "label_simulations": None if args.labels == "exhaustive" else args.label_sims,
                  "per_decision": args.per_decision, "mix": args.mix, "explore": args.explore, "split": args.split,
                  "layout_seeds": ([args.seed, args.seed + args.episodes - 1] if args.random_layouts else None)}
-    save_leaf_checkpoint(args.out, net, feats, problem=make_problem(0), config=config,
-                         layout_free=args.random_layouts, extra={"data": data_desc, "training": summary})
+    _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=make_problem(0), config=config,
+             layout_free=args.random_layouts, extra={"data": data_desc, "training": summary})
     print(json.dumps({"checkpoint": args.out, **data_desc, **summary}))
     return 0
 
