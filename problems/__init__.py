@@ -159,6 +159,8 @@ def load_problem_module(path: str) -> Any:
     ``ValueError`` when the file registers no problem.
     """
     full = os.path.realpath(os.fspath(path))
+    if os.path.isdir(full):
+        raise ImportError(f"problem module {path!r} is a directory; give the Python file (FILE.py)")
     if not os.path.isfile(full):
         raise FileNotFoundError(f"problem module {path!r}: no such file")
     if not full.endswith(".py"):

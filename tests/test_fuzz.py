@@ -78,12 +78,22 @@ def argvs(draw):
 
 
 def _run(argv) -> tuple[int, str]:
+    """``main(argv)`` under a 256 KiB tree budget: since issue 24 the tree grows with use and ``--sims 10**9``
+    runs until the tree reaches its memory budget (then it decides), so a small budget keeps it short."""
     err, out = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        try:
-            code = main(argv)
-        except SystemExit as e:
-            code = e.code
+    old = os.environ.get("TORCHACT_SEARCH_MEMORY")
+    os.environ["TORCHACT_SEARCH_MEMORY"] = "256K"
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            try:
+                code = main(argv)
+            except SystemExit as e:
+                code = e.code
+    finally:
+        if old is None:
+            del os.environ["TORCHACT_SEARCH_MEMORY"]
+        else:
+            os.environ["TORCHACT_SEARCH_MEMORY"] = old
     return code, err.getvalue()
 
 

@@ -256,3 +256,20 @@ def test_pomcp_particles_falls_back_to_the_exact_belief_when_its_particles_run_o
     assert planner.observe(0, [0]) == "exact"  # stays on the exact belief for the episode
     planner.reset(1)
     assert planner.exact_since is None and len(planner.particles) == 20
+
+
+def test_a_toml_with_a_5000_digit_integer_is_one_error_line(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("sims = " + "9" * 5000 + "\n")
+    msg = usage_error([*FAST, "--config", str(cfg)], capsys)
+    assert "holds a value that cannot be read: Exceeds the limit (4300 digits)" in msg, msg
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--problem-module", "DIR"], "is a directory; give the Python file (FILE.py)"),
+    (["--evaluator", "amortised:DIR"], "is a directory; give the checkpoint file"),
+])
+def test_a_directory_is_not_reported_as_missing(tmp_path, capsys, argv, message):
+    argv = [str(tmp_path) if a == "DIR" else a.replace("DIR", str(tmp_path)) for a in argv]
+    msg = usage_error([*FAST, *argv], capsys)
+    assert message in msg and "does not exist" not in msg, msg

@@ -294,6 +294,8 @@ def load_failure(e: BaseException) -> str:
 def _read(path: Union[str, Path], fmt: str = FORMAT, keys: Optional[dict] = None) -> tuple[dict, dict]:
     path = Path(path)
     keys = _META_KEYS if keys is None else keys
+    if path.is_dir():
+        raise CheckpointError(f"amortised checkpoint {str(path)!r} is a directory; give the checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"amortised checkpoint {str(path)!r} does not exist")
     try:

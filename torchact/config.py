@@ -74,6 +74,8 @@ def load_config_file(path: str) -> dict[str, Any]:
         raise ConfigError(f"config file {path!r} is not UTF-8 text (byte {e.start}): is it a binary file?") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config file {path!r} is not valid TOML: {e}") from None
+    except ValueError as e:  # e.g. an integer of 5,000 digits (Python's int-from-text limit), issue 24
+        raise ConfigError(f"config file {path!r} holds a value that cannot be read: {e}") from None
     flat: dict[str, Any] = {}
     for k, v in raw.items():
         items = v.items() if isinstance(v, dict) else [(k, v)]
@@ -204,8 +206,9 @@ class SearchOptions:
     absorbing: Optional[str] = _search("--absorbing", "whether nodes on absorbing states are terminal "
                                        "(sophisticated: value 0) or go on (sophisticated: their cheapest G1 "
                                        "repeated to the horizon; its default)", choices=("terminal", "continue"))
-    outcome_threshold: Optional[float] = _search("--outcome-threshold", "sophisticated: drop outcomes with "
-                                                 "P(o | b, a) below this and renormalise (default 1e-3)",
+    outcome_threshold: Optional[float] = _search("--outcome-threshold", "sophisticated: keep an edge's most "
+                                                 "probable outcomes until their mass is >= 1 - this, renormalise "
+                                                 "(default 1e-3; the dropped mass is in the JSONL)",
                                                  type=float_in("--outcome-threshold", 0, 1))
     value: Optional[str] = _search("--value", "sophisticated: V(b) = min_a Q (default) or sum_a softmax(-gamma Q) Q",
                                    choices=("min", "expected"))

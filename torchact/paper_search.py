@@ -150,7 +150,8 @@ def search_paper(model: GenerativeModel, root: Belief, *, config: SearchConfig, 
     budget = config.simulations
     t0 = time.perf_counter()
     # the tree starts small and grows with use, up to the memory budget (issue 24)
-    tree = Tree.empty(model, min(budget if budget is not None else INITIAL_NODES, INITIAL_NODES) + 1 + K * U)
+    first = K if budget is None else min(K, budget)  # the walkers of the first iteration
+    tree = Tree.empty(model, min(budget if budget is not None else INITIAL_NODES, INITIAL_NODES) + 1 + first * U)
     tree.memory_limit = search_memory_budget()
     tree.ensure_capacity(1, root)
     tree.write_beliefs(torch.tensor([ROOT]), root)

@@ -136,8 +136,9 @@ class SearchConfig:
         node, the sophisticated search values it ``min_a G1(b, a) * sum_{j < d_max - d} delta^j`` (it goes
         on producing the same outcomes to the horizon). ``None`` (the default) means ``"terminal"`` for
         the paper search and ``"continue"`` for the sophisticated one.
-    outcome_threshold: sophisticated only: joint outcomes with ``P(o | b, a)`` below it are dropped and
-        the rest renormalised (the dropped mass is reported).
+    outcome_threshold: sophisticated only: an edge keeps its joint outcomes in descending ``P(o | b, a)``
+        until their mass is ``>= 1 - outcome_threshold`` and renormalises them (the dropped mass, at most the
+        threshold, is reported; issue 24: it was a threshold on each outcome).
     value: sophisticated only: ``V(b)`` from the ``Q`` of b's expanded actions, ``"min"`` (the best plan)
         or ``"expected"`` (``sum_a softmax(-gamma Q)_a Q_a``, the expected form of Friston et al. 2021).
     leaf: sophisticated only: the value of a leaf that is not yet expanded: ``"zero"`` (admissible, as every

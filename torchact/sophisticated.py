@@ -10,8 +10,8 @@ stages and its EFE, and changes what the tree holds:
 * **OR nodes** hold beliefs ``b``; **edges** (AND nodes) ``(b, a)`` hold the one-step ``G1(b, a)`` of
   eq. (8)-(9) (the EFE of the predicted belief ``B(a) b``, pre-action modalities on ``b``) and one child per
   joint outcome ``o`` of the observed modalities, with ``P(o | b, a)`` and the posterior of eq. (5)
-  (:func:`torchact.efe.outcome_branches`; outcomes below ``outcome_threshold`` are dropped and the rest
-  renormalised).
+  (:func:`torchact.efe.outcome_branches`; an edge keeps its most probable outcomes until their mass is
+  ``>= 1 - outcome_threshold`` and renormalises them).
 * **values**: ``Q(b, a) = G1(b, a) + delta * sum_o P(o | b, a) V(b'_o)`` and ``V(b) = min_a Q(b, a)`` over
   b's expanded actions (``value="expected"``: ``sum_a softmax(-gamma Q)_a Q_a``). ``V = 0`` at depth
   ``d_max``; on a belief on absorbing states ``V(b) = min_a G1(b, a) * sum_{j < d_max - d} delta^j``

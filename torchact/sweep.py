@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import itertools
 import json
 import os
@@ -344,11 +345,22 @@ def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[
     names = [k for k, _ in grid]
     out_dir = sw.out_dir or os.path.join("sweeps", f"{problem}__{int(time.time())}")
     points = []
+    seen: dict[str, str] = {}   # a point's typed values -> its name (one point given twice is refused)
+    files: set[str] = set()
     for i, (combo, typed) in enumerate(zip(itertools.product(*[vals for _, vals in grid]),
                                            itertools.product(*[vals for _, vals in parsed]))):
         values = dict(zip(names, combo))
         name = "__".join(f"{k}={v}" for k, v in values.items())
-        out = os.path.join(out_dir, _safe(f"{problem}__{name}") + ".jsonl")
+        key = json.dumps(list(typed), default=str)
+        if key in seen:
+            raise GridError(f"grid points {seen[key]} and {name} are the same point (the same values once parsed); "
+                            f"give each value once")
+        seen[key] = name
+        stem = _safe(f"{problem}__{name}")
+        if stem in files:  # two points whose readable names collide (e.g. '/' and '_' in a path): add a hash
+            stem = f"{stem}__{hashlib.sha1(key.encode()).hexdigest()[:10]}"
+        files.add(stem)
+        out = os.path.join(out_dir, stem + ".jsonl")
         config = base_config.with_values(**dict(zip(names, typed)))
         try:
             config.check()  # its results file is checked by main, for the whole sweep
@@ -357,6 +369,8 @@ def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[
         config = config.with_values(out=out, resume=sw.resume, overwrite=sw.overwrite)
         try:
             built = workers_.build(config)
+            if config.plot_tree and built.config.search != "paper":  # as the runner's main (issue 24)
+                raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
         except (ValueError, TypeError) as e:
             raise GridError(f"grid point {name}: {e}") from None
         resolved = runner.resolved_config(config, built, base)
