@@ -113,13 +113,17 @@ def test_outcome_branches_match_perceive(name):
 def test_outcome_threshold_drops_and_reports_mass():
     m = tmaze()
     # at the centre, reward at the right with P = 0.8: go-left gives reward 0.26 / penalty 0.74, go-right
-    # 0.74 / 0.26, go-cue cue-right 0.8 / cue-left 0.2, staying 0.5 / 0.5 (a tie: both stay)
+    # 0.74 / 0.26, go-cue cue-right 0.8 / cue-left 0.2, staying 0.5 / 0.5. The mass rule (issue 24) keeps the
+    # most probable outcomes until their mass is >= 1 - 0.6: one outcome per edge (the tie goes to the first)
     b = m.belief_from_dense([torch.tensor([[0.8, 0.2, 0, 0, 0, 0, 0, 0]], dtype=torch.float64)])
     u = torch.arange(4)
     x = propagate(m, b.select(torch.zeros(4, dtype=torch.long)), u)
     ob = outcome_branches(m, x, u, 0.6)
+    assert ob.count.tolist() == [1, 1, 1, 1]
+    assert torch.allclose(ob.prob, torch.ones(4, dtype=torch.float64))
+    assert torch.allclose(ob.dropped, torch.tensor([0.5, 0.26, 0.26, 0.2], dtype=torch.float64))
+    ob = outcome_branches(m, x, u, 0.3)  # kept mass >= 0.7: both outcomes of the tie, one of each other edge
     assert ob.count.tolist() == [2, 1, 1, 1]
-    assert torch.allclose(ob.prob, torch.tensor([0.5, 0.5, 1, 1, 1], dtype=torch.float64))
     assert torch.allclose(ob.dropped, torch.tensor([0, 0.26, 0.26, 0.2], dtype=torch.float64))
     with pytest.raises(ValueError, match="outcome_threshold"):
         SearchConfig(search="sophisticated", outcome_threshold=1.0)
