@@ -38,6 +38,9 @@ class EpisodeRecord:
     reused_nodes: list[int] = field(default_factory=list)
     done: bool = False
     info: dict = field(default_factory=dict)
+    dropped_mass: Optional[float] = None  # sophisticated search: the most outcome mass an edge dropped
+    memory_stops: int = 0  # decisions whose search stopped at the tree's memory budget
+    exact_belief_from: Optional[int] = None  # pomcp-particles: the step from which it planned on the exact belief
     discount: float = 1.0
 
     @property
@@ -68,6 +71,9 @@ class EpisodeRecord:
             "observations": [list(o) for o in self.observations],
             "done": self.done,
             **({"reused_nodes": list(self.reused_nodes)} if self.reused_nodes else {}),
+            **({"dropped_mass": self.dropped_mass} if self.dropped_mass is not None else {}),
+            **({"memory_stops": self.memory_stops} if self.memory_stops else {}),
+            **({"exact_belief_from": self.exact_belief_from} if self.exact_belief_from is not None else {}),
             **self.info,
         }
 
@@ -140,6 +146,10 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
         rec.rewards.append(float(step.reward))
         rec.simulations.append(int(res.stats.get("simulations", 0)))
         rec.evaluations.append(int(res.stats.get("evaluations", 0)))
+        if res.stats.get("dropped_mass") is not None:
+            rec.dropped_mass = max(rec.dropped_mass or 0.0, float(res.stats["dropped_mass"]))
+        if res.stats.get("stopped") is not None:
+            rec.memory_stops += 1
         rec.seconds.append(dt)
         if res.stats.get("reused_nodes") is not None:
             rec.reused_nodes.append(int(res.stats["reused_nodes"]))
@@ -148,7 +158,7 @@ def run_episode(env: Environment, model: GenerativeModel, planner: Planner, *, s
             rec.done = True
             break
         belief = perceive(model, belief, res.action, step.observation)  # eq. (5), t > 1
-        if own_belief:
-            planner.observe(res.action, step.observation)
+        if own_belief and planner.observe(res.action, step.observation) == "exact" and rec.exact_belief_from is None:
+            rec.exact_belief_from = t + 1  # the planner's own belief starved: it plans from this one from here
     rec.info = dict(env.info())
     return rec

@@ -10,8 +10,8 @@ stages and its EFE, and changes what the tree holds:
 * **OR nodes** hold beliefs ``b``; **edges** (AND nodes) ``(b, a)`` hold the one-step ``G1(b, a)`` of
   eq. (8)-(9) (the EFE of the predicted belief ``B(a) b``, pre-action modalities on ``b``) and one child per
   joint outcome ``o`` of the observed modalities, with ``P(o | b, a)`` and the posterior of eq. (5)
-  (:func:`torchact.efe.outcome_branches`; outcomes below ``outcome_threshold`` are dropped and the rest
-  renormalised).
+  (:func:`torchact.efe.outcome_branches`; an edge keeps its most probable outcomes until their mass is
+  ``>= 1 - outcome_threshold`` and renormalises them).
 * **values**: ``Q(b, a) = G1(b, a) + delta * sum_o P(o | b, a) V(b'_o)`` and ``V(b) = min_a Q(b, a)`` over
   b's expanded actions (``value="expected"``: ``sum_a softmax(-gamma Q)_a Q_a``). ``V = 0`` at depth
   ``d_max``; on a belief on absorbing states ``V(b) = min_a G1(b, a) * sum_{j < d_max - d} delta^j``
@@ -66,9 +66,10 @@ from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
-from .search_base import (SearchConfig, SearchResult, SearchStats, check_root, checked_prior, checked_values,
-                          expansion_actions, gumbel_noise, walker_ranks)
-from .tree import ROOT, UNVISITED, AndOrTree
+from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
+                          checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
+                          walker_ranks)
+from .tree import ROOT, UNVISITED, AndOrTree, TreeFull
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["search_sophisticated", "exhaustive_q", "horizon_weights"]
@@ -76,8 +77,12 @@ __all__ = ["search_sophisticated", "exhaustive_q", "horizon_weights"]
 
 def horizon_weights(delta: float, dmax: int) -> np.ndarray:
     """``h[d] = sum_{j < d_max - d} delta^j`` for ``d = 0 .. d_max`` (``h[d_max] = 0``): the weight of a
-    per-step cost repeated from depth ``d`` to the horizon."""
-    return np.array([sum(delta ** j for j in range(dmax - d)) for d in range(dmax + 1)], dtype=np.float64)
+    per-step cost repeated from depth ``d`` to the horizon: ``(1 - delta^(d_max - d)) / (1 - delta)`` (``d_max - d``
+    at delta = 1), computed in O(d_max) as the running sum of the powers, so the numbers are the former
+    O(d_max^2) sums' to the bit (``--delta 0.99999``: d_max = 91,629, once per decision)."""
+    out = np.zeros(dmax + 1, dtype=np.float64)
+    out[:dmax] = np.cumsum(np.power(float(delta), np.arange(dmax, dtype=np.float64)))[::-1]
+    return out
 
 
 def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief, depth: torch.Tensor
@@ -142,6 +147,8 @@ class _Search:
         self.root = root
         budget = min(config.simulations or 64, 64)  # the tree grows by doubling (a large store costs its zeroing)
         self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
+        self.tree.memory_limit = search_memory_budget()  # each growth is checked against it (issue 24)
+        self.tree.ensure_capacity(1, 0, root)
         t = self.tree
         t.write_beliefs(torch.tensor([ROOT]), root)
         t.num_nodes = 1
@@ -182,6 +189,7 @@ class _Search:
         if int(old.n_edges[c]) == 0:  # nothing below it to keep
             return
         t, self.reused = old.subtree(c)
+        t.memory_limit = self.tree.memory_limit
         t.write_beliefs(torch.tensor([ROOT]), self.root)
         self.tree = t
         n, m = t.num_nodes, t.num_edges
@@ -237,11 +245,12 @@ class _Search:
         else:
             g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
             self.evaluations += M
+        check_outcome_space(model, x, t.memory_limit)                        # before enumerating
         ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
         row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
-        t.ensure_capacity(n0 + R, e0 + M)
+        t.ensure_capacity(n0 + R, e0 + M, post)  # TreeFull (nothing written): the memory budget
         eids = torch.arange(e0, e0 + M)
         nids = torch.arange(n0, n0 + R)
         es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
@@ -608,6 +617,7 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
     t = s.tree
     U, K, budget, rule = model.num_actions, config.batch, config.simulations, config.anytime
     sims = iters = 0
+    stopped = None
     while True:
         left = None if budget is None else budget - sims
         if left is not None and left <= 0:
@@ -619,30 +629,34 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
             break
         cap = min(c for c in (cap, left, K) if c is not None)  # K new edges per iteration, as K walkers
         started = _now()
-        if rule == "deepening":
-            if not s.queue.size and not s.next_level():  # complete to the horizon
+        try:
+            if rule == "deepening":
+                if not s.queue.size and not s.next_level():  # complete to the horizon
+                    s.backup_all(s.dmax)
+                    break
+                new_edges = s.deepen(K, cap)
+            elif t.n_edges[ROOT] < t.n_allowed[ROOT]:  # the root's every allowed action first
+                new_edges = s.expand_nodes(np.zeros(1, dtype=np.int64), cap)
+                s.backup_all(s.dmax) if rule == "bounds" else s.backup(new_edges)
+            elif rule == "bounds":
+                tips = s.bound_tips(K)
+                if not tips.size:  # the lower bound's best plan is closed: its value is exact
+                    break
+                new_edges = s.expand_nodes(tips, cap)
                 s.backup_all(s.dmax)
-                break
-            new_edges = s.deepen(K, cap)
-        elif t.n_edges[ROOT] < t.n_allowed[ROOT]:  # the root's every allowed action first
-            new_edges = s.expand_nodes(np.zeros(1, dtype=np.int64), cap)
-            s.backup_all(s.dmax) if rule == "bounds" else s.backup(new_edges)
-        elif rule == "bounds":
-            tips = s.bound_tips(K)
-            if not tips.size:  # the lower bound's best plan is closed: its value is exact
-                break
-            new_edges = s.expand_nodes(tips, cap)
-            s.backup_all(s.dmax)
-        else:
-            noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
-            exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
-            s.visit(passed_nodes, passed_edges)
-            if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
-                break
-            parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1],
-                                              config.expand)
-            new_edges = s.expand(parents[:cap], acts[:cap])
-            s.backup(new_edges)
+            else:
+                noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
+                exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
+                s.visit(passed_nodes, passed_edges)
+                if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
+                    break
+                parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1],
+                                                  config.expand)
+                new_edges = s.expand(parents[:cap], acts[:cap])
+                s.backup(new_edges)
+        except TreeFull:  # the memory budget: decide with the tree built (nothing of this batch written)
+            stopped = MEMORY_STOP
+            break
         t = s.tree
         iters += 1
         clock.spent(started, int(new_edges.size))
@@ -667,7 +681,8 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                         dropped_mass=float(t.dropped[:m].max()) if m else 0.0, solved=bool(t.solved[ROOT]),
                         solved_depth=(s.dmax if bool(t.solved[ROOT]) else s.level) if rule == "deepening" else None,
                         reused_nodes=s.reused if config.reuse else None, rebuilt=s.rebuilt,
-                        last_check=clock.last_check if config.seconds is not None else None)
+                        last_check=clock.last_check if config.seconds is not None else None,
+                        stopped=stopped, tree_bytes=t.nbytes)
     return SearchResult(action=action, policy=policy, tree=t, stats=stats, q=q)
 
 
