@@ -9,6 +9,7 @@ never from each other or from :mod:`torchact.search`, the front door above both 
 from __future__ import annotations
 
 import math
+import weakref
 import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
@@ -77,24 +78,53 @@ def outcome_space(model: GenerativeModel, predicted: Belief) -> dict[str, int]:
     (``O_m`` outcomes of modality m, ``J_m`` the support entries of the factors it reads, ``R_m`` the outcomes
     its table gives one state); ``width``: the belief entries each outcome's posterior holds (the widths of
     the factors the modalities read); ``bytes``: ``8 * outcomes * (width + 2)`` plus the ``24`` bytes a
-    (state, outcome) pair costs while enumerating, per edge."""
+    (state, outcome) pair costs while enumerating, per edge (a gated modality, issue 23, enumerates its gate
+    and the one member a context reads, never the members' joint)."""
     obs = observed_modalities(model)
     if not obs:
         return {"outcomes": 1, "width": 0, "bytes": 0}
     fo = sorted({p for m in obs for p in model.A[m].parents})
     w = {f: int(predicted.val[f].shape[1]) for f in fo}
-    codes = reach = pairs = 1
+    U = model.num_actions
+    codes = 1
+    reach = np.ones(U, dtype=np.float64)     # per action: an action-dependent table may read few outcomes
+    pairs = np.ones(U, dtype=np.float64)
+    gated_pairs, joint_factors = np.zeros(U, dtype=np.float64), set()
     for m in obs:
         cond = model.A[m]
-        O, R = int(model.modalities[m].size), int(cond.table.index.shape[-1])
-        J = math.prod(w[p] for p in cond.parents)
+        g = getattr(cond, "gated", None)
+        O = int(model.modalities[m].size)
+        if g is not None:  # a gated modality reads its gate and one member: enumerated on those alone
+            R, J = np.full(U, float(g.child_size)), w[cond.parents[0]] * int(g.member_size)
+            gated_pairs += J * R
+        else:
+            R, J = _outcomes_per_state(cond, U), math.prod(w[p] for p in cond.parents)
+            pairs *= R
+            joint_factors.update(cond.parents)
         codes *= O
-        reach *= min(O, J * R)
-        pairs *= R
-    outcomes = min(codes, reach)
+        reach *= np.minimum(O, J * R)
+    outcomes = np.minimum(float(codes), reach)                                  # [U]
     width = sum(w.values())
-    return {"outcomes": outcomes, "width": width,
-            "bytes": 8 * outcomes * (width + 2) + 24 * math.prod(w.values()) * pairs}
+    enumerated = (math.prod(w[f] for f in joint_factors) * pairs if joint_factors else 0.0) + gated_pairs
+    worst = int(np.argmax(8 * outcomes * (width + 2) + 24 * enumerated))        # the dearest action
+    return {"outcomes": int(outcomes[worst]), "width": width,
+            "bytes": int(8 * outcomes[worst] * (width + 2) + 24 * enumerated[worst])}
+
+
+_OUTCOMES_PER_STATE: dict[int, tuple] = {}  # id of a table's tensor -> (a weak reference to it, the counts)
+
+
+def _outcomes_per_state(cond, U: int) -> np.ndarray:
+    """``[U]``: the most outcomes with non-zero probability that one column of ``cond``'s table gives under each
+    action (``R_m`` above; RockSample's per-rock sensors read one outcome except under their own check), cached
+    per table since it reads the whole table once."""
+    prob = cond.table.prob
+    ref, got = _OUTCOMES_PER_STATE.get(id(prob), (None, None))
+    if ref is None or ref() is not prob:                                        # new, or another tensor's id
+        per = (prob > 0).sum(-1).amax(-1).to(torch.float64).numpy()            # [U']
+        got = np.broadcast_to(per, (U,)).copy() if per.shape[0] == 1 else per
+        _OUTCOMES_PER_STATE[id(prob)] = (weakref.ref(prob), got)
+    return got
 
 
 def check_outcome_space(model: GenerativeModel, predicted: Belief, budget: Optional[int]) -> None:
