@@ -41,7 +41,6 @@ def test_parse_grid():
     (["epsilon=0.5,2"], "grid point epsilon=2: argument --epsilon: --epsilon must be in (0, 1)"),
     (["greedy=yes"], "is a switch: its values must be true or false"),
     (["kappa=1,1.0"], "grid points kappa=1 and kappa=1.0 are the same point"),  # issue 24: ran one point twice
-    (["search=sophisticated", "plot_tree=t.png"], "--plot-tree draws the paper search's tree"),  # a traceback
 ])
 def test_bad_grids_give_clear_errors(tmp_path, capsys, grid, message):
     with pytest.raises(SystemExit) as e:

@@ -393,8 +393,6 @@ def _points(sw: argparse.Namespace, base: list[str], grid: list[tuple[str, list[
         config = config.with_values(out=out, resume=sw.resume, overwrite=sw.overwrite)
         try:
             built = workers_.build(config)
-            if config.plot_tree and built.config.search != "paper":  # as the runner's main (issue 24)
-                raise ValueError("--plot-tree draws the paper search's tree; add --search paper to plot it")
         except (ValueError, TypeError) as e:
             raise GridError(f"grid point {name}: {e}") from None
         if i == 0:
