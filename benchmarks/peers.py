@@ -152,6 +152,8 @@ class PomdpPyArm:
         if len(out) < n:
             prop = [T.sample(s, a_py) for s in old]
             w = np.array([O.probability(o_py, s2, a_py) for s2 in prop])
+            if not w.sum() > 0:  # no proposal explains the reading (tiny particle sets): keep them all alike
+                w = np.ones(len(prop))
             idx = np.random.default_rng(len(out)).choice(len(prop), n - len(out), p=w / w.sum())
             out += [prop[i] for i in idx]
         return self.pomdp_py.Particles(out)

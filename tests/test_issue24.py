@@ -105,13 +105,16 @@ def test_the_tree_starts_small_and_counts_its_real_bytes(kind):
 
 @pytest.mark.parametrize("kind", ["paper", "sophisticated"])
 def test_a_tree_at_its_memory_budget_stops_the_search_and_says_so(kind, monkeypatch):
-    monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", "300K")
-    assert search_memory_budget() == 300 * 1024
+    # the sophisticated search's whole T-maze tree (equal beliefs shared, issue 22) fits in 300 KiB: it is solved
+    # before the budget, so its budget here is one the whole tree does not fit in
+    kib = 300 if kind == "paper" else 100
+    monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", f"{kib}K")
+    assert search_memory_budget() == kib * 1024
     m = problems.make("tmaze").model
     cfg = SearchConfig(search=kind, simulations=10 ** 9, batch=16)
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
     assert res.stats["stopped"] == MEMORY_STOP
-    assert res.tree.nbytes <= 300 * 1024 and res.stats["simulations"] > 50
+    assert res.tree.nbytes <= kib * 1024 and res.stats["simulations"] > 50
     assert abs(float(res.policy.sum()) - 1) < 1e-9
 
 
@@ -128,7 +131,7 @@ def test_a_sparse_belief_is_counted_at_its_width():
 
 
 def test_the_cli_reports_memory_stops_in_the_record_and_the_summary(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", "300K")
+    monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", "60K")  # the whole sophisticated T-maze tree fits in 100K
     out = tmp_path / "r.jsonl"
     assert main(["tmaze", "--sims", str(10 ** 9), "--episodes", "1", "--max-steps", "1", "--out", str(out)]) == 0
     rec = json.loads(out.read_text())

@@ -38,7 +38,10 @@ def _cli(module, *args):
 
 
 def tmaze_first_decision(search):
-    built = build(config_from_argv(["tmaze", "--search", search]))
+    # --no-merge: with merging (the default, issue 22) the arm's reward and penalty outcomes, whose posteriors
+    # are equal, are one child (p 1, labelled by the first outcome); the closed form here is per outcome
+    extra = ["--no-merge"] if search == "sophisticated" else []
+    built = build(config_from_argv(["tmaze", "--search", search, *extra]))
     model = built.problem.model
     _, belief = first_belief(built.problem.env, model, 0)
     res = built.planner.plan(belief, generator=torch.Generator().manual_seed(0))
@@ -85,7 +88,7 @@ def test_flat_root_q():
 
 
 def test_explain_step_n_is_the_episode_decision():
-    r = _cli("torchact.explain", "tmaze", "--search", "sophisticated", "--step", "1", "--seed", "0")
+    r = _cli("torchact.explain", "tmaze", "--search", "sophisticated", "--no-merge", "--step", "1", "--seed", "0")
     assert r.returncode == 0, r.stderr
     assert "decision 1 of seed 0" in r.stdout and "principal variation" in r.stdout
     # decision 1 of seed 0: the agent is at the cue, context left (the run's own episode), so the plan is go-left

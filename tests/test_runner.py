@@ -81,7 +81,7 @@ def test_out_records_and_sidecar_config(tmp_path):
     out = tmp_path / "r.jsonl"
     assert main([*FAST, "--episodes", "2", "--kappa", "3", "--out", str(out), "--quiet"]) == 0
     recs = _lines(out)
-    assert [r["episode"] for r in recs] == [0, 1] and all(set(r) == EPISODE_KEYS for r in recs)
+    assert [r["episode"] for r in recs] == [0, 1] and all(set(r) == EPISODE_KEYS | {"dropped_mass"} for r in recs)
     cfg = json.loads((tmp_path / "r.jsonl.config.json").read_text())
     import torchact
     assert cfg["versions"]["torchact_version"] == torchact.__version__

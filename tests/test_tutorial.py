@@ -161,5 +161,6 @@ def test_the_comparison_reproduces_its_committed_records(tmp_path, monkeypatch, 
             new = [untimed(json.loads(x)) for x in open(tmp_path / f"{enc}__{s}.jsonl")]
             old = [untimed(json.loads(x)) for x in open(os.path.join(ROOT, "docs", "results", "tutorial",
                                                                       f"{enc}__{s}.jsonl"))][:20]
-            assert new == old, (enc, s)
+            # a key added to the records since (e.g. dropped_mass, issue 24) does not count, as in benchmarks.records
+            assert len(new) == len(old) and [{k: n[k] for k in o} for n, o in zip(new, old)] == old, (enc, s)
     assert "hint first" in capsys.readouterr().out

@@ -123,7 +123,7 @@ def test_and_or_picture_shows_outcome_probabilities():
     from torchact.viz import and_or_graph, draw_and_or
 
     model = problems.make("tmaze").model
-    res = search(model, model.initial_belief(), config=SearchConfig(search="sophisticated", simulations=16),
+    res = search(model, model.initial_belief(), config=SearchConfig(search="sophisticated", simulations=16, merge=False),
                  generator=torch.Generator().manual_seed(0))
     g = and_or_graph(res.tree)
     cue = [e for e, d in g["edges"].items() if d["action"] == 3 and g["depth"][int(res.tree.e_node[e])] == 0]

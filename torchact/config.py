@@ -654,7 +654,7 @@ def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     diffs = []
     for k in RESUME_KEYS:
         a, b = _canon(old.get(k)), _canon(new.get(k))
-        if k == "belief" and a is None:  # a file from before --belief: every run was mean-field
+        if k == "belief" and a is None and b is not None:  # a file from before --belief: every run was mean-field
             a = "mean-field"
         if isinstance(a, dict) and isinstance(b, dict):
             if k == "search":
