@@ -25,20 +25,25 @@ def depth_config(delta, depth, **kw):
 MODELS = {"tiger": tiger, "tmaze": tmaze, "two-factor": two_factor_model}
 
 
+@pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("name", ["tiger", "tmaze", "two-factor"])
 @pytest.mark.parametrize("d", [1, 2, 3])
-def test_deepening_at_a_budget_that_solves_depth_d_is_exhaustive_q_at_d(name, d):
+def test_deepening_at_a_budget_that_solves_depth_d_is_exhaustive_q_at_d(name, d, share):
     """A budget one edge past the depth-d tree: the search stops inside depth d + 1 and acts on depth d,
-    whose root q is the exhaustive recursion's at horizon d (``leaf="zero"``: the d-step problem)."""
+    whose root q is the exhaustive recursion's at horizon d (``leaf="zero"``: the d-step problem). With beliefs
+    shared across depths a deeper level can cost no new edge (every belief in it was met above), so the
+    search may solve a depth past d on that budget; its q is then the exhaustive recursion's at that depth."""
     m = MODELS[name]()
     b = m.initial_belief()
-    at_d = depth_config(0.9, d, leaf="zero")
+    at_d = depth_config(0.9, d, leaf="zero", share_depths=share)
     edges_d = search(m, b, config=at_d, generator=torch.Generator().manual_seed(0)).stats["tree_edges"]
     cfg = SearchConfig(search="sophisticated", simulations=edges_d + 1, batch=8, delta=0.9,
-                       epsilon=0.9 ** 6 + 1e-12, outcome_threshold=1e-9, leaf="zero")
+                       epsilon=0.9 ** 6 + 1e-12, outcome_threshold=1e-9, leaf="zero", share_depths=share)
     res = search(m, b, config=cfg, generator=torch.Generator().manual_seed(0))
-    assert res.stats["solved_depth"] == d and not res.stats["solved"]
-    assert torch.allclose(res.q, exhaustive_q(m, b, at_d), atol=1e-10, rtol=0)
+    solved = res.stats["solved_depth"]
+    assert solved == d and not res.stats["solved"] if not share else solved >= d
+    at = depth_config(0.9, solved, leaf="zero")
+    assert torch.allclose(res.q, exhaustive_q(m, b, at), atol=1e-10, rtol=0)
 
 
 @pytest.mark.parametrize("name", ["tiger", "tmaze", "two-factor"])
@@ -62,16 +67,22 @@ def test_merged_outcomes_give_the_unmerged_root_q(name, anytime):
         assert runs[0].stats["tree_edges"] < runs[1].stats["tree_edges"]
 
 
-def test_tiger_has_2d_plus_1_distinct_beliefs_at_depth_d():
+@pytest.mark.parametrize("share", [False, True])
+def test_tiger_has_2d_plus_1_distinct_beliefs_at_depth_d(share):
+    """Tiger's depth-d beliefs are the 2d + 1 net listen counts -d .. d (an open resets to the uniform one).
+    Shared within a depth: 2d + 1 own nodes at depth d; shared across depths too, only the two new extremes
+    +-d are new at depth d (the others, the uniform belief among them, were met above), so the whole depth-D
+    tree costs 3 (2D - 1) edges instead of 3 D^2."""
     m = tiger()
-    res = search(m, m.initial_belief(), config=depth_config(0.95, 5), generator=torch.Generator().manual_seed(0))
+    res = search(m, m.initial_belief(), config=depth_config(0.95, 5, share_depths=share),
+                 generator=torch.Generator().manual_seed(0))
     t = res.tree
     n = t.num_nodes
     own = t.alias[:n] < 0
     for d in range(1, 5):
-        assert int(((t.depth[:n] == d) & own).sum()) == 2 * d + 1
+        assert int(((t.depth[:n] == d) & own).sum()) == (2 if share else 2 * d + 1)
     # every depth-4 belief was expanded once: 3 actions each, 2 children for a listen, 1 for an open
-    assert res.stats["tree_edges"] == sum(3 * (2 * d - 1) for d in range(1, 6))
+    assert res.stats["tree_edges"] == (3 * (2 * 5 - 1) if share else sum(3 * (2 * d - 1) for d in range(1, 6)))
 
 
 def test_bounds_lower_bound_holds_at_every_budget():
@@ -183,3 +194,15 @@ def test_cli_anytime_merge_reuse_flags(tmp_path, capsys):
             main(["tmaze", "--search", "sophisticated", "--episodes", "1", "--quiet", *bad])
         assert e.value.code == 2
     assert "widen applies to anytime='best-first' only" in capsys.readouterr().err
+
+
+def test_beliefs_shared_across_depths_give_the_tree_root_q_at_a_fraction_of_the_edges():
+    """Tiger at d_max 8, solved whole: the DAG (a belief met again deeper shares its edges, values per
+    depth) and the tree have the same root q to 1e-9, the tree with 3 d^2 = 192 edges, the DAG 3 (2d - 1) = 45."""
+    m = tiger()
+    b = m.initial_belief()
+    runs = [search(m, b, config=depth_config(0.95, 8, share_depths=share), generator=torch.Generator().manual_seed(0))
+            for share in (False, True)]
+    assert all(r.stats["solved"] for r in runs)
+    assert [r.stats["tree_edges"] for r in runs] == [192, 45]
+    assert torch.allclose(runs[0].q, runs[1].q, atol=1e-9, rtol=0)

@@ -230,6 +230,9 @@ class SearchOptions:
                                      choices=("deepening", "bounds", "best-first"))
     merge: Optional[bool] = _search("--merge", "sophisticated: merge outcome children with equal posteriors and "
                                     "share equal beliefs of one depth (default on; exact)", switch=True)
+    share_depths: Optional[bool] = _search("--share-depths", "sophisticated, --anytime deepening: a belief met "
+                                           "again deeper shares its edges (a DAG; expanded beliefs run to the "
+                                           "horizon; default on)", switch=True)
     reuse: Optional[bool] = _search("--reuse", "sophisticated: keep the child (action, observation) of the last "
                                     "tree as the next root (default off)", switch=True)
 
@@ -641,9 +644,9 @@ def _canon(x: Any) -> Any:
 #: file without them ran (the paper search, exactly): a missing key equal to this is not a difference
 ADDED_SEARCH_KEYS = {"search": "paper", "outcome_threshold": 1e-3, "value": "min", "leaf": "horizon", "widen": 0.0,
                      "rollout": "predicted", "rollout_depth": None, "anytime": "best-first", "merge": False,
-                     "reuse": False}
+                     "share_depths": False, "reuse": False}
 #: settings that only the sophisticated search reads: two paper-search configs never differ on them
-SOPHISTICATED_ONLY_KEYS = ("outcome_threshold", "value", "leaf", "widen", "anytime", "merge", "reuse", "rollout",
+SOPHISTICATED_ONLY_KEYS = ("outcome_threshold", "value", "leaf", "widen", "anytime", "merge", "share_depths", "reuse", "rollout",
                            "rollout_depth")
 
 

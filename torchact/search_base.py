@@ -196,6 +196,11 @@ class SearchConfig:
     merge: sophisticated only: outcome children of one edge with equal posteriors are merged (their
         probabilities summed) and, with ``anytime="deepening"``, nodes of one depth with equal beliefs
         share one subtree. Exact: the values do not change.
+    share_depths: sophisticated, ``anytime="deepening"`` with ``merge`` and the ``"zero"`` or ``"horizon"``
+        leaf: a node whose belief equals an expanded node's at a shallower depth shares that node's edges
+        (the belief graph is a DAG; values are backed up per depth, :meth:`_Search.backup_dag`). With
+        ``"zero"`` the value is still the exact depth-``D`` tree's; with ``"horizon"`` every path through
+        expanded beliefs runs to ``d_max`` and only the unexpanded beliefs take the leaf value.
     reuse: sophisticated only, with :class:`~torchact.search.ActPlanner`: after acting ``a`` and observing
         ``o``, the child ``(a, o)`` of the last tree, with its subtree, becomes the next root when its belief
         equals the agent's posterior (else the tree is rebuilt; both reported in ``stats``).
@@ -222,6 +227,7 @@ class SearchConfig:
     rollout_depth: Optional[int] = None
     anytime: Literal["deepening", "bounds", "best-first"] = "deepening"
     merge: bool = True
+    share_depths: bool = True
     reuse: bool = False
 
     def __post_init__(self):
@@ -244,7 +250,7 @@ class SearchConfig:
                               ("anytime", ANYTIME)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("merge", "reuse"):
+        for name in ("merge", "share_depths", "reuse"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not math.isfinite(self.kappa) or self.kappa < 0:

@@ -37,6 +37,11 @@ stages and its EFE, and changes what the tree holds:
   are one child with the summed probability (a Tiger open: both outcomes leave the uniform belief); under
   deepening, nodes of one depth with equal beliefs share one subtree (``alias``): Tiger has ``2d + 1``
   distinct beliefs at depth ``d``, so the depth-``d`` tree costs ``3 d^2`` edges instead of ``O(4^d)``.
+  With ``share_depths`` (the default under deepening, for the ``zero`` and ``horizon`` leaves) a belief met
+  again at a deeper depth shares the expanded node's edges too: the tree is a DAG over beliefs and its
+  values are backed up per depth (:meth:`_Search.backup_dag`); an expanded belief is expanded wherever it
+  recurs, so with the ``horizon`` leaf every path through expanded beliefs runs to ``d_max`` and only
+  beliefs never expanded take the leaf (Tiger: ``3 (2d - 1)`` edges solve depth ``d``; 100 edges depth 17).
 * **reuse** (``reuse``, :class:`~torchact.search.ActPlanner`): the next decision starts from the last
   tree's child ``(a, o)`` whose belief equals the agent's posterior, with its subtree; leaf values are
   recomputed for the new depths (``G1`` is kept: the evaluator must not read the depth, as ``ExactEFE``).
@@ -141,6 +146,10 @@ class _Search:
         self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
         self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
+        # a belief met again deeper shares the expanded node's edges (a DAG, backup_dag): only where the leaf
+        # value at any depth is known without a new evaluation (zero, or the horizon rule's floor * h[d])
+        self.share = (config.share_depths and config.anytime == "deepening" and self.compare
+                      and self.leaf_fn is None and config.leaf in ("zero", "horizon"))
         self.level = 0  # deepening: the deepest complete depth; the next level's nodes to expand
         self.queue = np.zeros(0, dtype=np.int64)
         self.reused, self.rebuilt = 0, None
@@ -334,6 +343,78 @@ class _Search:
 
     # -- stage 4: backup -------------------------------------------------------------------------------------
     def backup_all(self, D: int) -> None:
+        """Every value from the leaves up on the tree cut at depth ``D``: :meth:`backup_tree`, or
+        :meth:`backup_dag` when beliefs are shared across depths (``share_depths``)."""
+        (self.backup_dag if self.share else self.backup_tree)(D)
+
+    def backup_dag(self, D: int) -> None:
+        """Stage 4 on the belief DAG (``share_depths``): a node's value depends on its depth ``j`` (the steps
+        left), so the values ``V_j`` of every node are computed for ``j = J .. 0`` (``J = D`` with the ``zero``
+        leaf: the exact depth-``D`` tree; else ``d_max``), one array pass per ``j`` over the expanded nodes'
+        edges. A node *expanded* here is one above the cut (depth ``< D``, complete levels only), not an
+        alias; it is expanded at every depth at which it is met (an alias reads its target). At depth ``j``:
+        ``V_J = 0``; absorbing beliefs ``rate * h[j]``; expanded nodes ``min_a [G1 + delta sum_o P(o)
+        V_{j+1}(child)]`` (or the expected form); every other node the leaf rule at ``j`` (0, or ``floor *
+        h[j]``). Each node and edge then keeps the value at its own depth (``V``, ``Q``, ``solved``)."""
+        t, cfg = self.tree, self.config
+        n, m = t.num_nodes, t.num_edges
+        D = min(D, self.dmax)
+        J = D if self.d_step else self.dmax
+        hw = horizon_weights(cfg.delta, J)
+        depth, rate, alias = t.depth.numpy()[:n], t.rate.numpy()[:n], t.alias.numpy()[:n]
+        start, n_child, prob, edge = t.child_start.numpy(), t.n_child.numpy(), t.prob.numpy(), t.edge.numpy()
+        n_edges, n_allowed, e_node = t.n_edges.numpy()[:n], t.n_allowed.numpy()[:n], t.e_node.numpy()[:m]
+        G1 = t.G1.numpy()[:m]
+        rep = np.where(alias >= 0, alias, np.arange(n))
+        absorbed = ~np.isnan(rate)
+        expanded = (alias < 0) & (n_edges > 0) & (depth < D)
+        X = np.nonzero(expanded)[0]
+        E = np.nonzero(expanded[e_node])[0]                                  # their edges
+        cnt = n_child[E]
+        offs = np.cumsum(cnt) - cnt
+        kids = rep[np.repeat(start[E] - offs, cnt) + np.arange(cnt.sum())]
+        pk = prob[np.repeat(start[E] - offs, cnt) + np.arange(cnt.sum())]
+        ed = edge[X]                                                         # [nX, U]
+        has = ed != UNVISITED
+        slot = np.full(max(m, 1), -1, dtype=np.int64)
+        slot[E] = np.arange(E.size)
+        es = slot[np.maximum(ed, 0)]
+        full = n_edges[X] >= n_allowed[X]
+        floor = 0.0 if self.d_step else self.floor
+        dc = np.minimum(depth, J)
+        V_own = np.where(absorbed, np.nan_to_num(rate) * hw[dc], t.V0.numpy()[:n])
+        S_own = absorbed | (depth >= self.dmax)
+        Q_own, QS_own = t.Q.numpy()[:m].copy(), t.e_solved.numpy()[:m].copy()
+        e_depth = depth[e_node[E]]
+        Vn, Sn = np.zeros(n), np.full(n, J >= self.dmax)                     # V_J, solved at J
+        at = depth == J
+        V_own[at & ~absorbed], S_own[at] = 0.0, Sn[at]
+        for j in range(J - 1, -1, -1):
+            Vj = np.where(absorbed, np.nan_to_num(rate) * hw[j], floor * hw[j])
+            Sj = absorbed.copy()
+            if E.size:
+                q = G1[E] + cfg.delta * np.add.reduceat(pk * Vn[kids], offs)
+                qs = np.logical_and.reduceat(Sn[kids], offs)
+                qq = np.where(has, q[np.maximum(es, 0)], np.inf)
+                if cfg.value == "min":
+                    v = qq.min(1)
+                else:  # expected: sum_a softmax(-gamma Q)_a Q_a over the expanded actions
+                    z = np.where(has, -cfg.gamma * qq, -np.inf)
+                    w = np.exp(z - z.max(1, keepdims=True))
+                    w /= w.sum(1, keepdims=True)
+                    v = (w * np.where(has, qq, 0.0)).sum(1)
+                Vj[X] = v
+                Sj[X] = full & np.where(has, qs[np.maximum(es, 0)], True).all(1)
+                here = e_depth == j
+                Q_own[E[here]], QS_own[E[here]] = q[here], qs[here]
+            at = depth == j
+            V_own[at], S_own[at] = Vj[rep[at]], Sj[rep[at]]
+            Vn, Sn = Vj, Sj
+        t.V.numpy()[:n], t.solved.numpy()[:n] = V_own, S_own
+        t.L.numpy()[:n] = V_own
+        t.Q.numpy()[:m], t.QL.numpy()[:m], t.e_solved.numpy()[:m] = Q_own, Q_own, QS_own
+
+    def backup_tree(self, D: int) -> None:
         """Every value from the leaves up, one depth level at a time, on the tree cut at depth ``D`` (nodes at
         ``D`` count as leaves, whether expanded or not): ``Q = G1 + delta sum_o P(o) V(child)`` per edge
         (``np.add.reduceat`` over its contiguous children), ``V(b) = min_a Q`` (or the expected form), the
@@ -402,13 +483,17 @@ class _Search:
             d = self.level
             depth, terminal, alias = t.depth.numpy()[:n], t.terminal.numpy()[:n], t.alias.numpy()[:n]
             cand = np.nonzero((depth == d) & ~terminal & (alias < 0))[0]
-            if self.compare and cand.size > 1:
+            # share_depths: the expanded beliefs above this depth are compared too (first, so they are the targets)
+            prev = np.nonzero((depth < d) & ~terminal & (alias < 0) & (t.n_edges.numpy()[:n] > 0))[0] \
+                if self.share and cand.size else np.zeros(0, dtype=np.int64)
+            if self.compare and cand.size + prev.size > 1:
                 ne = t.n_edges.numpy()[cand]
                 o = np.argsort(ne == 0, kind="stable")                        # expanded nodes first
                 cand, ne = cand[o], ne[o]
-                first = _first_of_equal(_dense_rows(self.model, t.read_beliefs(torch.from_numpy(cand))))
-                dup = (first != np.arange(cand.size)) & (ne == 0)
-                t.alias.numpy()[cand[dup]] = cand[first[dup]]
+                pool = np.concatenate([prev, cand])
+                first = _first_of_equal(_dense_rows(self.model, t.read_beliefs(torch.from_numpy(pool))))[prev.size:]
+                dup = (first != np.arange(prev.size, pool.size)) & (ne == 0)
+                t.alias.numpy()[cand[dup]] = pool[first[dup]]
                 cand = np.sort(cand[~dup])
             cand = cand[t.n_edges.numpy()[cand] < t.n_allowed.numpy()[cand]]
             if cand.size:
