@@ -55,7 +55,7 @@ def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0, absorbing_
         absorbing = [] if absorbing_states.strip().lower() == "none" else \
             [x.strip() for x in absorbing_states.split(",") if x.strip()]
     model = build_model(spec, reward_scale=reward_scale, absorbing=absorbing)
-    defaults = {"simulations": 100, "search": "sophisticated"}  # Tiger: 2.72 vs -47.27 (benchmarks/tiger.py)
+    defaults = {"simulations": 100, "search": "sophisticated"}  # Tiger at these defaults: docs/pomdp.md §8
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
     return Problem(name="pomdp", env=PomdpEnv(spec, info={"file": path, "reward_scale": reward_scale}), model=model, defaults=defaults, max_steps=MAX_STEPS,

@@ -106,12 +106,13 @@ def test_the_tree_starts_small_and_counts_its_real_bytes(kind):
 @pytest.mark.parametrize("kind", ["paper", "sophisticated"])
 def test_a_tree_at_its_memory_budget_stops_the_search_and_says_so(kind, monkeypatch):
     # the sophisticated search's whole T-maze tree (equal beliefs shared, issue 22) fits in 300 KiB: it is solved
-    # before the budget, so its budget here is one the whole tree does not fit in
+    # before the budget, so its budget here is one the whole tree does not fit in; shared across depths too
+    # (share_depths) the T-maze's belief graph closes at 20 edges, so the tree that grows is the unshared one
     kib = 300 if kind == "paper" else 100
     monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", f"{kib}K")
     assert search_memory_budget() == kib * 1024
     m = problems.make("tmaze").model
-    cfg = SearchConfig(search=kind, simulations=10 ** 9, batch=16)
+    cfg = SearchConfig(search=kind, simulations=10 ** 9, batch=16, share_depths=False)
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
     assert res.stats["stopped"] == MEMORY_STOP
     assert res.tree.nbytes <= kib * 1024 and res.stats["simulations"] > 50
@@ -133,7 +134,8 @@ def test_a_sparse_belief_is_counted_at_its_width():
 def test_the_cli_reports_memory_stops_in_the_record_and_the_summary(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", "60K")  # the whole sophisticated T-maze tree fits in 100K
     out = tmp_path / "r.jsonl"
-    assert main(["tmaze", "--sims", str(10 ** 9), "--episodes", "1", "--max-steps", "1", "--out", str(out)]) == 0
+    assert main(["tmaze", "--sims", str(10 ** 9), "--episodes", "1", "--max-steps", "1", "--no-share-depths",
+                 "--out", str(out)]) == 0  # shared across depths, the T-maze's graph closes at 20 edges
     rec = json.loads(out.read_text())
     assert rec["memory_stops"] == 1
     assert "1 decisions stopped at the memory budget" in capsys.readouterr().out

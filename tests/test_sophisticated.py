@@ -192,10 +192,13 @@ class Shifted:
         return self.exact(model, parent, actions, child, depth) + self.c
 
 
+@pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("model_name", ["tmaze", "two-factor", "tiger"])
-def test_shift_invariance(model_name):
+def test_shift_invariance(model_name, share):
+    # shared across depths, 120 edges solve the whole T-maze (20) and Tiger (69) graphs: 12 leave them partial
     m = {"tmaze": tmaze, "two-factor": two_factor_model, "tiger": tiger}[model_name]()
-    cfg = SearchConfig(search="sophisticated", simulations=120, batch=8, delta=0.9, epsilon=0.3)
+    cfg = SearchConfig(search="sophisticated", simulations=12 if share else 120, batch=8, delta=0.9, epsilon=0.3,
+                       share_depths=share)
     runs = [search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(5),
                    evaluator=Shifted(c)) for c in (0.0, -2.0, 10.0)]
     base = runs[0]
