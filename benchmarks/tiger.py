@@ -35,11 +35,17 @@ ROWS = (
     ("exact EFE plan, d_max 3 (whole tree)", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574",
                                               "--sims", "100000", "--batch", "256", "--expand", "all", *_OLD],
      "tiger_row5"),
-    ("sophisticated, iterative deepening (the .pomdp default)", [], "tiger22_deepening"),
-    ("sophisticated, iterative deepening, greedy", ["--greedy"], "tiger22_deepening_greedy"),
+    ("sophisticated, iterative deepening (the .pomdp default before share_depths)", ["--no-share-depths"],
+     "tiger22_deepening"),
+    ("sophisticated, iterative deepening, greedy", ["--greedy", "--no-share-depths"], "tiger22_deepening_greedy"),
     ("sophisticated, bounds", ["--anytime", "bounds"], "tiger22_bounds"),
     ("sophisticated, best-first, merged", ["--anytime", "best-first"], "tiger22_best-first"),
-    ("sophisticated, iterative deepening, reuse", ["--reuse"], "tiger22_deepening_reuse"),
+    ("sophisticated, iterative deepening, reuse", ["--reuse", "--no-share-depths"], "tiger22_deepening_reuse"),
+    # issue 22, second half: beliefs shared across depths (the default since), and the rollout leaf at the frontier
+    ("sophisticated, deepening, shared across depths (the .pomdp default)", [], "tiger22/share_sampled"),
+    ("sophisticated, deepening, shared across depths, greedy", ["--greedy"], "tiger22/share_greedy"),
+    ("sophisticated, deepening, rollout leaf (uniform, predicted)", ["--leaf", "rollout"],
+     "tiger22/rollout_uniform_sampled"),
 )
 
 
