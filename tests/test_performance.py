@@ -99,7 +99,8 @@ def test_search_stats_is_typed_and_reads_as_the_former_dict():
     p = problems.make("tmaze")
     root = p.model.initial_belief()
     for kind in ("paper", "sophisticated"):
-        res = search(p.model, root, config=SearchConfig(simulations=30, batch=4, search=kind),
+        # share_depths off: shared across depths the T-maze's belief graph closes at 20 edges, before the budget
+        res = search(p.model, root, config=SearchConfig(simulations=30, batch=4, search=kind, share_depths=False),
                      generator=torch.Generator().manual_seed(0))
         st = res.stats
         assert isinstance(st, SearchStats) and st.simulations == st["simulations"] == 30

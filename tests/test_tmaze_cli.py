@@ -31,7 +31,8 @@ def test_tmaze_greedy_behaviour(tmp_path, capsys):
 
 
 def test_jsonl_keys(tmp_path):
-    recs = run_jsonl(tmp_path, "k", "--episodes", "3", "--seed", "4")
+    # --no-share-depths: shared across depths the T-maze's belief graph is solved before the 16-edge budget
+    recs = run_jsonl(tmp_path, "k", "--episodes", "3", "--seed", "4", "--no-share-depths")
     want = {"problem", "episode", "seed", "steps", "return", "discounted_return", "simulations", "seconds",
             "actions", "context"}
     assert all(want <= set(r) for r in recs)
