@@ -18,11 +18,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def make(problem: str):
+    """``(problem, discount, d_max, max_steps)`` as the runner builds them: the runner's belief (joint for the
+    key and door, :func:`torchact.joint.choose_belief`) and its POMCP settings."""
+    import dataclasses
+
     import problems
+    from torchact.joint import choose_belief, joint_model
     if problem == "tiger":
         return problems.make("pomdp", file=os.path.join(ROOT, "examples", "tiger.pomdp")), 0.95, 18, 20
     problems.load_problem_module(os.path.join(ROOT, "examples", "key_door.py"))
-    return problems.make("key-door"), 0.9, 9, 30        # the runner's POMCP settings: delta, d_max, max_steps
+    prob = problems.make("key-door")
+    if choose_belief(prob.model, None, prefer=prob.belief) == "joint":
+        prob = dataclasses.replace(prob, model=joint_model(prob.model))
+    return prob, 0.9, 9, 30        # the runner's POMCP settings: delta, d_max, max_steps
 
 
 def main(argv=None) -> None:

@@ -84,9 +84,16 @@ def test_from_toml_loads_the_files_plugin(tmp_path):
 def test_pomcp_runs_a_plugin_through_its_reward_hook():
     """The key-and-door plugin (three factors, one whose transition reads the other two): POMCP plans for its
     +1 through the door (its reward hook, not ln C), and at 1,000 simulations gets out in every seeded
-    episode, within 12 steps (the shortest plans take 6 and 8)."""
+    episode, within 12 steps (the shortest plans take 6 and 8). On the runner's belief, the exact joint one
+    (``choose_belief``): on the mean-field belief a failed pick-up leaves the key's marginal where it was, so
+    retrying it is what that belief recommends (docs/tutorial.md, docs/peers.md section 3b)."""
+    import dataclasses
+
+    from torchact.joint import choose_belief, joint_model
     problems.load_problem_module(KEY_DOOR)
     prob = problems.make("key-door")
+    assert choose_belief(prob.model, None, prefer=prob.belief) == "joint"
+    prob = dataclasses.replace(prob, model=joint_model(prob.model))
     r = reward_model(prob)
     assert r.source.startswith("key-door") and r.obs == [[0.0] * 5 + [1.0], None]
     from torchact.agent import run_episode

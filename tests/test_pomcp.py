@@ -82,13 +82,13 @@ def test_expected_rollout_value_is_the_uniform_rollouts_closed_form():
 
 def test_tiger_decisions_that_the_rollout_noise_used_to_decide():
     """One listen heard the tiger left (P = 0.85): listening is worth 13.9, opening the right door 4.4 (value
-    iteration, 20 steps); at 500 simulations POMCP with the expected rollout value (``leaf="expected"``)
-    listens in at least 18 of 20 seeded decisions (with one sampled rollout per new history, the default, in
-    22 of 30), and from the prior it never opens."""
+    iteration, 20 steps); at 500 simulations POMCP with the expected rollout value (``leaf="expected"``, the
+    default) listens in at least 18 of 20 seeded decisions (with one sampled rollout per new history,
+    ``leaf="sampled"``, in 22 of 30), and from the prior it never opens."""
     from torchact.model import Belief
     prob = tiger()
-    base = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.95))
-    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="expected"))
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.95))
+    assert pl.config.leaf == "expected"                                     # the default since issue 25
     for p, need in ((0.5, 20), (0.85, 18), (0.15, 18)):
         b = Belief([torch.tensor([[p, 1 - p]], dtype=prob.model.dtype)], [None])
         acts = [pl.plan(b, generator=torch.Generator().manual_seed(s)).action for s in range(20)]
@@ -188,14 +188,15 @@ def test_rocksample_reward_matches_environment():
 def test_rocksample_preferred_rollout_and_terminal():
     """--heuristic gives preferred-action rollouts; exiting is terminal and the search respects the budget."""
     prob = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=2, heuristic=True)
-    pl = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))
+    expected = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))  # the default leaf
+    pl = POMCPPlanner(prob, dataclasses.replace(expected.config, leaf="sampled"))
     assert pl.rollout is not None
     of_state, acts = pl.rollout
     assert len(of_state) == prob.model.num_states and all(acts)
     res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
     assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] > 0 and pl.leaf_values is None
     assert sum(res.tree.aN[:prob.model.num_actions]) == 300
-    expected = POMCPPlanner(prob, dataclasses.replace(pl.config, leaf="expected"))      # no rollout is sampled
+    assert expected.config.leaf == "expected"                                         # no rollout is sampled
     res = expected.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
     assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] == 0
     # the tabulated leaf value is the preferred-action rollout's expected return (a sampled mean agrees)
@@ -219,10 +220,14 @@ def test_rocksample_preferred_rollout_and_terminal():
 
 
 def test_tmaze_goes_to_the_cue_first():
+    """At 1,500 simulations POMCP goes to the cue from the prior in 10 of 10 seeded decisions (at 500 it
+    does in 13 of 20 with the expected leaf, 14 of 20 with the sampled one: the bound ``c`` explores the
+    T-maze's 4 actions almost uniformly at that budget, docs/peers.md section 3b)."""
     prob = problems.make("tmaze")
-    pl = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.9))
-    res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
-    assert prob.model.actions[res.action] == "go-cue"
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=1500, delta=0.9))
+    acts = [pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(s)).action
+            for s in range(10)]
+    assert [prob.model.actions[a] for a in acts] == ["go-cue"] * 10
 
 
 def test_seconds_budget_and_errors():

@@ -16,9 +16,10 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
 4. **Rollout** from it: actions from the rollout policy (uniform, or the problem's preferred actions)
    until a terminal state or the horizon ``d_max`` (in the runner AcT's ``ceil(ln eps / ln delta)``; Silver &
-   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here). With ``leaf="expected"`` the rollout is
-   not sampled: the new history's value is the rollout policy's expected return from its state
-   (:func:`expected_rollout_values`, tabulated once; docs/peers.md section 3b says when that helps).
+   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here). By default (``leaf="expected"``,
+   issue 25) the rollout is not sampled: the new history's value is the rollout policy's expected return
+   from its state (:func:`expected_rollout_values`, tabulated once where the joint model is small enough,
+   else one sampled rollout; docs/peers.md section 3b: the sampled rollout's noise made Tiger worse).
 5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
    ``V(ha) += (R - V(ha)) / N(ha)``.
 
@@ -74,13 +75,17 @@ class POMCPConfig:
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
         planner's own particle filter, see :meth:`POMCPPlanner.observe`).
     particles: size of the particle filter's set.
-    leaf: the value of a new history: ``"expected"``, the rollout policy's expected return from its state,
-        tabulated once per planner (:func:`expected_rollout_values`; sampled rollouts where the joint table
-        is too large), or ``"sampled"``, one sampled rollout (Silver & Veness). The same quantity, without
-        the rollout's sampling noise (issue 25: on Tiger that noise, not the tree, decided the actions).
-    exploration: ``c`` of UCB1: ``"observed"``, ``kappa`` times the range of the returns seen so far in this
-        search (Silver & Veness's rule, their ``R_hi - R_lo`` of returns, taken online; the bound below until
-        two returns differ), or ``"bound"``, ``kappa`` times the a-priori bound of :func:`exploration_constant`.
+    leaf: the value of a new history: ``"expected"`` (the default), the rollout policy's expected return
+        from its state, tabulated once per planner (:func:`expected_rollout_values`; one sampled rollout where
+        the joint table is too large); ``"sampled"``, one sampled rollout (Silver & Veness); ``"mdp"``, the
+        best return with the state known (value iteration on the joint states, an optimistic bound). The
+        expected leaf is the sampled one's quantity without its sampling noise (issue 25: on Tiger that
+        noise, not the tree, decided the actions; docs/peers.md section 3b).
+    exploration: ``c`` of UCB1: ``"bound"`` (the default), ``kappa`` times the a-priori bound of
+        :func:`exploration_constant`; ``"observed"``, ``kappa`` times the range of the returns seen so far in
+        this search (Silver & Veness's ``R_hi - R_lo`` of returns, taken online; the bound until two returns
+        differ); ``"values"``, ``kappa`` times the range of the action values ``V(ha)`` the tree has held
+        (min-max normalised values, as MuZero's).
     """
 
     simulations: Optional[int] = 1000
@@ -90,8 +95,8 @@ class POMCPConfig:
     max_depth: int = 90
     root: Literal["exact", "particles"] = "exact"
     particles: int = 1000
-    leaf: Literal["expected", "sampled"] = "sampled"
-    exploration: Literal["observed", "bound"] = "bound"
+    leaf: Literal["expected", "sampled", "mdp"] = "expected"
+    exploration: Literal["bound", "observed", "values"] = "bound"
 
     def __post_init__(self):
         if self.simulations is None and self.seconds is None:
@@ -110,10 +115,10 @@ class POMCPConfig:
             raise ValueError(f"root must be 'exact' or 'particles', got {self.root!r}")
         if not isinstance(self.particles, int) or self.particles < 1:
             raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
-        if self.leaf not in ("expected", "sampled"):
-            raise ValueError(f"leaf must be 'expected' or 'sampled', got {self.leaf!r}")
-        if self.exploration not in ("observed", "bound"):
-            raise ValueError(f"exploration must be 'observed' or 'bound', got {self.exploration!r}")
+        if self.leaf not in ("mdp", "expected", "sampled"):
+            raise ValueError(f"leaf must be 'mdp', 'expected' or 'sampled', got {self.leaf!r}")
+        if self.exploration not in ("values", "observed", "bound"):
+            raise ValueError(f"exploration must be 'values', 'observed' or 'bound', got {self.exploration!r}")
 
     @classmethod
     def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
@@ -351,7 +356,7 @@ def _parent_index(model: GenerativeModel, parents, joint: np.ndarray) -> np.ndar
 
 
 def expected_rollout_values(sim: Simulator, gamma: float, depth: int,
-                            rollout: Optional[tuple[list, list]] = None) -> Optional[list]:
+                            rollout: Optional[tuple[list, list]] = None, best: bool = False) -> Optional[list]:
     """The expected return of the rollout policy (uniform, or uniform over the preferred actions of
     :func:`preferred_rollout`) from every joint state, for every number of steps left: ``V[k][s]``,
     ``V_0 = 0``, ``V_k(s) = sum_u pi(u | s) [R(s, u) + sum_s' T(s' | s, u) (R_o(s', u) + gamma [s' not
@@ -404,7 +409,7 @@ def expected_rollout_values(sim: Simulator, gamma: float, depth: int,
         for u in range(U):
             after = r_o[u] + gamma * alive * V[-1]               # [J] over s'
             cont[:, u] = r_sa[u] + (prob[u] * after[nxt[u]]).sum(-1)
-        V.append((pi * cont).sum(-1))
+        V.append(cont.max(-1) if best else (pi * cont).sum(-1))
     return [v.tolist() for v in V]
 
 
@@ -476,6 +481,7 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
     U, gamma, dmax = sim.U, config.discount, config.max_depth
     c = c0 = exploration_constant(sim, config)
     observed_c = config.exploration == "observed"
+    values_c = config.exploration == "values"
     lo_ret, hi_ret = math.inf, -math.inf
     tree = POMCPTree(U)
     tree.add(0)
@@ -548,7 +554,15 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
             aN[j] += 1
             aV[j] += (ret - aV[j]) / aN[j]
             hN[j // U] += 1
-        if observed_c:
+            if values_c:
+                v = aV[j]
+                if v < lo_ret:
+                    lo_ret = v
+                if v > hi_ret:
+                    hi_ret = v
+        if values_c:
+            c = config.kappa * (hi_ret - lo_ret) if hi_ret > lo_ret else c0
+        elif observed_c:
             if ret < lo_ret:
                 lo_ret = ret
             if ret > hi_ret:
@@ -609,8 +623,9 @@ class POMCPPlanner:
         self.reward = reward if reward is not None else reward_model(problem)
         self.sim = Simulator(self.model, self.reward)
         self.rollout = preferred_rollout(problem, self.sim) if rollout == "problem" else None
-        self.leaf_values = (expected_rollout_values(self.sim, config.discount, config.max_depth, self.rollout)
-                            if config.leaf == "expected" else None)
+        self.leaf_values = (expected_rollout_values(self.sim, config.discount, config.max_depth, self.rollout,
+                                                    best=config.leaf == "mdp")
+                            if config.leaf != "sampled" else None)
         self.rng = random.Random(0)
         self.particles: Optional[list] = None
         self.exact_since: Optional[int] = None  # the real step at which the filter starved (then: the exact belief)
