@@ -141,3 +141,73 @@ def test_tensorboard_root_q_tags_carry_action_names(tmp_path):
     tags = set(acc.Tags()["scalars"])
     assert {"search/root_q/go-cue", "search/root_q/go-left"} <= tags
     assert not any(t.startswith("search/root_q/") and t[-1].isdigit() for t in tags)
+
+
+# ---------------------------------------------------------------------------------------------------
+# POMCP: the principal variation of its history tree, explain and --verbose, TensorBoard's tree picture
+# ---------------------------------------------------------------------------------------------------
+def test_pomcp_pv_follows_its_acting_rule_and_its_particles():
+    """Tiger from the prior: the PV's first step is the action POMCP takes (highest ``V``), with that action's
+    ``V`` and visits; its outcome is the most visited observation child, ``p`` that child's share of the
+    action's children's visits; the belief is the share of the child's particles, which are draws of the
+    posterior after one listen, P(the side heard) = 0.85 (within 4 binomial s.e.)."""
+    import math
+
+    import problems
+    from torchact.pomcp import POMCPConfig, POMCPPlanner
+
+    prob = problems.make("pomdp", file=os.path.join(ROOT, "examples", "tiger.pomdp"))
+    m = prob.model
+    pl = POMCPPlanner(prob, POMCPConfig(simulations=2000, discount=0.95, max_depth=18))
+    res = pl.plan(m.initial_belief(), generator=torch.Generator().manual_seed(0))
+    tree = res.tree
+    pv = principal_variation(tree, m)
+    assert len(pv) >= 2 and pv[0].higher_better and math.isnan(pv[0].G1)
+    a = res.action
+    assert pv[0].action == m.actions[a] == "listen" and pv[0].depth == 0
+    assert pv[0].q == pytest.approx(float(res.q[a])) and pv[0].visits == tree.aN[a]
+    kids = {key: h for (j, key), h in tree.children.items() if j == a}
+    key = max(kids, key=lambda k: tree.hN[kids[k]])
+    heard = m.modalities[0].labels[key]
+    assert pv[0].outcome == {"observation": heard}
+    assert pv[0].p == pytest.approx(tree.hN[kids[key]] / sum(tree.hN[h] for h in kids.values()))
+    n = len(tree.particles(kids[key]))
+    state, share = pv[0].belief["state"]
+    assert state == heard and abs(share - 0.85) < 4 * math.sqrt(0.85 * 0.15 / n), (share, n)
+    text = format_pv(pv)
+    assert "Q is a return, higher is better" in text and "G1=" not in text
+    assert f"0 listen  Q={float(res.q[a]):.4f} N={tree.aN[a]} -> observation={heard}" in text
+
+
+def test_explain_and_verbose_show_pomcp_plans():
+    tiger = os.path.join(ROOT, "examples", "tiger.pomdp")
+    r = _cli("torchact.explain", "--pomdp", tiger, "--planner", "pomcp", "--sims", "300", "--step", "1")
+    assert r.returncode == 0, r.stderr
+    assert "decision 1 of seed 0" in r.stdout and "search: planner=pomcp, depth=18, discount=0.95" in r.stdout
+    assert "leaf=expected" in r.stdout and "principal variation" in r.stdout and "higher is better" in r.stdout
+    run = _cli("torchact.run", "--pomdp", tiger, "--planner", "pomcp", "--sims", "300", "--episodes", "1",
+               "--max-steps", "2", "--verbose")
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.count("principal variation (") == 2 and "episode 0 step 1: " in run.stdout
+
+
+@pytest.mark.parametrize("planner", [["--search", "sophisticated"], ["--planner", "pomcp", "--sims", "200"]])
+def test_log_images_draw_the_and_or_and_pomcp_trees(tmp_path, planner):
+    """--log-images: a tree picture at every decision of the sophisticated search (AND-OR) and of POMCP, not
+    only of the paper search."""
+    pytest.importorskip("tensorboard")
+    pytest.importorskip("matplotlib")
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "r.jsonl"
+    r = _cli("torchact.run", "tmaze", *planner, "--logdir", str(tmp_path / "tb"), "--log-images", "1",
+             "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    steps = json.loads(out.read_text().splitlines()[0])["steps"]
+    (run,) = list((tmp_path / "tb").iterdir())
+    acc = EventAccumulator(str(run), size_guidance={"images": 0})
+    acc.Reload()
+    imgs = acc.Images("images/tree")
+    assert len(imgs) == steps >= 1 and all(i.width > 100 and i.height > 100 for i in imgs)

@@ -125,7 +125,11 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
         q = None if getattr(res, "q", None) is None else res.q.detach().to(torch.float64)
         policy = res.policy.detach().to(torch.float64)
         cfg = getattr(planner, "config", config)
-        if cfg is not None:
+        if cfg is not None and not hasattr(cfg, "search"):  # POMCP (POMCPConfig): the settings it plans with
+            settings = {"planner": "pomcp", "depth": cfg.max_depth, "discount": cfg.discount,
+                        "simulations": cfg.simulations, "leaf": cfg.leaf, "exploration": cfg.exploration,
+                        "seed": int(seed)}
+        elif cfg is not None:
             from .search_base import max_depth
             settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
                         "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}

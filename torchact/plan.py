@@ -3,11 +3,13 @@ from the root, with Q and beliefs) and the warning for a decision whose root val
 
 Read by ``python -m torchact.explain`` (the PV of any decision, ``--step N``), by ``--verbose`` runs and by the
 run layer's per-decision hooks (:func:`torchact.workers.decision_hooks`). Works on both AcT trees
-(:class:`~torchact.tree.Tree`, :class:`~torchact.tree.AndOrTree`) and on a model rewritten by
+(:class:`~torchact.tree.Tree`, :class:`~torchact.tree.AndOrTree`), on POMCP's history tree
+(:class:`~torchact.pomcp.POMCPTree`: Q is a return there, higher is better) and on a model rewritten by
 :func:`torchact.joint.joint_model` (its beliefs shown per original factor).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Optional, Sequence
 
@@ -26,10 +28,12 @@ class PVStep:
     """One step of the principal variation: the best action at a node and the most likely outcome after it.
 
     q: the action's value at the node (``Q(b, a)`` of the sophisticated search; the child's path-integrated
-    ``G`` in the paper's, lower is better); G1: its one-step ``G`` (the sophisticated search's edge; the
-    node's own ``G`` in the paper's); outcome: the most likely outcome's label per observed modality and
-    ``p`` its probability ``P(o | b, a)`` (``None``/1 in the paper's tree, which does not branch on outcomes);
-    belief: the most probable state of each factor at the node reached, with its probability.
+    ``G`` in the paper's, lower is better; POMCP's ``V(ha)``, a return, higher is better); G1: its one-step
+    ``G`` (the sophisticated search's edge; the node's own ``G`` in the paper's; NaN for POMCP); outcome: the
+    most likely outcome's label per observed modality and ``p`` its probability ``P(o | b, a)`` (``None``/1 in
+    the paper's tree, which does not branch on outcomes; POMCP: the most visited observation and its share
+    of the action's visits); belief: the most probable state of each factor at the node reached, with its
+    probability (POMCP: the share of the node's particles).
     """
 
     depth: int
@@ -40,6 +44,7 @@ class PVStep:
     outcome: Optional[dict] = None
     p: float = 1.0
     belief: dict = field(default_factory=dict)
+    higher_better: bool = False
 
 
 def _belief_summary(model: GenerativeModel, belief: Belief) -> dict:
@@ -100,19 +105,78 @@ def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 5
                               belief=_belief_summary(model, tree.read_beliefs(torch.tensor([c])))))
             node = c
         return out
+    if hasattr(tree, "aN") and hasattr(tree, "hN"):  # POMCP's history tree (torchact.pomcp.POMCPTree)
+        return _pomcp_pv(tree, model, max_steps)
     raise TypeError(f"principal_variation: no principal variation for a {type(tree).__name__} tree")
+
+
+def _pomcp_pv(tree: Any, model: GenerativeModel, max_steps: int) -> list[PVStep]:
+    """POMCP's principal variation: at each history the visited action of highest ``V`` (POMCP's acting rule,
+    ties to the most visited), then its most visited observation child; ``p`` is that child's share of the
+    visits of the action's children, the belief the share of the child's particles per factor value."""
+    from .efe import observed_modalities
+
+    U = tree.num_actions
+    obs = observed_modalities(model)
+    sizes = [int(model.modalities[m].size) for m in obs]
+    kids: dict = {}
+    for (j, key), h in tree.children.items():                        # action node -> [(observation key, history)]
+        kids.setdefault(j, []).append((key, h))
+    pn, ps = (torch.tensor(tree.p_node, dtype=torch.long), torch.tensor(tree.p_state, dtype=torch.long))
+    out: list[PVStep] = []
+    h = 0
+    while len(out) < max_steps:
+        visited = [a for a in range(U) if tree.aN[h * U + a] > 0]
+        if not visited:
+            break
+        a = max(visited, key=lambda u: (tree.aV[h * U + u], tree.aN[h * U + u]))
+        j = h * U + a
+        step = PVStep(tree.depth[h], model.actions[a], tree.aV[j], math.nan, tree.aN[j], higher_better=True)
+        out.append(step)
+        ch = kids.get(j)
+        if not ch:
+            break
+        key, nxt = max(ch, key=lambda kh: tree.hN[kh[1]])
+        total = sum(tree.hN[c] for _, c in ch)
+        step.p = tree.hN[nxt] / total if total else 1.0
+        names, k = {}, key
+        for m, O in zip(reversed(obs), reversed(sizes)):
+            k, o = divmod(k, O)
+            lab = model.modalities[m].labels
+            names[model.modalities[m].name] = lab[o] if lab else str(o)
+        step.outcome = dict(reversed(list(names.items())))
+        states = ps[pn == nxt]
+        if states.numel():
+            step.belief = _belief_summary(model, _particle_belief(model, states))
+        h = nxt
+    return out
+
+
+def _particle_belief(model: GenerativeModel, states: torch.Tensor) -> Belief:
+    """The mean-field belief (dense marginals) of particles given as flat joint states (C order over factors)."""
+    vals, rest = [], states
+    marg = []
+    for S in reversed(model.sizes):
+        rest, v = rest // S, rest % S
+        marg.append(torch.bincount(v, minlength=S).to(model.dtype) / states.numel())
+    for m in reversed(marg):
+        vals.append(m.unsqueeze(0))
+    return Belief(vals, [None] * len(vals))
 
 
 def format_pv(pv: Sequence[PVStep]) -> str:
     """The principal variation, one line per step: ``depth action Q=.. G1=.. -> outcome (p) | belief``."""
     if not pv:
         return "principal variation: (the root has no expanded action)"
-    lines = [f"principal variation ({len(pv)} steps; Q lower is better):"]
+    ret = pv[0].higher_better
+    lines = [f"principal variation ({len(pv)} steps; " + ("Q is a return, higher is better):" if ret else
+                                                         "Q lower is better):")]
     for s in pv:
         o = "" if s.outcome is None else " -> " + ", ".join(f"{k}={v}" for k, v in s.outcome.items()) + \
             f" (p {s.p:.3f})"
         b = "; ".join(f"{k}={v} {p:.2f}" for k, (v, p) in s.belief.items())
-        lines.append(f"  {s.depth:>2} {s.action}  Q={s.q:.4f} G1={s.G1:.4f} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
+        g1 = "" if ret else f" G1={s.G1:.4f}"
+        lines.append(f"  {s.depth:>2} {s.action}  Q={s.q:.4f}{g1} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
     return "\n".join(lines)
 
 

@@ -26,8 +26,8 @@ import torch
 
 from .tree import ROOT, Tree
 
-__all__ = ["select_nodes", "tree_layout", "draw_tree", "plot_tree", "save_tree", "tree_image", "LastTreePlot",
-           "require_matplotlib", "and_or_graph", "draw_and_or"]
+__all__ = ["select_nodes", "tree_layout", "draw_tree", "plot_tree", "save_tree", "tree_image", "picture_options",
+           "LastTreePlot", "require_matplotlib", "and_or_graph", "draw_and_or"]
 
 
 #: Drawn nodes that get an action label by default (beyond it, the most reached ones keep theirs).
@@ -228,6 +228,18 @@ def tree_image(tree: Tree, *, dpi: int = 100, **kw) -> np.ndarray:
     return np.ascontiguousarray(rgba[..., :3])
 
 
+def picture_options(model: Any = None, config: Any = None) -> dict:
+    """The keyword arguments of a run's tree picture (:func:`draw_tree`): the model's action names, and the
+    search's root rule, ``gamma`` and ``kappa`` (an AcT ``SearchConfig``; POMCP's config has none of them).
+    Shared by ``--plot-tree`` (:class:`LastTreePlot`) and ``--log-images`` (TensorBoard's ``images/tree``)."""
+    kw: dict = {}
+    if model is not None:
+        kw["action_labels"] = list(model.actions)
+    if config is not None:
+        kw["rule"], kw["gamma"], kw["kappa"] = config.root_action, config.gamma, config.kappa
+    return kw
+
+
 class LastTreePlot:
     """``on_decision`` callback for :func:`torchact.agent.run_episode`: keep the last tree, save it at the end.
 
@@ -241,13 +253,7 @@ class LastTreePlot:
         _check_image_path(path)
         self.path = str(path)
         self.model = model
-        self.kw = dict(kw)
-        if model is not None:
-            self.kw.setdefault("action_labels", list(model.actions))
-        if config is not None:
-            self.kw.setdefault("rule", config.root_action)
-            self.kw.setdefault("gamma", config.gamma)
-            self.kw.setdefault("kappa", config.kappa)
+        self.kw = {**picture_options(model, config), **kw}
         self.autosave = autosave
         self.last: Optional[tuple[int, Any]] = None
         self.decisions = 0

@@ -31,7 +31,6 @@ from .plan import flat_q_warning, format_pv, principal_variation
 from .planners import make_planner, reports_progress
 from .results import no_sigint
 from .search import SearchConfig
-from .tree import Tree
 
 __all__ = ["Built", "build", "decision_hooks", "run_one", "episode_task", "threads_per_worker", "process_pool",
            "bounded_imap"]
@@ -124,13 +123,13 @@ def run_one(config: RunConfig, built: Built, episode: int, *,
     calls = list(hooks) + list(decision_hooks(config, built, episode))
     if stats is not None:
         from .monitor import belief_image, decision_stats, tree_image
+        from .viz import picture_options
 
         def log_decision(t, res, belief):
             pics = None
             if images:
-                pics = {"root_belief": belief_image(built.problem.model, belief)}
-                if isinstance(res.tree, Tree):  # pictures draw the paper search's tree
-                    pics["tree"] = tree_image(res.tree)
+                pics = {"root_belief": belief_image(built.problem.model, belief),  # every tree: Tree, AND-OR, POMCP's
+                        "tree": tree_image(res.tree, **picture_options(built.problem.model, built.config))}
             stats(decision_stats(res, images=pics, actions=built.problem.model.actions))
         calls.append(log_decision)
 
