@@ -1,8 +1,9 @@
 """POMCP against its budget (issue 25): Tiger and the key-and-door plugin, with the leaf value and the
 exploration constant as arms (``POMCPConfig.leaf``, ``.exploration``). One JSONL record per episode.
 
-    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100 --leaf expected --exploration bound
-    python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 20
+    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100      # the defaults: leaf mdp, c auto
+    python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 100
+    python -m benchmarks.pomcp_budget tiger --sims 500 --leaf expected --exploration bound   # an arm
 """
 from __future__ import annotations
 
@@ -35,15 +36,15 @@ def make(problem: str):
 
 def main(argv=None) -> None:
     from torchact.agent import run_episode
-    from torchact.pomcp import POMCPConfig, POMCPPlanner
+    from torchact.pomcp import EXPLORATION, POMCPConfig, POMCPPlanner
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("problem", choices=("tiger", "key-door"))
     ap.add_argument("--sims", default="100,500,5000")
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--leaf", default="sampled", choices=("sampled", "expected"))
-    ap.add_argument("--exploration", default="bound", choices=("bound", "observed"))
-    ap.add_argument("--out-dir", default="docs/results/pomcp_budget")
+    ap.add_argument("--leaf", default=POMCPConfig.leaf, choices=("mdp", "expected", "sampled"))
+    ap.add_argument("--exploration", default=POMCPConfig.exploration, choices=EXPLORATION)
+    ap.add_argument("--out-dir", default="docs/results/pomcp25")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     prob, gamma, depth, steps = make(a.problem)

@@ -47,11 +47,15 @@ def test_tiger_reward_and_exploration_constant():
     r = reward_model(prob)
     assert r.sa == [[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]]   # R(s, a): listen, open-left, open-right
     assert r.bounds() == (-100.0, 10.0)
-    pl = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5))
+    default = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5))
     gen = lambda: torch.Generator().manual_seed(0)                          # noqa: E731
+    res = default.plan(prob.model.initial_belief(), generator=gen())
+    assert default.config.leaf == "mdp" and default.config.exploration == "auto"
+    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110)           # over the optimistic leaf: kappa (R_hi - R_lo)
+    pl = POMCPPlanner(prob, dataclasses.replace(default.config, leaf="sampled"))
     res = pl.plan(prob.model.initial_belief(), generator=gen())
     horizon = (1 - 0.95 ** 18) / (1 - 0.95)                                 # d_max = 18 (eps 0.4)
-    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110 * horizon)  # kappa (R_hi - R_lo) sum gamma^t
+    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110 * horizon)  # over a rollout: kappa (R_hi - R_lo) sum gamma^t
     assert res.stats["simulations"] == 50 and res.policy.sum() == pytest.approx(1.0)
     # exploration="observed": kappa times the range of the returns this search saw (below the a-priori bound)
     observed = POMCPPlanner(prob, dataclasses.replace(pl.config, exploration="observed"))
@@ -82,17 +86,36 @@ def test_expected_rollout_value_is_the_uniform_rollouts_closed_form():
 
 def test_tiger_decisions_that_the_rollout_noise_used_to_decide():
     """One listen heard the tiger left (P = 0.85): listening is worth 13.9, opening the right door 4.4 (value
-    iteration, 20 steps); at 500 simulations POMCP with the expected rollout value (``leaf="expected"``, the
-    default) listens in at least 18 of 20 seeded decisions (with one sampled rollout per new history,
+    iteration, 20 steps); at 500 simulations POMCP with the expected rollout value (``leaf="expected"``)
+    listens in at least 18 of 20 seeded decisions (with one sampled rollout per new history,
     ``leaf="sampled"``, in 22 of 30), and from the prior it never opens."""
     from torchact.model import Belief
     prob = tiger()
-    pl = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.95))
-    assert pl.config.leaf == "expected"                                     # the default since issue 25
+    base = make_planner("pomcp", prob, SearchConfig(simulations=500, delta=0.95))
+    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="expected", exploration="bound"))
     for p, need in ((0.5, 20), (0.85, 18), (0.15, 18)):
         b = Belief([torch.tensor([[p, 1 - p]], dtype=prob.model.dtype)], [None])
         acts = [pl.plan(b, generator=torch.Generator().manual_seed(s)).action for s in range(20)]
         assert acts.count(LISTEN) >= need, (p, acts)
+
+
+def test_mdp_leaf_is_the_known_state_optimum():
+    """``leaf="mdp"`` (the default): the best return with the state known, by value iteration. Tiger with the
+    state known opens the other door every step (+10; the tiger then resets), so ``V_k = 10 (1 - gamma^k) /
+    (1 - gamma)`` from either state; the key and door (joint states) with the key in cell 1 is out after 6
+    steps from cell 0 (reward +1 on the 6th), ``V_9 = gamma^5``, and never out within 5 steps."""
+    from torchact.pomcp import expected_rollout_values
+    prob = tiger()
+    pl = make_planner("pomcp", prob, SearchConfig(simulations=10, delta=0.95))
+    for k in (0, 1, 7, 18):
+        assert pl.leaf_values[k] == pytest.approx([10 * (1 - 0.95 ** k) / (1 - 0.95)] * 2)
+    assert pl.leaf_values == expected_rollout_values(pl.sim, 0.95, 18, best=True)
+    from benchmarks.pomcp_budget import make
+    kd, gamma, depth, _ = make("key-door")
+    pl = POMCPPlanner(kd, POMCPConfig(simulations=10, discount=gamma, max_depth=depth))
+    start = pl.sim.flat([0])                                # joint state 0: cell 0, key at 1, empty hand
+    assert kd.model.parts.factors[0].labels[0] == "c0" and kd.model.parts.factors[1].labels[0] == "at-1"
+    assert pl.leaf_values[9][start] == pytest.approx(0.9 ** 5) and pl.leaf_values[5][start] == 0.0
 
 
 def test_particle_filter_matches_exact_belief():
@@ -188,15 +211,15 @@ def test_rocksample_reward_matches_environment():
 def test_rocksample_preferred_rollout_and_terminal():
     """--heuristic gives preferred-action rollouts; exiting is terminal and the search respects the budget."""
     prob = problems.make("rocksample", n=3, k=2, layout="random", layout_seed=2, heuristic=True)
-    expected = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))  # the default leaf
-    pl = POMCPPlanner(prob, dataclasses.replace(expected.config, leaf="sampled"))
+    base = make_planner("pomcp", prob, SearchConfig(simulations=300, delta=0.95))
+    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="sampled"))
+    expected = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="expected"))
     assert pl.rollout is not None
     of_state, acts = pl.rollout
     assert len(of_state) == prob.model.num_states and all(acts)
     res = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
     assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] > 0 and pl.leaf_values is None
     assert sum(res.tree.aN[:prob.model.num_actions]) == 300
-    assert expected.config.leaf == "expected"                                         # no rollout is sampled
     res = expected.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0))
     assert res.stats["simulations"] == 300 and res.stats["rollout_steps"] == 0
     # the tabulated leaf value is the preferred-action rollout's expected return (a sampled mean agrees)

@@ -14,20 +14,25 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
    ``V(ha) + c sqrt(ln N(h) / N(ha))`` (unvisited actions first, ties at random), sample ``(s', o, r)``
    from the simulator, add ``s`` to ``h``'s particles ``B(h)`` and go on to the history ``hao``.
 3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
-4. **Rollout** from it: actions from the rollout policy (uniform, or the problem's preferred actions)
-   until a terminal state or the horizon ``d_max`` (in the runner AcT's ``ceil(ln eps / ln delta)``; Silver &
-   Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here). By default (``leaf="expected"``,
-   issue 25) the rollout is not sampled: the new history's value is the rollout policy's expected return
-   from its state (:func:`expected_rollout_values`, tabulated once where the joint model is small enough,
-   else one sampled rollout; docs/peers.md section 3b: the sampled rollout's noise made Tiger worse).
+4. **Leaf value** of the new history, up to the horizon ``d_max`` (in the runner AcT's
+   ``ceil(ln eps / ln delta)``; Silver & Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here).
+   By default (``leaf="mdp"``, issue 25; a deviation from Silver & Veness) the best return with the state
+   known, tabulated once by value iteration on the joint states (:func:`expected_rollout_values` with
+   ``best=True``): an optimistic value without sampling noise. ``leaf="expected"``: the rollout policy's
+   expected return; ``leaf="sampled"`` (Silver & Veness, and the fallback where the joint table is too
+   large): one rollout, actions from the rollout policy (uniform, or the problem's preferred actions) until
+   a terminal state or ``d_max``. docs/peers.md section 3b says why (Tiger got worse with the budget).
 5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
    ``V(ha) += (R - V(ha)) / N(ha)``.
 
 A simulated state that is terminal (absorbing in some factor, :attr:`GenerativeModel.absorbing`) ends
 the simulation. Acting: the root action with the highest ``V`` (Silver & Veness), the policy reported is
-the root's visit distribution. The exploration constant is ``c = kappa * (R_hi - R_lo) * sum_{t < d_max}
-gamma^t`` (:func:`exploration_constant`): ``--kappa`` in units of the range of discounted returns over the
-horizon (Silver & Veness's ``c = R_hi - R_lo`` is the range of returns seen in trial runs).
+the root's visit distribution. The exploration constant (:func:`exploration_constant`, ``--kappa``) is
+``c = kappa * (R_hi - R_lo)``, one step's reward range, over the optimistic ``mdp`` leaf, and ``c = kappa *
+(R_hi - R_lo) * sum_{t < d_max} gamma^t``, the range of discounted returns over the horizon, over a rollout
+leaf (``exploration="auto"``; Silver & Veness's ``c = R_hi - R_lo`` is the range of returns seen in trial
+runs). A pessimistic rollout leaf needs the wide ``c`` (else the first-tried action's deeper subtree wins);
+an optimistic leaf corrects itself and needs only one reward range (docs/peers.md section 3b).
 
 **Beliefs.** The runner's agent loop tracks every planner's belief exactly (:func:`torchact.efe.perceive`),
 and ``root="exact"`` (the default) draws the root states from that belief. POMCP's own belief, a particle
@@ -64,25 +69,30 @@ __all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree
            "POMCPPlanner", "update_particles", "preferred_rollout", "exploration_constant"]
 
 
+#: the rules for UCB1's ``c`` (:attr:`POMCPConfig.exploration`)
+EXPLORATION = ("auto", "bound", "reward", "observed", "values")
+
+
 @dataclass(frozen=True)
 class POMCPConfig:
     """Hyperparameters of one POMCP decision.
 
     simulations / seconds: the budget (either or both; the search stops at the first reached).
-    kappa: exploration constant in units of the return range, ``c = kappa * (R_hi - R_lo) * sum_{t<d_max} gamma^t``.
+    kappa: exploration constant in units of a reward range (``exploration`` says which, :func:`exploration_constant`).
     discount: ``gamma``.
     max_depth: horizon of tree and rollouts (from the runner: AcT's ``d_max = ceil(ln eps / ln delta)``, as UCT).
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
         planner's own particle filter, see :meth:`POMCPPlanner.observe`).
     particles: size of the particle filter's set.
-    leaf: the value of a new history: ``"expected"`` (the default), the rollout policy's expected return
-        from its state, tabulated once per planner (:func:`expected_rollout_values`; one sampled rollout where
-        the joint table is too large); ``"sampled"``, one sampled rollout (Silver & Veness); ``"mdp"``, the
-        best return with the state known (value iteration on the joint states, an optimistic bound). The
-        expected leaf is the sampled one's quantity without its sampling noise (issue 25: on Tiger that
-        noise, not the tree, decided the actions; docs/peers.md section 3b).
-    exploration: ``c`` of UCB1: ``"bound"`` (the default), ``kappa`` times the a-priori bound of
-        :func:`exploration_constant`; ``"observed"``, ``kappa`` times the range of the returns seen so far in
+    leaf: the value of a new history: ``"mdp"`` (the default), the best return with the state known
+        (value iteration on the joint states: an optimistic bound, no sampling noise); ``"expected"``, the
+        rollout policy's expected return from its state; both tabulated once per planner
+        (:func:`expected_rollout_values`; one sampled rollout where the joint table is too large);
+        ``"sampled"``, one sampled rollout (Silver & Veness). Issue 25: the sampled rollout's noise decided
+        Tiger's actions, and the uniform rollout's pessimism made it worse with the budget (docs/peers.md 3b).
+    exploration: ``c`` of UCB1: ``"auto"`` (the default), ``"reward"`` over the ``mdp`` leaf, else
+        ``"bound"``; ``"bound"``, ``kappa`` times the a-priori bound of :func:`exploration_constant`;
+        ``"reward"``, ``kappa (R_hi - R_lo)``, one step's reward range; ``"observed"``, ``kappa`` times the range of the returns seen so far in
         this search (Silver & Veness's ``R_hi - R_lo`` of returns, taken online; the bound until two returns
         differ); ``"values"``, ``kappa`` times the range of the action values ``V(ha)`` the tree has held
         (min-max normalised values, as MuZero's).
@@ -95,8 +105,8 @@ class POMCPConfig:
     max_depth: int = 90
     root: Literal["exact", "particles"] = "exact"
     particles: int = 1000
-    leaf: Literal["expected", "sampled", "mdp"] = "expected"
-    exploration: Literal["bound", "observed", "values"] = "bound"
+    leaf: Literal["mdp", "expected", "sampled"] = "mdp"
+    exploration: Literal["auto", "bound", "reward", "observed", "values"] = "auto"
 
     def __post_init__(self):
         if self.simulations is None and self.seconds is None:
@@ -117,8 +127,8 @@ class POMCPConfig:
             raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
         if self.leaf not in ("mdp", "expected", "sampled"):
             raise ValueError(f"leaf must be 'mdp', 'expected' or 'sampled', got {self.leaf!r}")
-        if self.exploration not in ("values", "observed", "bound"):
-            raise ValueError(f"exploration must be 'values', 'observed' or 'bound', got {self.exploration!r}")
+        if self.exploration not in EXPLORATION:
+            raise ValueError(f"exploration must be one of {', '.join(map(repr, EXPLORATION))}, got {self.exploration!r}")
 
     @classmethod
     def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
@@ -468,15 +478,21 @@ class POMCPResult:
 def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
     """``c = kappa * (R_hi - R_lo) * sum_{t < d_max} gamma^t``: ``kappa`` times the range of the discounted
     returns over the horizon (Silver & Veness set ``c`` to the range of returns seen in trial runs; this is
-    that range's a-priori bound from the one-step reward range)."""
+    that range's a-priori bound from the one-step reward range); with ``exploration="reward"`` (``"auto"``
+    over the ``mdp`` leaf, resolved by :func:`pomcp_search`) ``kappa * (R_hi - R_lo)``."""
     g, d = config.discount, config.max_depth
     horizon = d if g >= 1 else (1 - g ** d) / (1 - g)
+    if config.exploration == "reward":                       # the one-step reward range, no horizon factor
+        horizon = 1.0
     return config.kappa * max(sim.r_hi - sim.r_lo, 1e-12) * horizon
 
 
 def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
                  rollout: Optional[tuple[list, list]] = None, leaf_values: Optional[list] = None) -> POMCPResult:
     """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
+    if config.exploration == "auto":   # one reward range over an optimistic leaf, the horizon bound over a rollout
+        optimistic = leaf_values is not None and config.leaf == "mdp"
+        config = dataclasses.replace(config, exploration="reward" if optimistic else "bound")
     t0 = time.perf_counter()
     U, gamma, dmax = sim.U, config.discount, config.max_depth
     c = c0 = exploration_constant(sim, config)
