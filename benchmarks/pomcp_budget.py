@@ -1,8 +1,9 @@
 """POMCP against its budget (issue 25): Tiger and the key-and-door plugin, with the leaf value and the
 exploration constant as arms (``POMCPConfig.leaf``, ``.exploration``). One JSONL record per episode.
 
-    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100 --leaf expected --exploration bound
-    python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 20
+    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100      # the defaults: leaf mdp, c auto
+    python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 100
+    python -m benchmarks.pomcp_budget tiger --sims 500 --leaf expected --exploration bound   # an arm
 """
 from __future__ import annotations
 
@@ -18,24 +19,32 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def make(problem: str):
+    """``(problem, discount, d_max, max_steps)`` as the runner builds them: the runner's belief (joint for the
+    key and door, :func:`torchact.joint.choose_belief`) and its POMCP settings."""
+    import dataclasses
+
     import problems
+    from torchact.joint import choose_belief, joint_model
     if problem == "tiger":
         return problems.make("pomdp", file=os.path.join(ROOT, "examples", "tiger.pomdp")), 0.95, 18, 20
     problems.load_problem_module(os.path.join(ROOT, "examples", "key_door.py"))
-    return problems.make("key-door"), 0.9, 9, 30        # the runner's POMCP settings: delta, d_max, max_steps
+    prob = problems.make("key-door")
+    if choose_belief(prob.model, None, prefer=prob.belief) == "joint":
+        prob = dataclasses.replace(prob, model=joint_model(prob.model))
+    return prob, 0.9, 9, 30        # the runner's POMCP settings: delta, d_max, max_steps
 
 
 def main(argv=None) -> None:
     from torchact.agent import run_episode
-    from torchact.pomcp import POMCPConfig, POMCPPlanner
+    from torchact.pomcp import EXPLORATION, POMCPConfig, POMCPPlanner
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("problem", choices=("tiger", "key-door"))
     ap.add_argument("--sims", default="100,500,5000")
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--leaf", default="sampled", choices=("sampled", "expected"))
-    ap.add_argument("--exploration", default="bound", choices=("bound", "observed"))
-    ap.add_argument("--out-dir", default="docs/results/pomcp_budget")
+    ap.add_argument("--leaf", default=POMCPConfig.leaf, choices=("mdp", "expected", "sampled"))
+    ap.add_argument("--exploration", default=POMCPConfig.exploration, choices=EXPLORATION)
+    ap.add_argument("--out-dir", default="docs/results/pomcp25")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     prob, gamma, depth, steps = make(a.problem)
