@@ -29,6 +29,7 @@ from torchact.agent import run_episode
 from torchact.amortised import load_checkpoint
 from torchact.evaluators import ExactEFE
 from torchact.planners import make_planner
+from torchact.results import check_output_flags, output_file
 from torchact.run import summarise
 from torchact.search_base import SearchConfig
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
@@ -217,10 +218,12 @@ def leaf_main(argv: Sequence[str]) -> int:
     p.add_argument("--jsonl", required=True, help="per-episode records (appended)")
     p.add_argument("--out", default=None, help="summary JSON")
     p.add_argument("--png", default=None)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out / --png")
     p.add_argument("--quiet", action="store_true")
     add_search_flags(p, ("epsilon", "greedy"))
     add_problem_flags(p, known.problem)
     args = p.parse_args(argv)
+    check_output_flags({"--out": args.out, "--png": args.png}, overwrite=args.overwrite, error=p.error)
     torch.set_num_threads(args.threads)
     popts = problem_options(args)
     if (args.seconds is None) == (args.sims is None):
@@ -252,7 +255,7 @@ def leaf_main(argv: Sequence[str]) -> int:
     Path(args.jsonl).parent.mkdir(parents=True, exist_ok=True)
     records = []
     t0 = time.perf_counter()
-    with open(args.jsonl, "a") as fh:
+    with output_file(args.jsonl, append=True, what="--jsonl") as fh:
         for b in budgets:
             cfg = dataclasses.replace(base_cfg, seconds=b if kind == "seconds" else None,
                                       simulations=None if kind == "seconds" else b)
@@ -288,8 +291,8 @@ def leaf_main(argv: Sequence[str]) -> int:
            "threads": torch.get_num_threads(), "jsonl": args.jsonl, "wall_seconds": time.perf_counter() - t0,
            "rows": rows}
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rec, indent=1, default=str) + "\n")
+        with output_file(args.out, overwrite=args.overwrite) as f:
+            f.write(json.dumps(rec, indent=1, default=str) + "\n")
     if args.png:
         leaf_plot(rows, args.png, f"{args.problem} {popts if not args.random_layouts else '(random layouts)'}")
     return 0
@@ -317,10 +320,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--planner", default="act")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="JSON output file")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.add_argument("--quiet", action="store_true")
     add_search_flags(p, ("batch", "root_action", "kappa", "epsilon", "greedy"))
     add_problem_flags(p, known.problem)
     args = p.parse_args(argv)
+    check_output_flags({"--out": args.out}, overwrite=args.overwrite, error=p.error)
     if args.threads:
         torch.set_num_threads(args.threads)
     popts = problem_options(args)
@@ -346,8 +351,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
            "config": dataclasses.asdict(_config(problem, args)), "episodes": args.episodes, "seed": args.seed,
            "threads": torch.get_num_threads(), "wall_seconds": time.perf_counter() - t0, "rows": rows}
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rec, indent=1, default=str) + "\n")
+        with output_file(args.out, overwrite=args.overwrite) as f:
+            f.write(json.dumps(rec, indent=1, default=str) + "\n")
     tr = meta.get("training") or {}
     print(table(rows))
     if tr:

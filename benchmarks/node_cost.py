@@ -23,6 +23,8 @@ import time
 import numpy as np
 import torch
 
+from torchact.results import check_output_flags, output_file
+
 
 def _beliefs(model, layout, nodes: int, rng):
     P = layout.n ** 2 + 1
@@ -102,14 +104,16 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", default=None)
     ap.add_argument("--plot", default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out / --plot")
     args = ap.parse_args(argv)
+    check_output_flags({"--out": args.out, "--plot": args.plot}, overwrite=args.overwrite, error=ap.error)
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     rows = []
 
     def save() -> None:
         if args.out:   # after every k, so that a run cut short keeps what it measured
-            with open(args.out, "w") as f:
+            with output_file(args.out, overwrite=True) as f:  # checked above; rewritten after every k
                 json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load0,
                            "load_at_end": os.getloadavg(), "rows": rows}, f, indent=1)
 

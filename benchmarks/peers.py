@@ -37,6 +37,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from torchact.pomcp import exploration_constant
+from torchact.results import ResultsError, check_output, output_file
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIGER = os.path.join(ROOT, "examples", "tiger.pomdp")
@@ -252,14 +253,20 @@ def run_interleaved(arms: list, episodes: int, out_for: Callable[[str], str]) ->
     """Episode ``e`` of every arm, then ``e + 1``: one JSONL per arm (resumed: episodes already there are kept)."""
     recs: dict[str, list[dict]] = {}
     files = {}
+    stack = contextlib.ExitStack()
     for arm in arms:
         path = out_for(arm.name)
         old = []
         if os.path.exists(path):
             with open(path) as f:
                 old = [json.loads(l) for l in f if l.strip()]
-        recs[arm.name] = old[:episodes]
-        files[arm.name] = open(path, "w")
+        if len(old) > episodes:  # rewriting it with fewer would drop measured episodes without a word
+            stack.close()
+            raise ResultsError(f"{path} holds {len(old)} episodes, more than --episodes {episodes}: give at "
+                               f"least {len(old)}, or another --out-dir")
+        recs[arm.name] = old
+        # the file's lock held for the run (one writer at a time), then its kept records written back
+        files[arm.name] = stack.enter_context(output_file(path, overwrite=True, what=f"arm {arm.name}"))
         for r in recs[arm.name]:
             files[arm.name].write(json.dumps(r) + "\n")
     try:
@@ -275,8 +282,7 @@ def run_interleaved(arms: list, episodes: int, out_for: Callable[[str], str]) ->
             print(f"  episode {ep + 1}/{episodes}: " + ", ".join(
                 f"{a.name} {summary(recs[a.name])['mean']:.2f}" for a in arms), flush=True)
     finally:
-        for f in files.values():
-            f.close()
+        stack.close()
     return recs
 
 
@@ -410,6 +416,8 @@ print(json.dumps({"seconds": time.perf_counter() - t0}))
 
 
 def pymdp_timing(a) -> list[dict]:
+    if a.out_dir:  # before the timings, not after them
+        check_output(os.path.join(a.out_dir, "peers_pymdp_tmaze.json"), overwrite=getattr(a, "overwrite", False))
     """pymdp's exhaustive policy evaluation and sophisticated-inference search on the T-maze at horizons H,
     each call in a child process with a time limit, next to our exact sophisticated search (tmaze_exact)."""
     from benchmarks.tmaze_exact import exact_time
@@ -446,7 +454,7 @@ def pymdp_timing(a) -> list[dict]:
         print(f"| {H} | {ours:.3f} | " + " | ".join(cells) + " |", flush=True)
         rows.append(row)
     if a.out_dir:
-        with open(os.path.join(a.out_dir, "peers_pymdp_tmaze.json"), "w") as f:
+        with output_file(os.path.join(a.out_dir, "peers_pymdp_tmaze.json"), overwrite=True) as f:  # checked above
             json.dump({"limit_s": a.limit, "rows": rows}, f, indent=1)
     return rows
 
@@ -512,6 +520,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("what", choices=("tiger", "tmaze", "rocksample", "pymdp", "plot", "tiny"))
     ap.add_argument("--out-dir", default=os.path.join(ROOT, "docs", "results"))
+    ap.add_argument("--overwrite", action="store_true", help="pymdp: replace an existing peers_pymdp_tmaze.json")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sims", type=int, default=500, help="simulations per decision (tiger; rocksample without --seconds)")

@@ -14,6 +14,8 @@ import os
 import numpy as np
 import torch
 
+from torchact.results import output_file
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -45,7 +47,7 @@ def main(argv=None) -> None:
         planner = POMCPPlanner(prob, cfg)
         out = os.path.join(a.out_dir, f"{a.problem}_{a.leaf}_{a.exploration}_{sims}sims.jsonl")
         done = [json.loads(x) for x in open(out)] if os.path.exists(out) else []
-        with open(out, "a") as f:
+        with output_file(out, append=True) as f:  # continued, one writer at a time
             for ep in range(len(done), a.episodes):
                 rec = run_episode(prob.env, prob.model, planner, seed=ep, max_steps=steps).to_dict()
                 rec["episode"], rec["config"] = ep, cfg.to_dict()

@@ -22,6 +22,8 @@ import subprocess
 import sys
 import time
 
+from torchact.results import check_output_flags, output_file
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "docs", "results", "task_rows")
 
@@ -52,12 +54,16 @@ def rows(a) -> None:
     os.makedirs(a.out_dir, exist_ok=True)
     budget = ["--sims", str(a.sims)] if a.sims else ["--seconds", str(a.seconds)]
     label = f"s{a.sims}" if a.sims else f"{a.seconds:g}s"
-    for name in a.rows.split(","):
+    names = a.rows.split(",")
+    for name in names:
         if name not in ROWS:
             sys.exit(f"error: unknown row {name!r}; rows: {', '.join(ROWS)}")
-        out = os.path.join(a.out_dir, f"{name}_{label}{'_' + a.tag if a.tag else ''}.jsonl")
+    outs = {name: os.path.join(a.out_dir, f"{name}_{label}{'_' + a.tag if a.tag else ''}.jsonl") for name in names}
+    check_output_flags({f"row {n}": p for n, p in outs.items()}, overwrite=a.overwrite, error=a.error)
+    for name in names:
+        out = outs[name]
         argv = [*ROWS[name], *budget, "--threads", "1", "--episodes", str(a.episodes), "--seed", str(a.seed),
-                "--out", out, "--overwrite", "--quiet", *a.extra]
+                "--out", out, *(["--overwrite"] if a.overwrite else []), "--quiet", *a.extra]
         print("python -m torchact.run " + " ".join(argv), flush=True)
         r = subprocess.run([sys.executable, "-m", "torchact.run", *argv], cwd=ROOT, capture_output=True, text=True)
         lines = (r.stdout + r.stderr).strip().splitlines()
@@ -68,6 +74,8 @@ def rows(a) -> None:
 
 def speed(a) -> None:
     import torch
+
+    check_output_flags({"speed": os.path.join(a.out_dir, "speed.json")}, overwrite=a.overwrite, error=a.error)
 
     import problems
     from torchact.search import SearchConfig, search
@@ -86,8 +94,7 @@ def speed(a) -> None:
         loads.append(open("/proc/loadavg").read().split()[0])
     out = {"seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}
-    os.makedirs(a.out_dir, exist_ok=True)
-    with open(os.path.join(a.out_dir, "speed.json"), "w") as f:
+    with output_file(os.path.join(a.out_dir, "speed.json"), overwrite=a.overwrite) as f:
         json.dump(out, f, indent=1)
     ref = out["simulations_per_decision"]["horizon"]
     for d, v in out["simulations_per_decision"].items():
@@ -107,8 +114,10 @@ def main(argv=None) -> None:
     ap.add_argument("--rounds", type=int, default=3, help="speed: interleaved rounds")
     ap.add_argument("--tag", default="", help="suffix of the JSONL names (design comparisons)")
     ap.add_argument("--out-dir", default=OUT)
+    ap.add_argument("--overwrite", action="store_true", help="replace existing row / speed files (tracked results)")
     ap.add_argument("extra", nargs="*", help="after --: more runner flags for every row")
     a = ap.parse_args(argv)
+    a.error = ap.error
     rows(a) if a.what == "rows" else speed(a)
 
 

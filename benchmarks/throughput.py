@@ -226,6 +226,7 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", default=None, metavar="REV", help="also time git revision REV, interleaved")
     ap.add_argument("--rss", action="store_true", help="also measure the peak RSS of one RS(11,11) decision")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     ap.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_rss_child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -235,6 +236,8 @@ def main(argv=None) -> int:
     if args._rss_child is not None:
         _rss_child(args._rss_child)
         return 0
+    from torchact.results import check_output_flags, output_file
+    check_output_flags({"--out": args.out}, overwrite=args.overwrite, error=ap.error)
     threads = _ints(args.threads)
     load_at_start = os.getloadavg()
     for name in args.problems.split(","):
@@ -297,7 +300,7 @@ def main(argv=None) -> int:
         print(f"RS(11,11) unfactorised, one decision at {rss['simulations']} simulations: {rss['seconds']:.2f} s, "
               f"peak RSS {rss['rss_peak_GiB']:.2f} GiB (after building the model {rss['rss_after_build_GiB']:.2f} GiB)")
     if args.out:
-        with open(args.out, "w") as f:
+        with output_file(args.out, overwrite=args.overwrite) as f:
             json.dump({"argv": sys.argv[1:] if argv is None else list(argv), "load_at_start": load_at_start,
                        "load_at_end": os.getloadavg(),
                        "results": results, "figures": figures, "rss": rss}, f, indent=1)

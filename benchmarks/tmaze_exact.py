@@ -20,6 +20,7 @@ import torch
 
 import problems
 from torchact import SearchConfig
+from torchact.results import check_output_flags, output_file
 from torchact.search import search
 from torchact.sophisticated import exhaustive_q
 
@@ -52,7 +53,9 @@ def main(argv=None) -> None:
     ap.add_argument("--check", type=int, default=4, help="compare with the plain recursion up to this H")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="write the rows as JSON")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = ap.parse_args(argv)
+    check_output_flags({"--out": a.out}, overwrite=a.overwrite, error=ap.error)
     torch.set_num_threads(a.threads)
     m = problems.make("tmaze").model
     rows = []
@@ -78,7 +81,7 @@ def main(argv=None) -> None:
         rows.append({"H": H, "seconds": times, "edges": res.stats["tree_edges"], "nodes": res.stats["tree_nodes"],
                      "q": res.q.tolist(), "max_abs_diff": diff, "threads": torch.get_num_threads()})
     if a.out:
-        with open(a.out, "w") as f:
+        with output_file(a.out, overwrite=a.overwrite) as f:
             json.dump(rows, f, indent=1)
 
 

@@ -259,5 +259,8 @@ def make(name: str, **kw) -> Problem:
     for o in s.options:
         _check_type(name, o, args[o.name])
     prob = s.factory(**args)
+    if not isinstance(prob, Problem):  # e.g. a plugin factory that forgot its return
+        raise TypeError(f"problem {name!r}: its factory ({s.origin}) returned {type(prob).__name__}, "
+                        f"not a problems.Problem")
     prob.params = {**args, **prob.params}
     return prob

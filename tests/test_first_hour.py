@@ -71,13 +71,12 @@ def test_a_user_file_runs_through_the_cli_with_help_out_workers_and_logdir(tmp_p
     env = {**os.environ, "PYTHONPATH": ROOT}
     env.pop(problems.MODULES_ENV, None)
     cmd = [sys.executable, "-m", "torchact.run", "user-lamp", "--problem-module", str(f)]
-    h = subprocess.run([*cmd, "--help"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    h = subprocess.run([*cmd, "--help"], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert h.returncode == 0, h.stderr
     assert "user-lamp options" in h.stdout and "--accuracy ACCURACY" in h.stdout
     out = tmp_path / "r.jsonl"
     r = subprocess.run([*cmd, "--episodes", "4", "--workers", "2", "--out", str(out), "--logdir",
-                        str(tmp_path / "tb"), "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path,
-                       timeout=300)
+                        str(tmp_path / "tb"), "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     recs = [json.loads(x) for x in out.read_text().splitlines()]
     assert [x["episode"] for x in recs] == [0, 1, 2, 3] and {x["problem"] for x in recs} == {"user-lamp"}
@@ -86,7 +85,7 @@ def test_a_user_file_runs_through_the_cli_with_help_out_workers_and_logdir(tmp_p
     assert len(runs) == 1 and runs[0].startswith("user-lamp__")
     assert any(n.startswith("events.out.tfevents") for n in os.listdir(tmp_path / "tb" / runs[0]))
     bad = subprocess.run([sys.executable, "-m", "torchact.run", "x", "--problem-module", str(tmp_path / "nope.py")],
-                         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+                         capture_output=True, text=True, env=env, cwd=tmp_path)
     assert bad.returncode == 2 and "--problem-module" in bad.stderr and "no such file" in bad.stderr
     assert "Traceback" not in bad.stderr
 

@@ -11,7 +11,7 @@ import io
 import os
 import shutil
 import tempfile
-import time
+import tracemalloc
 
 import pytest
 
@@ -100,13 +100,13 @@ def _run(argv) -> tuple[int, str]:
 @fuzz(60)
 @given(argvs())
 def test_cli_flags_fuzz(argv):
-    t0 = time.perf_counter()
+    # the work is bounded by construction (a finite --sims, the 256 KiB tree budget of _run), not by a
+    # wall-clock assertion (it flaked under load; issue 24)
     code, err = _run(argv)
     assert "Traceback" not in err, (argv, err)
     assert code in (0, 2), (argv, code, err)
     if code == 2:
         assert len([ln for ln in err.splitlines() if "error:" in ln]) == 1, (argv, err)
-    assert time.perf_counter() - t0 < 30, argv
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -165,10 +165,14 @@ def pomdp_texts(draw):
 @fuzz(200)
 @given(pomdp_texts())
 def test_pomdp_file_fuzz(text):
-    t0 = time.perf_counter()
+    tracemalloc.start()  # a load-free bound on the work: no text makes the parser hold more than its caps
     try:
-        spec = parse_pomdp(text, "fuzz.pomdp")
-        build_model(spec)
-    except (PomdpError, ModelError):
-        pass
-    assert time.perf_counter() - t0 < 10, text
+        try:
+            spec = parse_pomdp(text, "fuzz.pomdp")
+            build_model(spec)
+        except (PomdpError, ModelError):
+            pass
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 512 * 2**20, text

@@ -10,7 +10,8 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import tracemalloc
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,19 @@ def _lines(path) -> list[dict]:
 
 def _untimed(recs):
     return [{k: v for k, v in r.items() if "seconds" not in k} for r in recs]
+
+
+@contextmanager
+def peak_bytes():
+    """The peak of Python's and numpy's allocations (tracemalloc) inside the block: ``box["peak"]``. A
+    load-free stand-in for a wall-clock bound ("refused before any large allocation", "lazily")."""
+    box: dict = {}
+    tracemalloc.start()
+    try:
+        yield box
+    finally:
+        box["peak"] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
 
 
 def usage_error(argv, capsys) -> str:
@@ -188,9 +202,9 @@ def test_a_billion_episodes_start_at_once_and_stop_cleanly(tmp_path, capsys, mon
             raise KeyboardInterrupt
         return real(*a, **k)
     monkeypatch.setattr(run, "run_one", counted)
-    t0 = time.perf_counter()
-    assert main([*FAST, "--episodes", str(10**9), "--out", str(tmp_path / "r.jsonl")]) == 130
-    assert time.perf_counter() - t0 < 20
+    with peak_bytes() as mem:
+        assert main([*FAST, "--episodes", str(10**9), "--out", str(tmp_path / "r.jsonl")]) == 130
+    assert mem["peak"] < 64 * 2**20, mem  # a list of 10^9 episodes would be gigabytes: generated lazily
     out = capsys.readouterr()
     assert "summary: 2 episodes" in out.out and "interrupted: 2 of 1000000000" in out.err
 
@@ -306,10 +320,11 @@ def test_probe_is_one_error_line(tmp_path, capsys, argv, message):
     files = {"STATES9M": head + "states: 9000000\nactions: 1\nobservations: 1\nT: * identity\nO: * uniform\n",
              "STATESxACTIONS": head + "states: 1500000\nactions: 10\nobservations: 1\nT: * identity\n"}
     argv = [_pomdp(tmp_path, files[a]) if a in files else subst.get(a, a) for a in argv]
-    t0 = time.perf_counter()
-    msg = usage_error(argv + ["--quiet"], capsys)
+    with peak_bytes() as mem:
+        msg = usage_error(argv + ["--quiet"], capsys)
     assert message in msg, msg
-    assert time.perf_counter() - t0 < 10  # refused before any large allocation
+    # refused before any large allocation (a .pomdp's read holds its 256 MiB bound of bytes for a moment)
+    assert mem["peak"] < 512 * 2**20, mem
 
 
 def test_static_tiger_from_a_pomdp_file_runs(tmp_path):
@@ -437,10 +452,10 @@ def test_pomdp_identity_is_counted_against_max_cells(monkeypatch):
 def test_pomdp_identity_is_one_op_and_exact():
     import torchact.pomdp_file as pf
 
-    t0 = time.perf_counter()
-    spec = pf.parse_pomdp("discount: 0.9 values: reward states: 200000 actions: 2 observations: 1 "
-                          "T: * identity T: 1 : 5 : 7 1.0 T: 1 : 5 : 5 0.0 O: * uniform")
-    assert time.perf_counter() - t0 < 10
+    with peak_bytes() as mem:
+        spec = pf.parse_pomdp("discount: 0.9 values: reward states: 200000 actions: 2 observations: 1 "
+                              "T: * identity T: 1 : 5 : 7 1.0 T: 1 : 5 : 5 0.0 O: * uniform")
+    assert mem["peak"] < 128 * 2**20, mem  # the diagonal, never the 200000^2 cells
     a, s, s2, p = spec.T
     assert len(a) == 400000 and np.all(p == 1)
     assert np.all((s == s2) | ((a == 1) & (s == 5) & (s2 == 7)))  # the later entries override the diagonal

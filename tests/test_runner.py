@@ -8,7 +8,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -115,20 +114,24 @@ def test_workers_2_give_the_same_records_as_workers_1(tmp_path):
 
 
 def test_sigint_leaves_a_valid_file_and_resume_completes_it(tmp_path):
+    """No sleep and no timeout: the run's own episode lines on stdout are the readiness signal."""
     out = tmp_path / "r.jsonl"
-    cmd = [sys.executable, "-m", "torchact.run", *FAST, "--episodes", "5000", "--out", str(out), "--quiet"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "torchact.run", *FAST, "--episodes", "5000", "--out", str(out)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1",
+           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     # a shell that starts us in the background may have SIGINT ignored; the run needs the default
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        t0 = time.time()
-        while time.time() - t0 < 60:
-            if out.exists() and out.read_text().count("\n") >= 3:
+        seen = 0
+        for line in proc.stdout:  # one line per episode, printed after its record is in the file
+            seen += line.startswith("episode ")
+            if seen >= 3:
                 break
-            time.sleep(0.1)
+        assert seen >= 3, proc.stderr.read()
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=30)
+        rest, stderr = proc.communicate()
+        stdout = line + rest
     finally:
         if proc.poll() is None:
             proc.kill()

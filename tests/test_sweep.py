@@ -4,7 +4,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
-import time
 from pathlib import Path
 
 import pytest
@@ -93,11 +92,14 @@ def test_sweep_resume_continues_every_point(tmp_path):
     assert _untimed_files(d) == _untimed_files(ref)
 
 
-def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys):
-    t0 = time.time()
+def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    import torchact.sweep as sweep
+
+    # fails fast: refused by the address check, before Ray is imported or asked to connect (which retries)
+    monkeypatch.setattr(sweep, "_import_ray", lambda: pytest.fail("Ray was started before the address was checked"))
     with pytest.raises(SystemExit) as e:
         main([*BASE, *GRID, "--out-dir", str(tmp_path / "s"), "--backend", "ray", "--ray-address", "127.0.0.1:1"])
-    assert e.value.code == 2 and time.time() - t0 < 30
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "cannot reach a Ray cluster at 127.0.0.1:1" in err
     assert not (tmp_path / "s").exists()

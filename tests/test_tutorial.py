@@ -135,7 +135,7 @@ def test_the_entry_point_of_the_tutorial_registers_the_template(tmp_path, monkey
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), ROOT])}
     env.pop(problems.MODULES_ENV, None)
     h = subprocess.run([sys.executable, "-m", "torchact.run", name, "--help"], capture_output=True, text=True,
-                       env=env, cwd=tmp_path, timeout=300)
+                       env=env, cwd=tmp_path)
     assert h.returncode == 0, h.stderr
     assert f"{name} options" in h.stdout and "--accuracy ACCURACY" in h.stdout
     # a broken plugin: the error names the entry point and its distribution

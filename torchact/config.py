@@ -78,13 +78,16 @@ def load_config_file(path: str) -> dict[str, Any]:
     except ValueError as e:  # e.g. an integer of 5,000 digits (Python's int-from-text limit), issue 24
         raise ConfigError(f"config file {path!r} holds a value that cannot be read: {e}") from None
     flat: dict[str, Any] = {}
+    seen: dict[str, str] = {}  # key with dashes as underscores -> the spelling first seen
     for k, v in raw.items():
         items = v.items() if isinstance(v, dict) else [(k, v)]
         for kk, vv in items:
             if isinstance(vv, dict):
                 raise ConfigError(f"{path}: table [{k}.{kk}] is nested too deeply (one level of tables at most)")
-            if kk in flat:
-                raise ConfigError(f"{path}: key {kk!r} is given twice")
+            first = seen.setdefault(kk.replace("-", "_"), kk)
+            if kk in flat or first != kk:  # reward_prob and reward-prob are one key (issue 24)
+                also = "" if first == kk else f" (as {first} and {kk})"
+                raise ConfigError(f"{path}: key {kk!r} is given twice{also}")
             flat[kk] = vv
     return flat
 
@@ -140,6 +143,8 @@ DEFAULT_THREADS = 1
 MAX_SEED = 2**64 - 1
 #: bound on --gamma and --kappa: they multiply G (and ln E); beyond this, -gamma G overflows to -inf
 MAX_PRECISION = 1e6
+#: bound on --widen: search_base.MAX_WIDEN (config imports no torch; a test holds the two equal)
+MAX_WIDEN = 1e6
 #: bound on --workers and --threads: every worker is a process that imports torch (~0.3 GB), every thread a
 #: torch pool thread (--threads 100000 could not start its threads)
 MAX_PARALLEL = max(8, 4 * (os.cpu_count() or 1))
@@ -223,7 +228,7 @@ class SearchOptions:
                                            "from a leaf (default: to the horizon)", type=positive_int("--rollout-depth"))
     widen: Optional[float] = _search("--widen", "sophisticated: progressive widening, at most 1 + W sqrt(N) edges "
                                      "per node in the heuristic's order (default 0: every allowed action first)",
-                                     type=float_in("--widen", 0, math.inf, lo_open=False))
+                                     type=float_in("--widen", 0, MAX_WIDEN, lo_open=False, hi_open=False))
     anytime: Optional[str] = _search("--anytime", "sophisticated: what a partial budget builds: 'deepening' (exact "
                                      "trees of depth 1, 2, ...; act on the deepest complete one; default), "
                                      "'bounds' (AO*-style lower/upper bounds) or 'best-first' (the former rule)",

@@ -125,10 +125,13 @@ def explain(model: GenerativeModel, belief: Optional[Belief] = None, *, planner:
         q = None if getattr(res, "q", None) is None else res.q.detach().to(torch.float64)
         policy = res.policy.detach().to(torch.float64)
         cfg = getattr(planner, "config", config)
-        if cfg is not None:
+        if cfg is not None and hasattr(cfg, "search"):  # an AcT search's settings
             from .search_base import max_depth
             settings = {"search": cfg.search, "depth": max_depth(cfg.delta, cfg.epsilon), "delta": cfg.delta,
                         "simulations": cfg.simulations, "greedy": cfg.greedy, "seed": int(seed)}
+        elif cfg is not None:  # another planner's (POMCP: no search/delta/greedy of AcT's)
+            settings = {"planner": type(planner).__name__, "simulations": getattr(cfg, "simulations", None),
+                        "depth": getattr(cfg, "max_depth", None), "seed": int(seed)}
     return Explanation(list(model.actions), [m.name for m in model.modalities], risk, amb, q, policy, settings,
                        title, pv)
 

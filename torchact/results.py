@@ -35,7 +35,7 @@ from .config import (ConfigError, ResultsError, check_out_path, now_iso, read_si
                      write_sidecar)
 
 __all__ = ["ResultsError", "ResultsSink", "read_records", "check_out_path", "write_record", "lock_file",
-           "lock_holder"]
+           "lock_holder", "check_output", "check_output_flags", "output_file"]
 
 
 #: what the summary reads from every record (a line without them cannot be resumed)
@@ -175,6 +175,58 @@ def lock_file(path: str, what: str = "--out") -> int:
         raise ResultsError(f"{what} {path} is being written by {who} (it holds the file's lock); wait for it to "
                            f"finish or give another file") from None
     return fd
+
+
+def check_output(path: str, *, overwrite: bool = False, append: bool = False, what: str = "--out") -> None:
+    """:func:`output_file`'s refusals, for a writer to make before its work (an hour's benchmark must not be
+    refused only when it writes): a directory, a device, an existing non-empty file without ``overwrite``
+    (or ``append``)."""
+    if os.path.isdir(path):
+        raise ResultsError(f"{what} {path} is a directory; give a file name")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise ResultsError(f"{what} {path} is not a regular file")
+    if not (overwrite or append) and os.path.exists(path) and os.path.getsize(path) > 0:
+        raise ResultsError(f"{what} {path} exists; give --overwrite to replace it (or another file)")
+
+
+def check_output_flags(outputs: dict, *, overwrite: bool, error) -> None:
+    """:func:`check_output` for each ``{flag: path}`` given (None: not given), before a writer's work;
+    the first refusal goes to ``error`` (a parser's ``error``: one line, exit status 2)."""
+    try:
+        for flag, path in outputs.items():
+            if path:
+                check_output(path, overwrite=overwrite, what=flag)
+    except ResultsError as e:
+        error(str(e))
+
+
+@contextmanager
+def output_file(path: str, *, overwrite: bool = False, append: bool = False, what: str = "--out"):
+    """A results file of a writer other than the run's JSONL (benchmarks, ``train``), under the sink's rules:
+    an existing non-empty file is replaced only with ``overwrite`` (``append``: added to, as a log of runs),
+    never a directory or a device, the parent created, and the file's ``flock`` held while it is open (a
+    second writer is refused naming the holder). Yields the text file; a write that fails is a
+    :class:`ResultsError` (e.g. ``/dev/full``)."""
+    check_output(path, overwrite=overwrite, append=append, what=what)
+    parent = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as e:
+        raise ResultsError(f"{what} {path}: cannot create its folder ({e.strerror or e})") from None
+    fd = lock_file(path, what)  # the lock first: then the file is cut, never before another writer lets go
+    try:
+        if not append:
+            os.ftruncate(fd, 0)
+        else:
+            os.lseek(fd, 0, os.SEEK_END)
+        with os.fdopen(os.dup(fd), "w") as f:
+            try:
+                yield f
+                f.flush()
+            except OSError as e:
+                raise ResultsError(f"{what} {path}: cannot write ({e.strerror or e})") from None
+    finally:
+        os.close(fd)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -342,6 +342,16 @@ def run(config: RunConfig, argv: Sequence[str] = ()) -> int:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        parser, config, built = _prepare(argv)
+    except KeyboardInterrupt:  # Ctrl-C while building (the Runner handles it from its first episode on)
+        print("interrupted before the first episode: nothing was run", file=sys.stderr)
+        return INTERRUPTED
+    return Runner(config, built, argv, parser.error).run()
+
+
+def _prepare(argv: list):
+    """argv -> (parser, config, built): flags, config file, problem, planner, checked before the run."""
+    try:
         parser, config = parse_args(argv)
     except ConfigError as e:
         build_parser(None).error(str(e))
@@ -356,7 +366,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.error(str(e) or type(e).__name__)
     except MemoryError:
         parser.error(f"building {config.problem} ran out of memory; choose a smaller problem")
-    return Runner(config, built, argv, parser.error).run()
+    return parser, config, built
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from .types import Evaluator, HeuristicPrior
 __all__ = ["SEARCHES", "SearchConfig", "SearchResult", "SearchStats", "max_depth", "check_root", "checked_prior",
            "checked_values", "gumbel_noise", "walker_ranks", "expansion_actions", "default_threads",
            "TWO_THREADS_FROM_BATCH", "search_memory_budget", "DEFAULT_MEMORY_FRACTION", "DEFAULT_MEMORY_CAP",
-           "MEMORY_STOP", "outcome_space", "check_outcome_space"]
+           "MEMORY_STOP", "MAX_WIDEN", "outcome_space", "check_outcome_space"]
 
 #: the default memory budget of one search's tree: this fraction of the machine's physical memory ...
 DEFAULT_MEMORY_FRACTION = 1 / 16
@@ -34,6 +34,9 @@ DEFAULT_MEMORY_FRACTION = 1 / 16
 DEFAULT_MEMORY_CAP = 512 * 2**20
 #: ``SearchStats.stopped`` of a search that stopped at its memory budget
 MEMORY_STOP = "memory"
+#: largest ``widen``: beyond it ``widen * sqrt(N)`` no longer limits any node's edges, and near 1e308 it
+#: overflows (a RuntimeWarning on every selection; issue 24)
+MAX_WIDEN = 1e6
 
 
 def search_memory_budget() -> int:
@@ -251,8 +254,8 @@ class SearchConfig:
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if not math.isfinite(self.gamma) or self.gamma < 0:
             raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma}")
-        if not (isinstance(self.widen, (int, float)) and math.isfinite(self.widen) and self.widen >= 0):
-            raise ValueError(f"widen must be a finite number >= 0, got {self.widen!r}")
+        if not (isinstance(self.widen, (int, float)) and 0 <= self.widen <= MAX_WIDEN):
+            raise ValueError(f"widen must be a number in [0, {MAX_WIDEN:g}], got {self.widen!r}")
         if self.rollout_depth is not None and (not isinstance(self.rollout_depth, int) or self.rollout_depth < 1):
             raise ValueError(f"rollout_depth must be a positive integer or None, got {self.rollout_depth!r}")
         if self.widen and self.search == "sophisticated" and self.anytime != "best-first":

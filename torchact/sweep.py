@@ -424,6 +424,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if sw.workers > runner.MAX_PARALLEL:
             raise SweepError(f"--workers {sw.workers}: at most {runner.MAX_PARALLEL} (each worker is a process "
                              f"importing torch, ~0.3 GB)")
+        if sw.backend == "ray" and sw.ray_address is None and sw.ray_cpus > runner.MAX_PARALLEL:
+            raise SweepError(f"--ray-cpus {sw.ray_cpus}: at most {runner.MAX_PARALLEL} for the local instance "
+                             f"(each CPU runs a worker process importing torch, ~0.3 GB; as --workers)")
         grid = parse_grid(sw.grid)
         if sw.backend != "ray" and (sw.ray_address is not None):
             raise SweepError("--ray-address needs --backend ray")

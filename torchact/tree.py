@@ -22,7 +22,7 @@ import torch
 from .action_selection import root_policy, selection_logits
 from .model import Belief, GenerativeModel
 
-__all__ = ["Tree", "AndOrTree", "TreeFull", "ROOT", "UNVISITED", "NO_PARENT", "INITIAL_NODES"]
+__all__ = ["Tree", "AndOrTree", "TreeFull", "MemoryBudgetTooSmall", "check_first_allocation", "ROOT", "UNVISITED", "NO_PARENT", "INITIAL_NODES"]
 
 ROOT = 0
 UNVISITED = -1
@@ -39,6 +39,43 @@ class TreeFull(Exception):
         self.need, self.limit, self.rows = need, limit, rows
         super().__init__(f"the tree would need {need / 2**20:.1f} MiB for {rows} rows, more than its limit of "
                          f"{limit / 2**20:.1f} MiB")
+
+
+class MemoryBudgetTooSmall(ValueError):
+    """The memory budget does not hold even the tree's first allocation (there is no tree to decide with):
+    a ``ValueError``, so the command line prints it as one ``error:`` line (issue 24)."""
+
+    def __init__(self, need: int, limit: int):
+        self.need, self.limit = need, limit
+        super().__init__(f"the search's memory budget ({limit / 1024:.0f} KiB, TORCHACT_SEARCH_MEMORY) is below its "
+                         f"first tree ({need / 1024:.0f} KiB); raise TORCHACT_SEARCH_MEMORY")
+
+
+def check_first_allocation(tree) -> None:
+    """Before the root is written (``num_nodes == 0``): a tree allocated beyond its ``memory_limit`` is cut
+    down to what the limit holds (an empty tree's rows are all alike, so its fields are sliced), the node and
+    edge rows in proportion; :class:`MemoryBudgetTooSmall` where not even the root and one row per action
+    fit. The growths after are checked by ``_grown`` (issue 24: the first allocation was not)."""
+    lim = tree.memory_limit
+    if tree.num_nodes or lim is None or tree.nbytes <= lim:
+        return
+    need = tree.nbytes
+    scale = lim / need
+    U = tree.children.shape[1] if isinstance(tree, Tree) else tree.edge.shape[1]
+    if isinstance(tree, Tree):
+        rows = {"nodes": (tree._FIELDS, int(tree.capacity * scale))}
+    else:
+        rows = {"nodes": (tree._NODE_FIELDS, int(tree.node_capacity * scale)),
+                "edges": (tree._EDGE_FIELDS, int(tree.edge_capacity * scale))}
+    if min(n for _, n in rows.values()) < 1 + U:
+        raise MemoryBudgetTooSmall(need, lim)
+    for fields, n in rows.values():
+        for name in fields:
+            setattr(tree, name, getattr(tree, name)[:n].clone())
+    n = rows["nodes"][1]
+    tree.belief_val[:] = [v[:n].clone() for v in tree.belief_val]
+    tree.belief_idx[:] = [None if i is None else i[:n].clone() for i in tree.belief_idx]
+    assert tree.nbytes <= lim
 
 
 def _row_bytes(tensors) -> int:
@@ -215,6 +252,7 @@ class Tree(_BeliefStore):
         """Grow every field (doubling, up to ``memory_limit``) so that ``n`` nodes fit, and widen the sparse
         belief stores so that ``belief`` (the nodes about to be written) fits; :class:`TreeFull` (nothing
         allocated) where that would pass ``memory_limit``."""
+        check_first_allocation(self)
         widths = belief_widths(self.belief_val, self.belief_idx, belief)
         wider = widths != [v.shape[1] for v in self.belief_val]
         if n <= self.capacity and not wider:
@@ -443,6 +481,7 @@ class AndOrTree(_BeliefStore):
         """Grow the node and edge fields (doubling, up to ``memory_limit``) so that ``nodes`` nodes and
         ``edges`` edges fit, the sparse belief stores widened for ``belief`` (the nodes about to be written);
         :class:`TreeFull` (nothing allocated) where that would pass ``memory_limit``."""
+        check_first_allocation(self)
         widths = belief_widths(self.belief_val, self.belief_idx, belief)
         wider = widths != [v.shape[1] for v in self.belief_val]
         if nodes <= self.node_capacity and edges <= self.edge_capacity and not wider:

@@ -4,7 +4,7 @@ Each experiment is a module ``torchact/reproduce/NAME.py`` defining ``main(argv)
 ``--help``) and a one-line module docstring; it writes JSON and PNG under ``docs/results/`` by default.
 
 Those default outputs are tracked files: an experiment replaces one only when ``--out DIR`` was given or
-with ``--overwrite`` (:func:`open_output`); a bad option is one ``error:`` line and exit status 2.
+with ``--overwrite``, and each experiment checks all its outputs before it runs (:func:`check_outputs`); a bad option is one ``error:`` line and exit status 2.
 """
 from __future__ import annotations
 
@@ -13,22 +13,45 @@ import os
 import pkgutil
 import sys
 
-__all__ = ["experiments", "run", "open_output"]
+__all__ = ["experiments", "run", "check_outputs", "open_output", "save_figure"]
 
 #: set by :func:`run`: whether this run may replace an existing output file (``--out`` given or ``--overwrite``)
 _REPLACE = {"ok": True}
 
 
-def open_output(path: str, mode: str = "w"):
-    """Open an experiment's output file for writing; an existing one only where :func:`run` allows it (the
-    default ``docs/results/`` files are tracked: a run of one seed must not replace a 50-seed file)."""
+def check_outputs(*paths: str) -> None:
+    """Refuse, before any work, to replace an existing output (JSON, table, PNG) unless :func:`run` allows it
+    (the default ``docs/results/`` files are tracked: a run of one seed must not replace a 50-seed file, and
+    an hour's experiment must not be refused only when it writes). Raises ``ResultsError`` naming the file."""
     from ..results import ResultsError
 
-    if os.path.exists(path) and not _REPLACE["ok"]:
-        raise ResultsError(f"{path} exists (a tracked result); give --out DIR for new results, or --overwrite "
-                           f"to replace it")
+    if _REPLACE["ok"]:
+        return
+    for path in paths:
+        if os.path.exists(path):
+            raise ResultsError(f"{path} exists (a tracked result); give --out DIR for new results, or --overwrite "
+                               f"to replace it")
+
+
+def open_output(path: str, mode: str = "w"):
+    """Open an experiment's output file for writing, under :func:`check_outputs`' rule (checked again here:
+    the file may have appeared while the experiment ran)."""
+    from ..results import ResultsError
+
+    check_outputs(path)
     try:
         return open(path, mode)
+    except OSError as e:
+        raise ResultsError(f"{path}: cannot write ({e.strerror or e})") from None
+
+
+def save_figure(fig, path: str, **kw) -> None:
+    """``fig.savefig(path)`` under :func:`check_outputs`' rule; a file that cannot be written is one line."""
+    from ..results import ResultsError
+
+    check_outputs(path)
+    try:
+        fig.savefig(path, **kw)
     except OSError as e:
         raise ResultsError(f"{path}: cannot write ({e.strerror or e})") from None
 

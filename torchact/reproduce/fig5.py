@@ -37,7 +37,7 @@ from torchact.search import search
 from torchact.search_base import SearchConfig
 from torchact.tree import ROOT, UNVISITED, Tree
 from torchact.uct import NO_CHILD, UCTConfig, UCTPlanner, UCTTree
-from torchact.reproduce import open_output
+from torchact.reproduce import check_outputs, open_output, save_figure
 
 __all__ = ["IdentityEFE", "act_occupied_node", "uct_occupied_node", "node_state", "run_fig5", "main",
            "checkpoint_grid"]
@@ -289,7 +289,7 @@ def plot(results: dict, path: str) -> None:
     fig.suptitle(f"Deceptive binary tree: executions {st['executions']}, up to {st['sims']} simulations, "
                  f"delta={st['delta']}, kappa={st['kappa']}, AcT batch {batch}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -327,6 +327,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.executions < 1 or args.sims < 1:
         raise SystemExit("--executions and --sims must be positive")
     torch.set_num_threads(args.threads)
+    jp, pp = os.path.join(args.out, f"fig5{args.tag}.json"), os.path.join(args.out, f"fig5{args.tag}.png")
+    check_outputs(jp, pp)  # before the work, not after it
     if args.merge:
         res = merge([json.load(open(f)) for f in args.merge])
     else:
@@ -334,7 +336,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                        checkpoints=args.checkpoints, seed=args.seed, batch=args.batch, kappa=args.kappa,
                        delta=args.delta, scale=args.scale, closed_loop=args.closed_loop)
     os.makedirs(args.out, exist_ok=True)
-    jp, pp = os.path.join(args.out, f"fig5{args.tag}.json"), os.path.join(args.out, f"fig5{args.tag}.png")
     with open_output(jp) as fh:
         json.dump(res, fh, indent=1)
     plot(res, pp)

@@ -31,7 +31,7 @@ from torchact.search_base import SearchConfig
 from torchact.uct import UCTConfig, UCTPlanner
 
 from .fig5 import IdentityEFE
-from torchact.reproduce import open_output
+from torchact.reproduce import check_outputs, open_output, save_figure
 
 __all__ = ["visited_nodes", "run_fig6", "lipschitz_by_depth", "main"]
 
@@ -161,7 +161,7 @@ def plot(res: dict, path: str, path_g: str) -> None:
     fig.suptitle(f"g(x): visited nodes, {st['executions']} executions x {st['sims']} simulations "
                  f"(batch {st['batch']})", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
@@ -176,7 +176,7 @@ def plot(res: dict, path: str, path_g: str) -> None:
     b.set_xlabel("depth")
     b.legend()
     fig.tight_layout()
-    fig.savefig(path_g, dpi=110)
+    save_figure(fig, path_g, dpi=110)
     plt.close(fig)
 
 
@@ -208,6 +208,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         raise SystemExit("--executions and --sims must be positive")
     torch.set_num_threads(args.threads)
     pp, pg = os.path.join(args.out, f"fig6{args.tag}.png"), os.path.join(args.out, f"fig6{args.tag}_g.png")
+    jp = os.path.join(args.out, f"fig6{args.tag}.json")
+    check_outputs(pp, pg, *([] if args.plot_only else [jp]))  # before the work, not after it
     os.makedirs(args.out, exist_ok=True)
     if args.plot_only:
         with open(args.plot_only) as fh:
@@ -217,7 +219,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     res = run_fig6(planners=planners, kappas=args.kappas, executions=args.executions, sims=args.sims,
                    seed=args.seed, batch=args.batch, scale=args.scale, uct_discounted=args.uct_discounted,
                    reward=args.reward)
-    jp = os.path.join(args.out, f"fig6{args.tag}.json")
     with open_output(jp) as fh:
         json.dump(res, fh)
     plot(res, pp, pg)

@@ -23,7 +23,7 @@ from problems.tmaze import LEFT, LOCATIONS, RIGHT, state
 
 from ..neuronal import EpisodeRaster, branch_probabilities, record_episode
 from ..search import SearchConfig
-from torchact.reproduce import open_output
+from torchact.reproduce import check_outputs, open_output, save_figure
 
 __all__ = ["main", "run", "build_parser", "unit_number"]
 
@@ -144,13 +144,14 @@ def _plot(rec: EpisodeRaster, model, rule: str, config: SearchConfig, path: str)
     ax.set_title("firing rates of the units for the right and left arm in the third epoch", fontsize=9)
     fig.suptitle(f"Fig. 9: T-maze, reward at the right; AcT K=1, {n} simulations per epoch, "
                  f"{'greedy' if config.greedy else 'sampled'} {config.root_action} root rule", fontsize=10, y=0.985)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(list(argv) if argv is not None else None)
     config = _config(args)
     rule = args.rule or config.root_action
+    check_outputs(*[os.path.join(args.out, f) for f in ("fig9.json", *(() if args.no_png else ("fig9.png",)))])
     if not args.no_png:
         from ..viz import require_matplotlib
         require_matplotlib()  # fail before the work, not after

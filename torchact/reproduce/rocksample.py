@@ -38,7 +38,7 @@ import problems
 from torchact.agent import run_episode
 from torchact.search import ActPlanner
 from torchact.search_base import SearchConfig
-from torchact.reproduce import open_output
+from torchact.reproduce import check_outputs, open_output, save_figure
 
 EPSILONS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 KAPPAS = (1.0, 5.0, 10.0)
@@ -295,7 +295,7 @@ def _plots(res: dict, out: str, tag: str = "") -> None:
         ax.set_title("Fig. 7: AcT on RockSample")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(os.path.join(out, f"rocksample_fig7{tag}.png"), dpi=120)
+        save_figure(fig, os.path.join(out, f"rocksample_fig7{tag}.png"), dpi=120)
         plt.close(fig)
     if res["eps"] or res["kappa"]:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
@@ -310,7 +310,7 @@ def _plots(res: dict, out: str, tag: str = "") -> None:
         axes[0].set_title("Fig. 8A: ADR vs epsilon (kappa 1)")
         axes[1].set_title("Fig. 8B: ADR vs kappa (epsilon 0.4)")
         fig.tight_layout()
-        fig.savefig(os.path.join(out, f"rocksample_fig8{tag}.png"), dpi=120)
+        save_figure(fig, os.path.join(out, f"rocksample_fig8{tag}.png"), dpi=120)
         plt.close(fig)
 
 
@@ -449,6 +449,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(g_table())
         return 0
     torch.set_num_threads(args.threads)
+    tag = _tag(args.heuristic_rule)
+    check_outputs(*[os.path.join(args.out, f"rocksample{x}{tag}.{e}") for x, e in
+                    (("", "json"), ("_table", "md"), ("_fig7", "png"), ("_fig8", "png"))])  # before the work
     os.makedirs(args.out, exist_ok=True)
     parts = [p for p in args.parts.split(",") if p]
     bad = sorted(set(parts) - {"main", "eps", "kappa", "readings"})
