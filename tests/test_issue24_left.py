@@ -40,13 +40,25 @@ def test_explain_with_the_pomcp_planner_prints_its_settings(capsys):
     assert "search: planner=POMCPPlanner, simulations=8" in out and "search_q" in out
 
 
+@pytest.fixture
+def scratch_registry(monkeypatch):
+    """A plugin registered by a test stays in this test: the registry and the workers' module list are
+    restored after it (``test_pomcp`` plans on every registered problem)."""
+    problems.names()  # the built-in and entry-point problems loaded first: they stay
+    saved = dict(problems._REGISTRY)
+    monkeypatch.setenv(problems.MODULES_ENV, os.environ.get(problems.MODULES_ENV, ""))
+    yield
+    problems._REGISTRY.clear()
+    problems._REGISTRY.update(saved)
+
+
 def _plugin(tmp_path, text: str, name: str) -> str:
     path = tmp_path / f"{name}.py"
     path.write_text(textwrap.dedent(text))
     return str(path)
 
 
-def test_a_plugin_factory_returning_none_is_one_error_line(tmp_path, capsys):
+def test_a_plugin_factory_returning_none_is_one_error_line(tmp_path, capsys, scratch_registry):
     path = _plugin(tmp_path, """
         from problems import register
 
@@ -58,7 +70,7 @@ def test_a_plugin_factory_returning_none_is_one_error_line(tmp_path, capsys):
     assert "its factory (--problem-module" in msg and "returned NoneType, not a problems.Problem" in msg, msg
 
 
-def test_a_plugin_failing_only_in_workers_is_one_error_line(tmp_path, capsys):
+def test_a_plugin_failing_only_in_workers_is_one_error_line(tmp_path, capsys, scratch_registry):
     """Held already (the worker's ImportError reaches the runner's episode-failure line); kept as a probe."""
     template = (ROOT / "examples" / "problem_template.py").read_text()
     head, rest = template.split("from __future__ import annotations\n", 1)
