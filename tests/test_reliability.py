@@ -237,8 +237,10 @@ def test_workers_under_sigint_print_the_summary_and_keep_whole_episodes(tmp_path
            "--threads", "1", "--out", str(out)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1",
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    # its own process group: Ctrl-C reaches every worker too; and SIGINT at its default (a suite started in
+    # the background by a shell has it ignored, and the run then finished its 5000 episodes with exit 0)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # its own process group: Ctrl-C reaches every worker too
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         seen = 0
         for line in proc.stdout:  # one line per episode written: ready once two are in the file
