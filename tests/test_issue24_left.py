@@ -282,7 +282,8 @@ def test_the_first_tree_fits_a_small_budget(kind, monkeypatch):
     (68 KB at 40 KB). It is now cut to the budget, and the search stops there and decides."""
     monkeypatch.setenv("TORCHACT_SEARCH_MEMORY", "40K")
     m = problems.make("tmaze").model
-    cfg = SearchConfig(search=kind, simulations=10 ** 9, batch=16)
+    # beliefs shared across depths solve the whole T-maze graph in 20 edges (no stop): a tree that grows
+    cfg = SearchConfig(search=kind, simulations=10 ** 9, batch=16, share_depths=False)
     res = search(m, m.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0))
     assert res.tree.nbytes <= 40 * 1024 and res.stats["stopped"] == "memory"
     assert res.stats["simulations"] > 0 and abs(float(res.policy.sum()) - 1) < 1e-9
