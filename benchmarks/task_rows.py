@@ -5,6 +5,8 @@ its default, 100 episodes on seeds 0-99, one thread (docs/rocksample.md, "Task p
     python -m benchmarks.task_rows rows --rows rs78 --sims 300 --episodes 20 --tag s300   # at equal simulations
     python -m benchmarks.task_rows rows --rows rs78 --episodes 10 -- --leaf horizon       # extra runner flags
     python -m benchmarks.task_rows speed --rounds 3            # simulations per 0.25 s of each leaf design
+    python -m benchmarks.task_rows speed --designs rollout-predicted-horizon,rollout-predicted-horizon-fused-torch,rollout-predicted-horizon-generic \
+        --rounds 5 --tag fused                                 # the fused rollout against walking the belief
 
 ``rows`` runs each row as ``python -m torchact.run ROW --threads 1 --episodes N --seed S --out FILE`` (one
 process after another, never two at once) and writes ``docs/results/task_rows/<row>_<budget>[_<tag>].jsonl``;
@@ -41,6 +43,10 @@ DESIGNS = {
     "rollout-predicted-d1": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 1},
     "rollout-predicted-d4": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 4},
     "rollout-predicted-horizon": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None},
+    "rollout-predicted-horizon-fused-torch": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                              "fused": "torch"},
+    "rollout-predicted-horizon-generic": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                          "fused": False},
     "rollout-sampled-d4": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": 4},
     "rollout-sampled-horizon": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": None},
     "rollout-predicted-horizon-K32": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None, "batch": 32},
@@ -73,25 +79,34 @@ def speed(a) -> None:
     from torchact.search import SearchConfig, search
 
     torch.set_num_threads(1)
-    p = problems.make("rocksample", heuristic=True, preferences="task")
+    p = problems.make("rocksample", n=a.n, k=a.k, heuristic=not a.no_heuristic, preferences="task")
+    walker = p.model.rollout_walker                    # the fused rollout (problems.rocksample.RockSampleRollout)
     base = {k: v for k, v in p.defaults.items() if k != "simulations"}
-    sims = {d: [] for d in DESIGNS}
+    designs = {d: kw for d, kw in DESIGNS.items() if not a.designs or d in a.designs.split(",")}
+    sims = {d: [] for d in designs}
     loads = []
     for r in range(a.rounds):
-        for d, kw in DESIGNS.items():
+        for d, kw in designs.items():
+            kw = dict(kw)
+            fused = kw.pop("fused", "numpy")               # the fused walk's backend, or False: the generic walk
+            p.model.rollout_walker = walker if fused else None
+            if fused:
+                walker.backend = fused
             cfg = SearchConfig(**{**base, **kw, "search": "sophisticated", "simulations": None, "seconds": a.seconds})
             res = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(r),
                          prior=p.prior)
             sims[d].append(res.stats.simulations)
         loads.append(open("/proc/loadavg").read().split()[0])
-    out = {"seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    p.model.rollout_walker, walker.backend = walker, "numpy"
+    out = {"problem": f"rocksample({a.n},{a.k})" + (" no heuristic" if a.no_heuristic else ""),
+           "seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}
     os.makedirs(a.out_dir, exist_ok=True)
-    with open(os.path.join(a.out_dir, "speed.json"), "w") as f:
+    with open(os.path.join(a.out_dir, f"speed{'_' + a.tag if a.tag else ''}.json"), "w") as f:
         json.dump(out, f, indent=1)
-    ref = out["simulations_per_decision"]["horizon"]
+    ref = next(iter(out["simulations_per_decision"].values()))
     for d, v in out["simulations_per_decision"].items():
-        print(f"{d:28s} {v:8.1f} simulations per {a.seconds} s ({v / ref:.2f} of horizon)")
+        print(f"{d:28s} {v:8.1f} simulations per {a.seconds} s ({v / ref:.2f} of the first design)")
     print("load average (1 min) per round:", " ".join(loads))
 
 
@@ -105,7 +120,11 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rounds", type=int, default=3, help="speed: interleaved rounds")
-    ap.add_argument("--tag", default="", help="suffix of the JSONL names (design comparisons)")
+    ap.add_argument("--tag", default="", help="suffix of the JSONL names (design comparisons) and of speed.json")
+    ap.add_argument("--designs", default="", help=f"speed: designs to time (default all: {','.join(DESIGNS)})")
+    ap.add_argument("--n", type=int, default=7, help="speed: grid side")
+    ap.add_argument("--k", type=int, default=8, help="speed: rocks")
+    ap.add_argument("--no-heuristic", action="store_true", help="speed: no heuristic prior (uniform rollouts)")
     ap.add_argument("--out-dir", default=OUT)
     ap.add_argument("extra", nargs="*", help="after --: more runner flags for every row")
     a = ap.parse_args(argv)

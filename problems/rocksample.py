@@ -68,7 +68,7 @@ import numpy as np
 import torch
 
 from torchact.evaluators import ExactEFE, register_evaluator
-from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition
+from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition, safe_log
 from torchact.reward import RewardModel
 from torchact.types import StepResult
 
@@ -758,14 +758,54 @@ class RockSampleHeuristic:
 
     def __call__(self, model: GenerativeModel, belief: Belief) -> torch.Tensor:
         pos, pg = self.marginals(belief)
-        pref = self._paper(pos, pg) if self.rule == "paper" else self._legacy(pos, pg)
-        n, k = self.layout.n, self.layout.k
-        B, U = pos.shape[0], 5 + k
-        pref[:, EAST] |= ~pref.any(1)
-        pref[pos >= n * n] = True                                              # the exit: no preference
+        pref = self.preferred(pos, pg)
+        B, U = pref.shape
         lp = torch.where(pref, torch.zeros(B, U, dtype=torch.float64),
                          torch.full((B, U), -self.strength, dtype=torch.float64))
         return torch.log_softmax(lp, 1)
+
+    def preferred(self, pos: torch.Tensor, pg: torch.Tensor) -> torch.Tensor:
+        """The preferred actions ``[B, U]`` (bool) at cell ``pos [B]`` with ``P(rock i good) = pg [B, k]``:
+        the rule's, ``east`` where it prefers nothing, every action at the exit."""
+        pref = self._paper(pos, pg) if self.rule == "paper" else self._legacy(pos, pg)
+        pref[:, EAST] |= ~pref.any(1)
+        pref[pos >= self.layout.n ** 2] = True                                 # the exit: no preference
+        return pref
+
+    def preferred_numpy(self, pos: np.ndarray, pg: np.ndarray) -> np.ndarray:
+        """:meth:`preferred` on numpy arrays (the fused rollout's; the same rule, a test holds them equal):
+        ``pos [B]`` int, ``pg [B, k]`` float64 -> ``[B, U]`` bool."""
+        if self.rule != "paper":
+            return self.preferred(torch.as_tensor(pos), torch.as_tensor(pg)).numpy()
+        if getattr(self, "_np", None) is None:
+            self._np = (self.rx.numpy(), self.ry.numpy(), self.rock_cell.numpy(), self.accuracy.numpy())
+        rx, ry, rock_cell, accuracy = self._np
+        n, k = self.layout.n, self.layout.k
+        B, tol = pos.shape[0], self.tol
+        acc = accuracy[np.minimum(pos, n * n)]
+        pref = np.zeros((B, 5 + k), dtype=bool)
+        check = np.minimum(pg, 1 - pg) > (1 - acc) + tol
+        worth = (pg >= 0.5) & (pg > tol)
+        here = pos[:, None] == rock_cell[None, :]
+        pref[:, 5:] = check
+        x, y = pos % n, pos // n                                              # _approach
+        dx, dy = rx[None, :] - x[:, None], ry[None, :] - y[:, None]
+        dist = np.where(worth, np.abs(dx) + np.abs(dy), 1 << 30)
+        target = worth & (dist == dist.min(1, keepdims=True))
+        pref[:, NORTH] |= (target & (dy > 0)).any(1)
+        pref[:, SOUTH] |= (target & (dy < 0)).any(1)
+        pref[:, EAST] |= (target & (dx > 0)).any(1)
+        pref[:, WEST] |= (target & (dx < 0)).any(1)
+        pref[:, EAST] |= ~worth.any(1)
+        on_unknown = (here & check).any(1)
+        pref[on_unknown] = False
+        pref[:, 5:] |= here & check & on_unknown[:, None]
+        sample_now = (here & (pg >= 1 - tol)).any(1)
+        pref[sample_now] = False
+        pref[sample_now, SAMPLE] = True
+        pref[:, EAST] |= ~pref.any(1)                                         # preferred()'s fix-ups
+        pref[pos >= n * n] = True
+        return pref
 
     def _approach(self, pref: torch.Tensor, pos: torch.Tensor, target_set: torch.Tensor) -> None:
         """Prefer the moves towards the nearest rock of ``target_set`` ``[B, k]`` (Manhattan; ties keep all)."""
@@ -820,6 +860,171 @@ class RockSampleHeuristic:
         if self.rule == "paper":
             return f"RockSampleHeuristic(rule='paper', strength={self.strength}, tol={self.tol})"
         return f"RockSampleHeuristic(rule='legacy', strength={self.strength}, lo={self.lo}, hi={self.hi})"
+
+
+# --------------------------------------------------------------------------------------------------
+# The fused rollout of the task preferences (issue 22): the default policy on (cell, rock marginals)
+# --------------------------------------------------------------------------------------------------
+class RockSampleRollout:
+    """``model.rollout_walker`` of the task preferences (:mod:`torchact.leaf`, "a fused walk"): the rollout
+    on predicted beliefs stepped on the rover's cell ``[n]`` and the rock marginals ``P(rock i good) [n, k]``
+    instead of the belief, every step a few gathers on ``[n]`` / ``[n, k]`` tensors.
+
+    Why it is exact. On a predicted belief (no observation) the cell is known and moves by the position's
+    deterministic ``B``; a marginal changes only when its rock is sampled on its cell (it turns bad: ``P_i =
+    0``). ``G1`` (eq. 8-9) is linear in the belief through the outcome probabilities, which read one marginal
+    at most (the task reward on ``sample`` at rock ``i``'s cell reads rock ``i``; ``check-i`` reads rock
+    ``i``), so it is a closed form in ``(cell, P)`` for any belief of the unfactorised model too, not only a
+    product one:
+
+    * position (deterministic, no preference): ``-ln C_pos[cell']``, the cell after the action;
+    * sensor (on the state after the action): ``-ln C_s[none]`` summed over the sensor modalities, except
+      ``check-i`` from a cell: rock ``i``'s modality gives ``sum_o o (ln o - ln C_i[o])`` over
+      ``o = (P a + (1 - P)(1 - a), P (1 - a) + (1 - P) a)`` (good, bad), ``a = (1 + eta_i) / 2``, plus the
+      ambiguity ``H(a)`` (eq. 9);
+    * reward (pre-action, deterministic): ``-ln C_r[outcome(u, cell)]`` from :func:`cell_rewards`, except
+      ``sample`` on rock ``i``'s cell: ``o = (1 - P_i, 0, P_i)`` over (-10, 0, +10), ``sum o (ln o - ln C_r)``.
+
+    Logarithms take the model's floor (``ln max(o, LN_FLOOR_OUTCOME)``), as :func:`torchact.efe.efe` does.
+    The default policy is :meth:`RockSampleHeuristic.preferred` (its preferred set is the prior's row
+    maximum) or uniform, drawn with :func:`torchact.leaf.pick` like the generic walk. Offered only for
+    ``rollout="predicted"``, the exact evaluator (``ExactEFE`` itself) and this layout's heuristic or no prior;
+    anything else returns ``None`` (the generic walk). ``tests/test_rocksample_rollout.py`` holds it to the
+    generic walk to 1e-12 on all three models.
+    """
+
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy"):
+        from torchact.model import LN_FLOOR_OUTCOME
+
+        if backend not in ("numpy", "torch"):
+            raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        self.backend = backend
+
+        n, k = layout.n, layout.k
+        U, cells = 5 + k, n * n
+        P = cells + 1
+        self.layout, self.model, self.k, self.cells, self.eps = layout, model, k, cells, LN_FLOOR_OUTCOME
+        self.reader = RockSampleHeuristic(layout, len(model.sizes) > 1)        # marginals of either model
+        npos, _ = _joint_dynamics(layout, np.arange(P), np.zeros(P, dtype=np.int64))
+        npos[:, cells] = cells                                                  # the exit is absorbing
+        self.npos = torch.as_tensor(npos)                                       # [U, P]
+        lnC = [c.to(torch.float64) for c in model.lnC]
+        per_rock = len(model.modalities) == k + 2                               # position, k sensors, reward
+        sensor_of = [1 + i for i in range(k)] if per_rock else [1] * k
+        none_sum = sum(-lnC[m][NONE] for m in sorted(set(sensor_of)))
+        lnCs = torch.stack([lnC[m] for m in sensor_of])                         # [k, 3]
+        lnCr = lnC[-1]                                                          # the reward modality's
+        outcome = torch.as_tensor(np.searchsorted(np.array(REWARD_VALUES), cell_rewards(layout)[:, :, 0]))
+        self.rock_at = torch.as_tensor(rock_here(layout, np.arange(P)))         # [P], -1: none
+        # the constant part of G1 per (action, cell): position + sensors' "none" + the reward outcome
+        G0 = -lnC[0][self.npos] + none_sum - lnCr[outcome]                      # [U, P]
+        G0[5:, :cells] -= -lnCs[:, NONE].unsqueeze(1)                           # check-i from a cell: rock i varies
+        G0[SAMPLE, self.rock_at >= 0] += lnCr[outcome[SAMPLE, self.rock_at >= 0]]  # sample on a rock: varies
+        self.G0 = G0
+        self.lnCs, self.lnCr = lnCs, lnCr
+        acc = (1 + torch.as_tensor(efficiency(layout), dtype=torch.float64)) / 2  # [cells, k]
+        self.acc = acc
+        self.H = -(acc * safe_log(acc, self.eps) + (1 - acc) * safe_log(1 - acc, self.eps))  # eq. (9): H(a)
+        self.np = {name: getattr(self, name).numpy() for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H")}
+
+    def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
+        if rollout != "predicted" or type(evaluator) is not ExactEFE:
+            return None
+        if prior is not None and not (isinstance(prior, RockSampleHeuristic) and prior.layout == self.layout):
+            return None
+        pos, pg = self.reader.marginals(belief)
+        pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
+        if self.backend == "numpy":
+            return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy())
+        return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
+
+
+class _RockWalkNumpy:
+    """:class:`_RockWalk` in numpy (the default backend): the same steps, a microsecond per operation on these
+    small arrays where a torch call costs several; the random numbers are still the generator's."""
+
+    def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
+                 pg: np.ndarray):
+        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+
+    def select(self, keep: torch.Tensor) -> "_RockWalkNumpy":
+        keep = keep.numpy()
+        self.pos, self.pg = self.pos[keep], self.pg[keep]
+        return self
+
+    def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        from torchact.leaf import pick
+
+        t, T, pos, pg = self.t, self.t.np, self.pos, self.pg
+        n = pos.shape[0]
+        pref = None if self.prior is None else torch.from_numpy(self.prior.preferred_numpy(pos, pg))
+        a = pick(pref, n, 5 + t.k, generator).numpy()
+        g = T["G0"][a, pos]
+        inside = pos < t.cells
+        i = np.maximum(a - 5, 0)
+        c = np.flatnonzero((a >= 5) & inside)
+        if c.size:                                                              # eq. (8)-(9): risk + H(a)
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            acc = T["acc"][cp, ci]
+            og = P * acc + (1 - P) * (1 - acc)
+            ob = P * (1 - acc) + (1 - P) * acc
+            lnCs = T["lnCs"][ci]
+            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
+                     + T["H"][cp, ci])
+        r = T["rock_at"][pos]
+        s = np.flatnonzero((a == SAMPLE) & (r >= 0))
+        if s.size:                                                              # eq. (8): the reward's risk
+            ri = r[s]
+            P = pg[s, ri]
+            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - T["lnCr"][0]) + P * (safe_log(P, t.eps) - T["lnCr"][2]))
+            pg[s, ri] = 0.0                                                     # a sampled rock turns bad
+        self.pos = T["npos"][a, pos]
+        return torch.from_numpy(g)
+
+
+class _RockWalk:
+    """One batch of fused rollouts (:class:`RockSampleRollout`): cells ``[n]``, marginals ``[n, k]``."""
+
+    def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: torch.Tensor,
+                 pg: torch.Tensor):
+        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+
+    def select(self, keep: torch.Tensor) -> "_RockWalk":
+        self.pos, self.pg = self.pos[keep], self.pg[keep]
+        return self
+
+    def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        from torchact.leaf import pick
+
+        t, pos, pg = self.t, self.pos, self.pg
+        n = pos.shape[0]
+        pref = None if self.prior is None else self.prior.preferred(pos, pg)
+        a = pick(pref, n, 5 + t.k, generator)
+        g = t.G0[a, pos]
+        inside = pos < t.cells
+        i = (a - 5).clamp_min(0)
+        check = (a >= 5) & inside
+        if bool(check.any()):                                                   # eq. (8)-(9): risk + H(a)
+            c = check.nonzero().flatten()
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            acc = t.acc[cp, ci]
+            og = P * acc + (1 - P) * (1 - acc)
+            ob = P * (1 - acc) + (1 - P) * acc
+            lnCs = t.lnCs[ci]
+            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
+                     + t.H[cp, ci])
+        r = t.rock_at[pos]
+        samp = (a == SAMPLE) & (r >= 0)
+        if bool(samp.any()):                                                    # eq. (8): the reward's risk
+            s = samp.nonzero().flatten()
+            ri = r[s]
+            P = pg[s, ri]
+            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - t.lnCr[0]) + P * (safe_log(P, t.eps) - t.lnCr[2]))
+            pg[s, ri] = 0.0                                                     # a sampled rock turns bad
+        self.pos = t.npos[a, pos]
+        return g
 
 
 # --------------------------------------------------------------------------------------------------
@@ -938,13 +1143,16 @@ def _check_factored(n: int, k: int) -> None:
     Option("preferences", str, "paper", "reward modality: the appendix's A^3 (paper) or the environment's "
            "rewards -10/0/+10 with C = c * r and the exit going on with reward 0 (task; docs/rocksample.md)",
            PREFERENCES),
+    Option("fused_rollout", bool, True, "--preferences task: the sophisticated search's rollout leaf stepped on the "
+           "cell and the rock marginals (the same values as walking the belief, several times cheaper; "
+           "--no-fused-rollout walks the belief)"),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
            "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
-                    joint_tables: bool = False) -> Problem:
+                    joint_tables: bool = False, fused_rollout: bool = True) -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -970,6 +1178,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         m = build_per_rock(lay, c, joint=joint_tables, preferences=preferences)
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
+    if preferences == "task" and fused_rollout and not joint_tables:   # the rollout leaf on (cell, marginals)
+        m.rollout_walker = RockSampleRollout(lay, m)
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,

@@ -23,6 +23,15 @@ charges whenever every action has the same ``G1`` there (RockSample's exit, the 
 Batched: one call per iteration over every new leaf, ``L`` steps of one ``propagate``, one evaluator call,
 one prior call and (sampled) one ``outcome_branches`` over all rows; no per-node Python object. Seeded:
 the action choices and the outcome draws come from the search's generator.
+
+**A fused walk** (issue 22): a model may carry ``model.rollout_walker``, a callable
+``(belief, prior, evaluator, rollout) -> walker or None`` that a problem sets when it can step the default
+policy and ``G1`` on a smaller state than the belief (RockSample: the rover's cell and the rock marginals,
+:class:`problems.rocksample.RockSampleRollout`). A walker has ``step(depth, generator) -> G1 [n]`` (draw the
+default policy's action with :func:`pick`, evaluate, advance) and ``select(keep) -> walker``; it must give
+this module's generic walk's values (a test holds them to 1e-12) and draw the same random numbers, so a
+seeded search takes the same decisions either way. ``None`` (another evaluator, prior or ``rollout``) keeps
+the generic walk.
 """
 from __future__ import annotations
 
@@ -36,22 +45,55 @@ from .model import Belief, GenerativeModel
 from .search_base import checked_prior, checked_values
 from .types import Evaluator, HeuristicPrior
 
-__all__ = ["ROLLOUTS", "rollout_values", "default_actions"]
+__all__ = ["ROLLOUTS", "rollout_values", "default_actions", "pick"]
 
 #: the beliefs a rollout walks (``SearchConfig.rollout``)
 ROLLOUTS = ("predicted", "sampled")
+
+
+def pick(preferred: Optional[torch.Tensor], n: int, U: int, generator: torch.Generator) -> torch.Tensor:
+    """One action per row ``[n]``, uniformly among the row's ``preferred`` ones (bool ``[n, U]``; ``None``:
+    all): one ``torch.rand(n, U)`` draw from ``generator`` (the draw every walk makes per step)."""
+    u = torch.rand(n, U, generator=generator, dtype=torch.float64)
+    if preferred is not None:
+        u = torch.where(preferred, u, torch.full_like(u, -1.0))
+    return u.argmax(1)
 
 
 def default_actions(model: GenerativeModel, belief: Belief, prior: Optional[HeuristicPrior],
                     generator: torch.Generator) -> torch.Tensor:
     """The default policy's action ``[n]``: uniformly among the prior's preferred actions (its row maximum),
     or among all actions without a prior."""
-    n, U = belief.batch, model.num_actions
-    u = torch.rand(n, U, generator=generator, dtype=torch.float64)
+    preferred = None
     if prior is not None:
         lp = checked_prior(prior, model, belief)
-        u = torch.where(lp >= lp.max(1, keepdim=True).values - 1e-12, u, torch.full_like(u, -1.0))
-    return u.argmax(1)
+        preferred = lp >= lp.max(1, keepdim=True).values - 1e-12
+    return pick(preferred, belief.batch, model.num_actions, generator)
+
+
+class _BeliefWalk:
+    """The generic walk: the default policy on the belief itself (module docstring)."""
+
+    def __init__(self, model: GenerativeModel, evaluator: Evaluator, prior: Optional[HeuristicPrior], belief: Belief,
+                 rollout: str, threshold: float):
+        self.model, self.evaluator, self.prior, self.b = model, evaluator, prior, belief
+        self.rollout, self.threshold = rollout, threshold
+
+    def select(self, keep: torch.Tensor) -> "_BeliefWalk":
+        self.b = self.b.select(keep)
+        return self
+
+    def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        model, b = self.model, self.b
+        a = default_actions(model, b, self.prior, generator)
+        x = propagate(model, b, a)
+        g = checked_values(self.evaluator, self.evaluator(model, b, a, x, depth + 1), b.batch)
+        if self.rollout == "predicted":
+            self.b = x
+        else:
+            ob = outcome_branches(model, x, a, self.threshold)
+            self.b = ob.posterior.select(_sample_outcomes(ob.prob, ob.row, ob.count, generator))
+        return g
 
 
 def _sample_outcomes(prob: torch.Tensor, row: torch.Tensor, count: torch.Tensor, generator: torch.Generator
@@ -69,9 +111,11 @@ def _sample_outcomes(prob: torch.Tensor, row: torch.Tensor, count: torch.Tensor,
 
 def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional[HeuristicPrior], belief: Belief,
                    depth: torch.Tensor, *, dmax: int, delta: float, rollout_depth: Optional[int], rollout: str,
-                   generator: torch.Generator, threshold: float = 1e-3) -> tuple[torch.Tensor, int]:
+                   generator: torch.Generator, threshold: float = 1e-3, fused: bool = True
+                   ) -> tuple[torch.Tensor, int]:
     """The rollout value ``V(b)`` ``[n]`` of each leaf belief (module docstring) at depth ``depth`` ``[n]``,
-    and the number of one-step evaluations it took."""
+    and the number of one-step evaluations it took. ``fused``: use the model's ``rollout_walker`` where it
+    offers one (module docstring); ``False`` always walks the belief."""
     if rollout not in ROLLOUTS:
         raise ValueError(f"rollout must be one of {ROLLOUTS}, got {rollout!r}")
     n = belief.batch
@@ -80,26 +124,23 @@ def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional
     value = torch.zeros(n, dtype=torch.float64)
     last = torch.zeros(n, dtype=torch.float64)
     rows = torch.arange(n)
-    b, d = belief, depth
+    hook = getattr(model, "rollout_walker", None) if fused and n else None
+    walk = hook(belief, prior, evaluator, rollout) if hook is not None else None
+    if walk is None:
+        walk = _BeliefWalk(model, evaluator, prior, belief, rollout, threshold)
+    d = depth
     evaluations = 0
     for j in range(int(L.max()) if n else 0):
         live = L[rows] > j
         if not bool(live.all()):                                          # rows whose rollout has ended
             keep = live.nonzero().flatten()
-            rows, b, d = rows[keep], b.select(keep), d[keep]
+            rows, walk, d = rows[keep], walk.select(keep), d[keep]
         if not rows.numel():
             break
-        a = default_actions(model, b, prior, generator)
-        x = propagate(model, b, a)
-        g = checked_values(evaluator, evaluator(model, b, a, x, d + 1), rows.numel())
+        g = walk.step(d, generator)
         evaluations += rows.numel()
         value[rows] += delta ** j * g
         last[rows] = g
-        if rollout == "predicted":
-            b = x
-        else:
-            ob = outcome_branches(model, x, a, threshold)
-            b = ob.posterior.select(_sample_outcomes(ob.prob, ob.row, ob.count, generator))
         d = d + 1
     # the steps left after the rollout: its last G1 for each (the tail weight sum_{i < left - L} delta^i)
     tail = left - L
