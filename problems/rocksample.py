@@ -887,10 +887,19 @@ class RockSampleRollout:
 
     Logarithms take the model's floor (``ln max(o, LN_FLOOR_OUTCOME)``), as :func:`torchact.efe.efe` does.
     The default policy is :meth:`RockSampleHeuristic.preferred` (its preferred set is the prior's row
-    maximum) or uniform, drawn with :func:`torchact.leaf.pick` like the generic walk. Offered only for
-    ``rollout="predicted"``, the exact evaluator (``ExactEFE`` itself) and this layout's heuristic or no prior;
-    anything else returns ``None`` (the generic walk). ``tests/test_rocksample_rollout.py`` holds it to the
-    generic walk to 1e-12 on all three models.
+    maximum) or uniform, drawn with :func:`torchact.leaf.pick` like the generic walk. Offered for the exact
+    evaluator (``ExactEFE`` itself) and this layout's heuristic or no prior; anything else returns ``None``
+    (the generic walk). ``tests/test_rocksample_rollout.py`` holds it to the generic walk to 1e-12 on the
+    factored models. On the unfactorised model the generic walk re-reads the marginals from the joint belief
+    at every step, and a rock no reading has touched comes out at ``1/2 ± 4e-16`` (measured over one search:
+    42 % above, 32 % exact, 26 % below), so the heuristic's "worth a visit" (``P >= 1/2``) flips at random
+    there; the fused walk keeps the exact ``1/2`` (the rock is worth a visit), as the factored models do: the
+    two walks then part on such rocks, and the fused one equals the generic walk on the factorised model
+    (test). docs/rocksample.md §8 measures what that changes.
+
+    ``rollout="sampled"`` (numpy backend): a check draws its reading from ``P(o | b, a)`` and the rock's
+    marginal becomes its posterior (eq. 5 on one marginal); not bit-identical to the generic sampled walk
+    (which draws among the outcome branches), tested against ``perceive`` instead.
     """
 
     def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy"):
@@ -928,14 +937,17 @@ class RockSampleRollout:
         self.np = {name: getattr(self, name).numpy() for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H")}
 
     def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
-        if rollout != "predicted" or type(evaluator) is not ExactEFE:
+        if rollout not in ("predicted", "sampled") or type(evaluator) is not ExactEFE:
+            return None
+        if rollout == "sampled" and self.backend != "numpy":
             return None
         if prior is not None and not (isinstance(prior, RockSampleHeuristic) and prior.layout == self.layout):
             return None
         pos, pg = self.reader.marginals(belief)
         pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
         if self.backend == "numpy":
-            return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy())
+            return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(),
+                                  sampled=rollout == "sampled")
         return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
 
 
@@ -944,8 +956,8 @@ class _RockWalkNumpy:
     small arrays where a torch call costs several; the random numbers are still the generator's."""
 
     def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
-                 pg: np.ndarray):
-        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+                 pg: np.ndarray, sampled: bool = False):
+        self.t, self.prior, self.pos, self.pg, self.sampled = tables, prior, pos, pg, sampled
 
     def select(self, keep: torch.Tensor) -> "_RockWalkNumpy":
         keep = keep.numpy()
@@ -972,6 +984,9 @@ class _RockWalkNumpy:
             lnCs = T["lnCs"][ci]
             g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
                      + T["H"][cp, ci])
+            if self.sampled:   # a reading drawn from P(o | b, a) and the rock's posterior (eq. 5, one marginal)
+                good = torch.rand(c.size, generator=generator, dtype=torch.float64).numpy() < og
+                pg[c, ci] = np.where(good, P * acc / np.maximum(og, 1e-300), P * (1 - acc) / np.maximum(ob, 1e-300))
         r = T["rock_at"][pos]
         s = np.flatnonzero((a == SAMPLE) & (r >= 0))
         if s.size:                                                              # eq. (8): the reward's risk

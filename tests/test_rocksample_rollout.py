@@ -67,15 +67,22 @@ def test_fused_equals_generic_unfactorised_uniform():
         assert abs(v1.item() - v2.item()) <= 1e-13 * abs(v2.item())
 
 
-def test_fused_one_step_g1_unfactorised_heuristic():
-    """With the heuristic on the unfactorised model the first step (read on the same marginals) agrees: a
-    one-step rollout equals the generic one to 1e-13 relative on every belief (longer walks may part where
-    the generic walk re-reads a marginal of 0.5 as 0.5 - 4e-16 after a move: docs/rocksample.md §8)."""
-    p = problems.make("rocksample", heuristic=True, preferences="task")
-    for b in _beliefs(p, 6, 9)[::3]:
-        (v1, _, r1), (v2, _, r2) = _both(p, b, torch.tensor([17]), None, p.prior)
-        assert torch.equal(r1, r2)
-        assert abs(v1.item() - v2.item()) <= 1e-13 * abs(v2.item())
+def test_fused_unfactorised_equals_generic_factorised():
+    """With the heuristic on the unfactorised model: the fused walk on the joint belief equals the generic
+    walk on the factorised model's belief with the same marginals (the exact reference: there a rock at 1/2
+    stays at 1/2; the generic walk on the joint re-reads it as 1/2 +- 4e-16, see RockSampleRollout)."""
+    pu = problems.make("rocksample", heuristic=True, preferences="task")
+    pf = problems.make("rocksample", model="factorised", heuristic=True, preferences="task")
+    for b in _beliefs(pu, 6, 9)[::3]:
+        pos, pg = pu.prior.marginals(b)
+        bf = pf.model.belief_from_dense([torch.nn.functional.one_hot(pos, 50).to(torch.float64)]
+                                        + [torch.stack([1 - pg[:, i], pg[:, i]], 1) for i in range(8)])
+        vs = []
+        for p, bb, fused in ((pu, b, True), (pf, bf, False)):
+            g = torch.Generator().manual_seed(11)
+            vs.append(rollout_values(p.model, ExactEFE(), p.prior, bb, torch.tensor([1]), dmax=18, delta=0.95,
+                                     rollout_depth=None, rollout="predicted", generator=g, fused=fused)[0].item())
+        assert abs(vs[0] - vs[1]) <= 1e-10 * abs(vs[1])
 
 
 def test_preferred_numpy_equals_torch():
@@ -97,26 +104,63 @@ def test_fused_stands_aside():
     b = p.model.initial_belief()
     hook = p.model.rollout_walker
     assert hook(b, p.prior, ExactEFE(), "predicted") is not None
-    assert hook(b, p.prior, ExactEFE(), "sampled") is None                   # sampled readings: the generic walk
+    assert hook(b, p.prior, ExactEFE(), "sampled") is not None               # numpy: sampled readings too
+    p.model.rollout_walker.backend = "torch"
+    assert hook(b, p.prior, ExactEFE(), "sampled") is None                   # torch: the generic walk
+    p.model.rollout_walker.backend = "numpy"
 
     class Other(ExactEFE):
         pass
     assert hook(b, p.prior, Other(), "predicted") is None                    # another evaluator
     assert hook(b, lambda m, bb: torch.zeros(bb.batch, m.num_actions), ExactEFE(), "predicted") is None
-    assert not hasattr(problems.make("rocksample", preferences="paper").model, "rollout_walker")
-    assert not hasattr(problems.make("rocksample", preferences="task", fused_rollout=False).model, "rollout_walker")
-    assert not hasattr(problems.make("rocksample", model="factorised", preferences="task", joint_tables=True).model,
+    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", preferences="paper").model, "rollout_walker")
+    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", preferences="task", fused_rollout=False).model,
+                       "rollout_walker")
+    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", model="factorised", preferences="task",
+                                     joint_tables=True).model,
                        "rollout_walker")
 
 
 def test_fused_search_same_decision():
-    """A seeded sophisticated search takes the same root q with the fused walk as with the generic one."""
+    """A seeded sophisticated search on the factorised model takes the same root q with the numpy and the torch
+    fused walks and with ``--no-fused-rollout`` (the generic walk)."""
     from torchact.search import SearchConfig, search
     qs = []
-    for fused in (True, False):
-        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", fused_rollout=fused)
-        cfg = SearchConfig(**{**{k: v for k, v in p.defaults.items()}, "search": "sophisticated", "simulations": 40})
+    for backend in ("numpy", "torch", None):
+        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task",
+                          fused_rollout=backend is not None)
+        if backend is not None:
+            p.model.rollout_walker.backend = backend
+        cfg = SearchConfig(**{**p.defaults, "search": "sophisticated", "simulations": 40})
         r = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(2),
                    prior=p.prior)
         qs.append(r.q)
     assert (qs[0] - qs[1]).abs().max().item() < 1e-10
+    assert (qs[0] - qs[2]).abs().max().item() < 1e-10
+    assert qs[0].std().item() > 0.1
+
+
+def test_fused_sampled_reading_is_the_posterior():
+    """``rollout="sampled"`` on the fused walk: a check draws its reading with probability P(o | b, a) and the
+    rock's marginal becomes perceive's posterior after that reading (eq. 5)."""
+    p = problems.make("rocksample", model="factorised", heuristic=False, preferences="task")
+    b0 = p.model.initial_belief()
+    n = 4000
+    walk = p.model.rollout_walker(b0.select(torch.zeros(n, dtype=torch.long)), None, ExactEFE(), "sampled")
+    g = torch.Generator().manual_seed(5)
+    pg_before = walk.pg.copy()
+    walk.step(torch.zeros(n, dtype=torch.long), g)
+    a = torch.rand(n, 13, generator=torch.Generator().manual_seed(5), dtype=torch.float64).argmax(1).numpy()   # pick's draw
+    i = 3                                                                     # check-3 from the start cell
+    rows = np.flatnonzero(a == 5 + i)
+    assert rows.size > 200
+    post = walk.pg[rows, i]
+    want = {}
+    for o in (1, 2):                                                          # good, bad
+        q = perceive(p.model, b0, 5 + i, [21, o, None])
+        want[o] = float(q.dense(p.model.sizes)[1 + i][0, 1])
+    assert np.all(np.isclose(post, want[1], rtol=0, atol=1e-12) | np.isclose(post, want[2], rtol=0, atol=1e-12))
+    frac_good = np.mean(np.isclose(post, want[1], rtol=0, atol=1e-12))
+    assert abs(frac_good - 0.5) < 4 * np.sqrt(0.25 / rows.size)               # P(good) = 1/2 at P = 1/2
+    others = np.setdiff1d(np.arange(8), [i])
+    assert np.array_equal(walk.pg[rows][:, others], pg_before[rows][:, others])
