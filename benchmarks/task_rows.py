@@ -4,6 +4,7 @@ its default, 100 episodes on seeds 0-99, one thread (docs/rocksample.md, "Task p
     python -m benchmarks.task_rows rows                       # the three rows at --seconds 0.25 (idle machine)
     python -m benchmarks.task_rows rows --rows rs78 --sims 300 --episodes 20 --tag s300   # at equal simulations
     python -m benchmarks.task_rows rows --rows rs78 --episodes 10 -- --leaf horizon       # extra runner flags
+    python -m benchmarks.task_rows rows --rows rs78 --tag generic -- --no-fused-rollout   # the generic rollout walk
     python -m benchmarks.task_rows speed --rounds 3            # simulations per 0.25 s of each leaf design
     python -m benchmarks.task_rows speed --designs rollout-predicted-horizon,rollout-predicted-horizon-fused-torch,rollout-predicted-horizon-generic \
         --rounds 5 --tag fused                                 # the fused rollout against walking the belief
