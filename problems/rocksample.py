@@ -359,6 +359,7 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
 
 #: The agent's preferences over the reward modality (``preferences=``; docs/rocksample.md).
 PREFERENCES = ("paper", "task")
+ROLLOUT_CHECKS = ("predicted", "split", "expected")   # an on-cell check in the fused rollout (RockSampleRollout)
 
 
 def _utilities(c: float) -> np.ndarray:
@@ -902,12 +903,14 @@ class RockSampleRollout:
     (which draws among the outcome branches), tested against ``perceive`` instead.
     """
 
-    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy"):
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy", checks: str = "split"):
         from torchact.model import LN_FLOOR_OUTCOME
 
         if backend not in ("numpy", "torch"):
             raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
-        self.backend = backend
+        if checks not in ROLLOUT_CHECKS:
+            raise ValueError(f"rollout checks must be one of {ROLLOUT_CHECKS}, got {checks!r}")
+        self.backend, self.checks = backend, checks
 
         n, k = layout.n, layout.k
         U, cells = 5 + k, n * n
@@ -934,7 +937,9 @@ class RockSampleRollout:
         acc = (1 + torch.as_tensor(efficiency(layout), dtype=torch.float64)) / 2  # [cells, k]
         self.acc = acc
         self.H = -(acc * safe_log(acc, self.eps) + (1 - acc) * safe_log(1 - acc, self.eps))  # eq. (9): H(a)
-        self.np = {name: getattr(self, name).numpy() for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H")}
+        self.rock_cell = torch.as_tensor(np.asarray(layout.rocks)[:, 1] * n + np.asarray(layout.rocks)[:, 0])
+        self.np = {name: getattr(self, name).numpy()
+                   for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H", "rock_cell")}
 
     def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
         if rollout not in ("predicted", "sampled") or type(evaluator) is not ExactEFE:
@@ -945,23 +950,49 @@ class RockSampleRollout:
             return None
         pos, pg = self.reader.marginals(belief)
         pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
+        resolve = self.checks if rollout == "predicted" else "predicted"
         if self.backend == "numpy":
             return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(),
-                                  sampled=rollout == "sampled")
+                                  sampled=rollout == "sampled", resolve=resolve)
+        if resolve != "predicted":
+            raise ValueError(f"rollout checks {resolve!r} need the numpy backend")
         return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
 
 
 class _RockWalkNumpy:
     """:class:`_RockWalk` in numpy (the default backend): the same steps, a microsecond per operation on these
-    small arrays where a torch call costs several; the random numbers are still the generator's."""
+    small arrays where a torch call costs several; the random numbers are still the generator's.
+
+    ``resolve`` (``--rollout-checks``, docs/rocksample.md §8) says what a check of an undecided rock on its own
+    cell does; there the reading is exact (efficiency 1 at distance 0), so the posterior is 1 with probability
+    ``P`` and 0 with ``1 - P`` (eq. 5 on one marginal):
+
+    * ``predicted``: nothing (the predicted belief keeps ``P``; the heuristic then checks to the horizon);
+    * ``split``: the row splits into the two readings' rows, weighted ``P`` (``P_i = 1``: the heuristic samples
+      it next) and ``1 - P`` (``P_i = 0``: it walks on); a leaf's value is the weighted sum over its rows, the
+      expected value of the default policy over the on-cell readings;
+    * ``expected``: one row; the next step is charged the expected reward of sampling on a good reading,
+      ``P (-ln C_r[+10] + ln C_r[0])`` on top of its own G1, and the rock is done (``P_i = 0``): ``split``
+      without the good reading's one-step delay of the rest of the walk.
+
+    Checks from a distance stay predicted in every mode (their readings are noisy; the heuristic walks on).
+    """
 
     def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
-                 pg: np.ndarray, sampled: bool = False):
+                 pg: np.ndarray, sampled: bool = False, resolve: str = "predicted"):
         self.t, self.prior, self.pos, self.pg, self.sampled = tables, prior, pos, pg, sampled
+        self.resolve = resolve
+        n = pos.shape[0]
+        self.w, self.owner, self.leaves = np.ones(n), np.arange(n), n                    # rows of each leaf
+        self.pending = np.zeros(n)                                                       # "expected": next step's credit
 
     def select(self, keep: torch.Tensor) -> "_RockWalkNumpy":
         keep = keep.numpy()
-        self.pos, self.pg = self.pos[keep], self.pg[keep]
+        index = np.full(self.leaves, -1)
+        index[keep] = np.arange(keep.size)
+        rows = np.flatnonzero(index[self.owner] >= 0)
+        self.pos, self.pg, self.w, self.pending = self.pos[rows], self.pg[rows], self.w[rows], self.pending[rows]
+        self.owner, self.leaves = index[self.owner[rows]], keep.size
         return self
 
     def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -994,8 +1025,33 @@ class _RockWalkNumpy:
             P = pg[s, ri]
             g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - T["lnCr"][0]) + P * (safe_log(P, t.eps) - T["lnCr"][2]))
             pg[s, ri] = 0.0                                                     # a sampled rock turns bad
+        g += self.pending
+        self.pending = np.zeros(n)
+        out, owner = g * self.w, self.owner
         self.pos = T["npos"][a, pos]
-        return torch.from_numpy(g)
+        if c.size and self.resolve != "predicted":                              # an exact reading on the rock's cell
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            h = np.flatnonzero((cp == T["rock_cell"][ci]) & (P > 0) & (P < 1))
+            if h.size:
+                rows, rock, P = c[h], ci[h], P[h]
+                if self.resolve == "expected":                                  # eq. (8): a good sample's risk, expected
+                    self.pending[rows] = P * (T["lnCr"][1] - T["lnCr"][2])
+                    pg[rows, rock] = 0.0
+                else:                                                           # split: the good reading's rows appended
+                    good = pg[rows].copy()
+                    good[np.arange(rows.size), rock] = 1.0
+                    pg[rows, rock] = 0.0
+                    wg = self.w[rows] * P
+                    self.w[rows] *= 1 - P
+                    self.pos = np.concatenate([self.pos, self.pos[rows]])
+                    self.pg = np.concatenate([pg, good])
+                    self.w = np.concatenate([self.w, wg])
+                    self.owner = np.concatenate([self.owner, self.owner[rows]])
+                    self.pending = np.zeros(self.pos.shape[0])
+        if n == self.leaves:                                                    # one row per leaf, in order
+            return torch.from_numpy(out)
+        return torch.from_numpy(np.bincount(owner, weights=out, minlength=self.leaves))
 
 
 class _RockWalk:
@@ -1161,13 +1217,16 @@ def _check_factored(n: int, k: int) -> None:
     Option("fused_rollout", bool, True, "--preferences task: the sophisticated search's rollout leaf stepped on the "
            "cell and the rock marginals (the same values as walking the belief, several times cheaper; "
            "--no-fused-rollout walks the belief)"),
+    Option("rollout_checks", str, "split", "--preferences task, fused rollout: an undecided rock's check on its cell "
+           "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
+           "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
            "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
-                    joint_tables: bool = False, fused_rollout: bool = True) -> Problem:
+                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "split") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -1185,6 +1244,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         raise ValueError(f"layout must be 'standard' or 'random', got {layout!r}")
     if preferences not in PREFERENCES:
         raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    if rollout_checks not in ROLLOUT_CHECKS:
+        raise ValueError(f"rollout_checks must be one of {ROLLOUT_CHECKS}, got {rollout_checks!r}")
     if model == "unfactorised":
         m = build_unfactorised(lay, c, preferences=preferences)
     elif model == "factorised":
@@ -1194,7 +1255,7 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
     if preferences == "task" and fused_rollout and not joint_tables:   # the rollout leaf on (cell, marginals)
-        m.rollout_walker = RockSampleRollout(lay, m)
+        m.rollout_walker = RockSampleRollout(lay, m, checks=rollout_checks)
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
