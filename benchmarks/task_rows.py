@@ -45,7 +45,14 @@ DESIGNS = {
     "rollout-predicted-d4": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 4},
     "rollout-predicted-horizon": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None},
     "rollout-predicted-horizon-fused-torch": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
-                                              "fused": "torch"},
+                                              "fused": "torch", "checks": "predicted"},
+    # the fused walk's on-cell checks (--rollout-checks; the plain design above takes the problem's default)
+    "rollout-predicted-horizon-checks-predicted": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                                   "checks": "predicted"},
+    "rollout-predicted-horizon-checks-split": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                               "checks": "split"},
+    "rollout-predicted-horizon-checks-expected": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                                  "checks": "expected"},
     "rollout-predicted-horizon-generic": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
                                           "fused": False},
     "rollout-sampled-d4": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": 4},
@@ -82,6 +89,7 @@ def speed(a) -> None:
     torch.set_num_threads(1)
     p = problems.make("rocksample", n=a.n, k=a.k, heuristic=not a.no_heuristic, preferences="task")
     walker = p.model.rollout_walker                    # the fused rollout (problems.rocksample.RockSampleRollout)
+    checks = walker.checks
     base = {k: v for k, v in p.defaults.items() if k != "simulations"}
     designs = {d: kw for d, kw in DESIGNS.items() if not a.designs or d in a.designs.split(",")}
     sims = {d: [] for d in designs}
@@ -92,13 +100,14 @@ def speed(a) -> None:
             fused = kw.pop("fused", "numpy")               # the fused walk's backend, or False: the generic walk
             p.model.rollout_walker = walker if fused else None
             if fused:
-                walker.backend = fused
+                walker.backend, walker.checks = fused, kw.pop("checks", checks)
+            kw.pop("checks", None)
             cfg = SearchConfig(**{**base, **kw, "search": "sophisticated", "simulations": None, "seconds": a.seconds})
             res = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(r),
                          prior=p.prior)
             sims[d].append(res.stats.simulations)
         loads.append(open("/proc/loadavg").read().split()[0])
-    p.model.rollout_walker, walker.backend = walker, "numpy"
+    p.model.rollout_walker, walker.backend, walker.checks = walker, "numpy", checks
     out = {"problem": f"rocksample({a.n},{a.k})" + (" no heuristic" if a.no_heuristic else ""),
            "seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}

@@ -898,12 +898,17 @@ class RockSampleRollout:
     two walks then part on such rocks, and the fused one equals the generic walk on the factorised model
     (test). docs/rocksample.md §8 measures what that changes.
 
+    ``checks`` (``--rollout-checks``, numpy backend): what an undecided rock's check on its own cell (an exact
+    reading) does in the predicted walk: ``predicted`` (the default) nothing, ``split`` the two readings' rows,
+    ``expected`` one row charged the expected good sample (:class:`_RockWalkNumpy`; docs/rocksample.md §8
+    measures them: neither beats ``predicted`` at 150 or 220 simulations).
+
     ``rollout="sampled"`` (numpy backend): a check draws its reading from ``P(o | b, a)`` and the rock's
     marginal becomes its posterior (eq. 5 on one marginal); not bit-identical to the generic sampled walk
     (which draws among the outcome branches), tested against ``perceive`` instead.
     """
 
-    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy", checks: str = "split"):
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy", checks: str = "predicted"):
         from torchact.model import LN_FLOOR_OUTCOME
 
         if backend not in ("numpy", "torch"):
@@ -1217,7 +1222,7 @@ def _check_factored(n: int, k: int) -> None:
     Option("fused_rollout", bool, True, "--preferences task: the sophisticated search's rollout leaf stepped on the "
            "cell and the rock marginals (the same values as walking the belief, several times cheaper; "
            "--no-fused-rollout walks the belief)"),
-    Option("rollout_checks", str, "split", "--preferences task, fused rollout: an undecided rock's check on its cell "
+    Option("rollout_checks", str, "predicted", "--preferences task, fused rollout: an undecided rock's check on its cell "
            "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
            "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
@@ -1226,7 +1231,7 @@ def _check_factored(n: int, k: int) -> None:
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
-                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "split") -> Problem:
+                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
