@@ -68,7 +68,7 @@ import numpy as np
 import torch
 
 from torchact.evaluators import ExactEFE, register_evaluator
-from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition
+from torchact.model import Belief, Factor, GatedLikelihood, GenerativeModel, Modality, Transition, safe_log
 from torchact.reward import RewardModel
 from torchact.types import StepResult
 
@@ -359,6 +359,7 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
 
 #: The agent's preferences over the reward modality (``preferences=``; docs/rocksample.md).
 PREFERENCES = ("paper", "task")
+ROLLOUT_CHECKS = ("predicted", "split", "expected")   # an on-cell check in the fused rollout (RockSampleRollout)
 
 
 def _utilities(c: float) -> np.ndarray:
@@ -758,14 +759,54 @@ class RockSampleHeuristic:
 
     def __call__(self, model: GenerativeModel, belief: Belief) -> torch.Tensor:
         pos, pg = self.marginals(belief)
-        pref = self._paper(pos, pg) if self.rule == "paper" else self._legacy(pos, pg)
-        n, k = self.layout.n, self.layout.k
-        B, U = pos.shape[0], 5 + k
-        pref[:, EAST] |= ~pref.any(1)
-        pref[pos >= n * n] = True                                              # the exit: no preference
+        pref = self.preferred(pos, pg)
+        B, U = pref.shape
         lp = torch.where(pref, torch.zeros(B, U, dtype=torch.float64),
                          torch.full((B, U), -self.strength, dtype=torch.float64))
         return torch.log_softmax(lp, 1)
+
+    def preferred(self, pos: torch.Tensor, pg: torch.Tensor) -> torch.Tensor:
+        """The preferred actions ``[B, U]`` (bool) at cell ``pos [B]`` with ``P(rock i good) = pg [B, k]``:
+        the rule's, ``east`` where it prefers nothing, every action at the exit."""
+        pref = self._paper(pos, pg) if self.rule == "paper" else self._legacy(pos, pg)
+        pref[:, EAST] |= ~pref.any(1)
+        pref[pos >= self.layout.n ** 2] = True                                 # the exit: no preference
+        return pref
+
+    def preferred_numpy(self, pos: np.ndarray, pg: np.ndarray) -> np.ndarray:
+        """:meth:`preferred` on numpy arrays (the fused rollout's; the same rule, a test holds them equal):
+        ``pos [B]`` int, ``pg [B, k]`` float64 -> ``[B, U]`` bool."""
+        if self.rule != "paper":
+            return self.preferred(torch.as_tensor(pos), torch.as_tensor(pg)).numpy()
+        if getattr(self, "_np", None) is None:
+            self._np = (self.rx.numpy(), self.ry.numpy(), self.rock_cell.numpy(), self.accuracy.numpy())
+        rx, ry, rock_cell, accuracy = self._np
+        n, k = self.layout.n, self.layout.k
+        B, tol = pos.shape[0], self.tol
+        acc = accuracy[np.minimum(pos, n * n)]
+        pref = np.zeros((B, 5 + k), dtype=bool)
+        check = np.minimum(pg, 1 - pg) > (1 - acc) + tol
+        worth = (pg >= 0.5) & (pg > tol)
+        here = pos[:, None] == rock_cell[None, :]
+        pref[:, 5:] = check
+        x, y = pos % n, pos // n                                              # _approach
+        dx, dy = rx[None, :] - x[:, None], ry[None, :] - y[:, None]
+        dist = np.where(worth, np.abs(dx) + np.abs(dy), 1 << 30)
+        target = worth & (dist == dist.min(1, keepdims=True))
+        pref[:, NORTH] |= (target & (dy > 0)).any(1)
+        pref[:, SOUTH] |= (target & (dy < 0)).any(1)
+        pref[:, EAST] |= (target & (dx > 0)).any(1)
+        pref[:, WEST] |= (target & (dx < 0)).any(1)
+        pref[:, EAST] |= ~worth.any(1)
+        on_unknown = (here & check).any(1)
+        pref[on_unknown] = False
+        pref[:, 5:] |= here & check & on_unknown[:, None]
+        sample_now = (here & (pg >= 1 - tol)).any(1)
+        pref[sample_now] = False
+        pref[sample_now, SAMPLE] = True
+        pref[:, EAST] |= ~pref.any(1)                                         # preferred()'s fix-ups
+        pref[pos >= n * n] = True
+        return pref
 
     def _approach(self, pref: torch.Tensor, pos: torch.Tensor, target_set: torch.Tensor) -> None:
         """Prefer the moves towards the nearest rock of ``target_set`` ``[B, k]`` (Manhattan; ties keep all)."""
@@ -820,6 +861,246 @@ class RockSampleHeuristic:
         if self.rule == "paper":
             return f"RockSampleHeuristic(rule='paper', strength={self.strength}, tol={self.tol})"
         return f"RockSampleHeuristic(rule='legacy', strength={self.strength}, lo={self.lo}, hi={self.hi})"
+
+
+# --------------------------------------------------------------------------------------------------
+# The fused rollout of the task preferences (issue 22): the default policy on (cell, rock marginals)
+# --------------------------------------------------------------------------------------------------
+class RockSampleRollout:
+    """``model.rollout_walker`` of the task preferences (:mod:`torchact.leaf`, "a fused walk"): the rollout
+    on predicted beliefs stepped on the rover's cell ``[n]`` and the rock marginals ``P(rock i good) [n, k]``
+    instead of the belief, every step a few gathers on ``[n]`` / ``[n, k]`` tensors.
+
+    Why it is exact. On a predicted belief (no observation) the cell is known and moves by the position's
+    deterministic ``B``; a marginal changes only when its rock is sampled on its cell (it turns bad: ``P_i =
+    0``). ``G1`` (eq. 8-9) is linear in the belief through the outcome probabilities, which read one marginal
+    at most (the task reward on ``sample`` at rock ``i``'s cell reads rock ``i``; ``check-i`` reads rock
+    ``i``), so it is a closed form in ``(cell, P)`` for any belief of the unfactorised model too, not only a
+    product one:
+
+    * position (deterministic, no preference): ``-ln C_pos[cell']``, the cell after the action;
+    * sensor (on the state after the action): ``-ln C_s[none]`` summed over the sensor modalities, except
+      ``check-i`` from a cell: rock ``i``'s modality gives ``sum_o o (ln o - ln C_i[o])`` over
+      ``o = (P a + (1 - P)(1 - a), P (1 - a) + (1 - P) a)`` (good, bad), ``a = (1 + eta_i) / 2``, plus the
+      ambiguity ``H(a)`` (eq. 9);
+    * reward (pre-action, deterministic): ``-ln C_r[outcome(u, cell)]`` from :func:`cell_rewards`, except
+      ``sample`` on rock ``i``'s cell: ``o = (1 - P_i, 0, P_i)`` over (-10, 0, +10), ``sum o (ln o - ln C_r)``.
+
+    Logarithms take the model's floor (``ln max(o, LN_FLOOR_OUTCOME)``), as :func:`torchact.efe.efe` does.
+    The default policy is :meth:`RockSampleHeuristic.preferred` (its preferred set is the prior's row
+    maximum) or uniform, drawn with :func:`torchact.leaf.pick` like the generic walk. Offered for the exact
+    evaluator (``ExactEFE`` itself) and this layout's heuristic or no prior; anything else returns ``None``
+    (the generic walk). ``tests/test_rocksample_rollout.py`` holds it to the generic walk to 1e-12 on the
+    factored models. On the unfactorised model the generic walk re-reads the marginals from the joint belief
+    at every step, and a rock no reading has touched comes out at ``1/2 ± 4e-16`` (measured over one search:
+    42 % above, 32 % exact, 26 % below), so the heuristic's "worth a visit" (``P >= 1/2``) flips at random
+    there; the fused walk keeps the exact ``1/2`` (the rock is worth a visit), as the factored models do: the
+    two walks then part on such rocks, and the fused one equals the generic walk on the factorised model
+    (test). docs/rocksample.md §8 measures what that changes.
+
+    ``checks`` (``--rollout-checks``, numpy backend): what an undecided rock's check on its own cell (an exact
+    reading) does in the predicted walk: ``predicted`` (the default) nothing, ``split`` the two readings' rows,
+    ``expected`` one row charged the expected good sample (:class:`_RockWalkNumpy`; docs/rocksample.md §8
+    measures them: neither beats ``predicted`` at 150 or 220 simulations).
+
+    ``rollout="sampled"`` (numpy backend): a check draws its reading from ``P(o | b, a)`` and the rock's
+    marginal becomes its posterior (eq. 5 on one marginal); not bit-identical to the generic sampled walk
+    (which draws among the outcome branches), tested against ``perceive`` instead.
+    """
+
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy", checks: str = "predicted"):
+        from torchact.model import LN_FLOOR_OUTCOME
+
+        if backend not in ("numpy", "torch"):
+            raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        if checks not in ROLLOUT_CHECKS:
+            raise ValueError(f"rollout checks must be one of {ROLLOUT_CHECKS}, got {checks!r}")
+        self.backend, self.checks = backend, checks
+
+        n, k = layout.n, layout.k
+        U, cells = 5 + k, n * n
+        P = cells + 1
+        self.layout, self.model, self.k, self.cells, self.eps = layout, model, k, cells, LN_FLOOR_OUTCOME
+        self.reader = RockSampleHeuristic(layout, len(model.sizes) > 1)        # marginals of either model
+        npos, _ = _joint_dynamics(layout, np.arange(P), np.zeros(P, dtype=np.int64))
+        npos[:, cells] = cells                                                  # the exit is absorbing
+        self.npos = torch.as_tensor(npos)                                       # [U, P]
+        lnC = [c.to(torch.float64) for c in model.lnC]
+        per_rock = len(model.modalities) == k + 2                               # position, k sensors, reward
+        sensor_of = [1 + i for i in range(k)] if per_rock else [1] * k
+        none_sum = sum(-lnC[m][NONE] for m in sorted(set(sensor_of)))
+        lnCs = torch.stack([lnC[m] for m in sensor_of])                         # [k, 3]
+        lnCr = lnC[-1]                                                          # the reward modality's
+        outcome = torch.as_tensor(np.searchsorted(np.array(REWARD_VALUES), cell_rewards(layout)[:, :, 0]))
+        self.rock_at = torch.as_tensor(rock_here(layout, np.arange(P)))         # [P], -1: none
+        # the constant part of G1 per (action, cell): position + sensors' "none" + the reward outcome
+        G0 = -lnC[0][self.npos] + none_sum - lnCr[outcome]                      # [U, P]
+        G0[5:, :cells] -= -lnCs[:, NONE].unsqueeze(1)                           # check-i from a cell: rock i varies
+        G0[SAMPLE, self.rock_at >= 0] += lnCr[outcome[SAMPLE, self.rock_at >= 0]]  # sample on a rock: varies
+        self.G0 = G0
+        self.lnCs, self.lnCr = lnCs, lnCr
+        acc = (1 + torch.as_tensor(efficiency(layout), dtype=torch.float64)) / 2  # [cells, k]
+        self.acc = acc
+        self.H = -(acc * safe_log(acc, self.eps) + (1 - acc) * safe_log(1 - acc, self.eps))  # eq. (9): H(a)
+        self.rock_cell = torch.as_tensor(np.asarray(layout.rocks)[:, 1] * n + np.asarray(layout.rocks)[:, 0])
+        self.np = {name: getattr(self, name).numpy()
+                   for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H", "rock_cell")}
+
+    def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
+        if rollout not in ("predicted", "sampled") or type(evaluator) is not ExactEFE:
+            return None
+        if rollout == "sampled" and self.backend != "numpy":
+            return None
+        if prior is not None and not (isinstance(prior, RockSampleHeuristic) and prior.layout == self.layout):
+            return None
+        pos, pg = self.reader.marginals(belief)
+        pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
+        resolve = self.checks if rollout == "predicted" else "predicted"
+        if self.backend == "numpy":
+            return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(),
+                                  sampled=rollout == "sampled", resolve=resolve)
+        if resolve != "predicted":
+            raise ValueError(f"rollout checks {resolve!r} need the numpy backend")
+        return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
+
+
+class _RockWalkNumpy:
+    """:class:`_RockWalk` in numpy (the default backend): the same steps, a microsecond per operation on these
+    small arrays where a torch call costs several; the random numbers are still the generator's.
+
+    ``resolve`` (``--rollout-checks``, docs/rocksample.md §8) says what a check of an undecided rock on its own
+    cell does; there the reading is exact (efficiency 1 at distance 0), so the posterior is 1 with probability
+    ``P`` and 0 with ``1 - P`` (eq. 5 on one marginal):
+
+    * ``predicted``: nothing (the predicted belief keeps ``P``; the heuristic then checks to the horizon);
+    * ``split``: the row splits into the two readings' rows, weighted ``P`` (``P_i = 1``: the heuristic samples
+      it next) and ``1 - P`` (``P_i = 0``: it walks on); a leaf's value is the weighted sum over its rows, the
+      expected value of the default policy over the on-cell readings;
+    * ``expected``: one row; the next step is charged the expected reward of sampling on a good reading,
+      ``P (-ln C_r[+10] + ln C_r[0])`` on top of its own G1, and the rock is done (``P_i = 0``): ``split``
+      without the good reading's one-step delay of the rest of the walk.
+
+    Checks from a distance stay predicted in every mode (their readings are noisy; the heuristic walks on).
+    """
+
+    def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
+                 pg: np.ndarray, sampled: bool = False, resolve: str = "predicted"):
+        self.t, self.prior, self.pos, self.pg, self.sampled = tables, prior, pos, pg, sampled
+        self.resolve = resolve
+        n = pos.shape[0]
+        self.w, self.owner, self.leaves = np.ones(n), np.arange(n), n                    # rows of each leaf
+        self.pending = np.zeros(n)                                                       # "expected": next step's credit
+
+    def select(self, keep: torch.Tensor) -> "_RockWalkNumpy":
+        keep = keep.numpy()
+        index = np.full(self.leaves, -1)
+        index[keep] = np.arange(keep.size)
+        rows = np.flatnonzero(index[self.owner] >= 0)
+        self.pos, self.pg, self.w, self.pending = self.pos[rows], self.pg[rows], self.w[rows], self.pending[rows]
+        self.owner, self.leaves = index[self.owner[rows]], keep.size
+        return self
+
+    def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        from torchact.leaf import pick
+
+        t, T, pos, pg = self.t, self.t.np, self.pos, self.pg
+        n = pos.shape[0]
+        pref = None if self.prior is None else torch.from_numpy(self.prior.preferred_numpy(pos, pg))
+        a = pick(pref, n, 5 + t.k, generator).numpy()
+        g = T["G0"][a, pos]
+        inside = pos < t.cells
+        i = np.maximum(a - 5, 0)
+        c = np.flatnonzero((a >= 5) & inside)
+        if c.size:                                                              # eq. (8)-(9): risk + H(a)
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            acc = T["acc"][cp, ci]
+            og = P * acc + (1 - P) * (1 - acc)
+            ob = P * (1 - acc) + (1 - P) * acc
+            lnCs = T["lnCs"][ci]
+            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
+                     + T["H"][cp, ci])
+            if self.sampled:   # a reading drawn from P(o | b, a) and the rock's posterior (eq. 5, one marginal)
+                good = torch.rand(c.size, generator=generator, dtype=torch.float64).numpy() < og
+                pg[c, ci] = np.where(good, P * acc / np.maximum(og, 1e-300), P * (1 - acc) / np.maximum(ob, 1e-300))
+        r = T["rock_at"][pos]
+        s = np.flatnonzero((a == SAMPLE) & (r >= 0))
+        if s.size:                                                              # eq. (8): the reward's risk
+            ri = r[s]
+            P = pg[s, ri]
+            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - T["lnCr"][0]) + P * (safe_log(P, t.eps) - T["lnCr"][2]))
+            pg[s, ri] = 0.0                                                     # a sampled rock turns bad
+        g += self.pending
+        self.pending = np.zeros(n)
+        out, owner = g * self.w, self.owner
+        self.pos = T["npos"][a, pos]
+        if c.size and self.resolve != "predicted":                              # an exact reading on the rock's cell
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            h = np.flatnonzero((cp == T["rock_cell"][ci]) & (P > 0) & (P < 1))
+            if h.size:
+                rows, rock, P = c[h], ci[h], P[h]
+                if self.resolve == "expected":                                  # eq. (8): a good sample's risk, expected
+                    self.pending[rows] = P * (T["lnCr"][1] - T["lnCr"][2])
+                    pg[rows, rock] = 0.0
+                else:                                                           # split: the good reading's rows appended
+                    good = pg[rows].copy()
+                    good[np.arange(rows.size), rock] = 1.0
+                    pg[rows, rock] = 0.0
+                    wg = self.w[rows] * P
+                    self.w[rows] *= 1 - P
+                    self.pos = np.concatenate([self.pos, self.pos[rows]])
+                    self.pg = np.concatenate([pg, good])
+                    self.w = np.concatenate([self.w, wg])
+                    self.owner = np.concatenate([self.owner, self.owner[rows]])
+                    self.pending = np.zeros(self.pos.shape[0])
+        if n == self.leaves:                                                    # one row per leaf, in order
+            return torch.from_numpy(out)
+        return torch.from_numpy(np.bincount(owner, weights=out, minlength=self.leaves))
+
+
+class _RockWalk:
+    """One batch of fused rollouts (:class:`RockSampleRollout`): cells ``[n]``, marginals ``[n, k]``."""
+
+    def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: torch.Tensor,
+                 pg: torch.Tensor):
+        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+
+    def select(self, keep: torch.Tensor) -> "_RockWalk":
+        self.pos, self.pg = self.pos[keep], self.pg[keep]
+        return self
+
+    def step(self, depth: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        from torchact.leaf import pick
+
+        t, pos, pg = self.t, self.pos, self.pg
+        n = pos.shape[0]
+        pref = None if self.prior is None else self.prior.preferred(pos, pg)
+        a = pick(pref, n, 5 + t.k, generator)
+        g = t.G0[a, pos]
+        inside = pos < t.cells
+        i = (a - 5).clamp_min(0)
+        check = (a >= 5) & inside
+        if bool(check.any()):                                                   # eq. (8)-(9): risk + H(a)
+            c = check.nonzero().flatten()
+            ci, cp = i[c], pos[c]
+            P = pg[c, ci]
+            acc = t.acc[cp, ci]
+            og = P * acc + (1 - P) * (1 - acc)
+            ob = P * (1 - acc) + (1 - P) * acc
+            lnCs = t.lnCs[ci]
+            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
+                     + t.H[cp, ci])
+        r = t.rock_at[pos]
+        samp = (a == SAMPLE) & (r >= 0)
+        if bool(samp.any()):                                                    # eq. (8): the reward's risk
+            s = samp.nonzero().flatten()
+            ri = r[s]
+            P = pg[s, ri]
+            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - t.lnCr[0]) + P * (safe_log(P, t.eps) - t.lnCr[2]))
+            pg[s, ri] = 0.0                                                     # a sampled rock turns bad
+        self.pos = t.npos[a, pos]
+        return g
 
 
 # --------------------------------------------------------------------------------------------------
@@ -938,13 +1219,19 @@ def _check_factored(n: int, k: int) -> None:
     Option("preferences", str, "paper", "reward modality: the appendix's A^3 (paper) or the environment's "
            "rewards -10/0/+10 with C = c * r and the exit going on with reward 0 (task; docs/rocksample.md)",
            PREFERENCES),
+    Option("fused_rollout", bool, True, "--preferences task: the sophisticated search's rollout leaf stepped on the "
+           "cell and the rock marginals (the same values as walking the belief, several times cheaper; "
+           "--no-fused-rollout walks the belief)"),
+    Option("rollout_checks", str, "predicted", "--preferences task, fused rollout: an undecided rock's check on its cell "
+           "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
+           "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
            "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
                     model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
-                    joint_tables: bool = False) -> Problem:
+                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
@@ -962,6 +1249,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         raise ValueError(f"layout must be 'standard' or 'random', got {layout!r}")
     if preferences not in PREFERENCES:
         raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    if rollout_checks not in ROLLOUT_CHECKS:
+        raise ValueError(f"rollout_checks must be one of {ROLLOUT_CHECKS}, got {rollout_checks!r}")
     if model == "unfactorised":
         m = build_unfactorised(lay, c, preferences=preferences)
     elif model == "factorised":
@@ -970,6 +1259,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         m = build_per_rock(lay, c, joint=joint_tables, preferences=preferences)
     else:
         raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
+    if preferences == "task" and fused_rollout and not joint_tables:   # the rollout leaf on (cell, marginals)
+        m.rollout_walker = RockSampleRollout(lay, m, checks=rollout_checks)
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
