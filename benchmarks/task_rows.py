@@ -89,7 +89,8 @@ def rows(a) -> None:
 def speed(a) -> None:
     import torch
 
-    check_output_flags({"speed": os.path.join(a.out_dir, "speed.json")}, overwrite=a.overwrite, error=a.error)
+    out_path = os.path.join(a.out_dir, f"speed{'_' + a.tag if a.tag else ''}.json")
+    check_output_flags({"speed": out_path}, overwrite=a.overwrite, error=a.error)
 
     import problems
     from torchact.search import SearchConfig, search
@@ -119,7 +120,7 @@ def speed(a) -> None:
     out = {"problem": f"rocksample({a.n},{a.k})" + (" no heuristic" if a.no_heuristic else ""),
            "seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}
-    with output_file(os.path.join(a.out_dir, f"speed{'_' + a.tag if a.tag else ''}.json"), overwrite=a.overwrite) as f:
+    with output_file(out_path, overwrite=a.overwrite) as f:
         json.dump(out, f, indent=1)
     ref = next(iter(out["simulations_per_decision"].values()))
     for d, v in out["simulations_per_decision"].items():
