@@ -964,6 +964,19 @@ class RockSampleRollout:
         return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
 
 
+def _check_g1(og, ob, lnCs, H, eps):
+    """``check-i``'s varying part of ``G1`` from a cell (eq. (8)-(9)): the sensor's risk over the readings
+    ``(good, bad)`` with probabilities ``og, ob`` against ``ln C_i`` (``lnCs [n, 3]``), plus the ambiguity
+    ``H(a)``; numpy or torch arrays alike (both fused walks)."""
+    return og * (safe_log(og, eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, eps) - lnCs[:, BAD]) + H
+
+
+def _sample_g1(P, lnCr, eps):
+    """``sample``'s reward risk on rock ``i``'s cell (eq. (8)): outcomes ``(1 - P, 0, P)`` over (-10, 0, +10)
+    against ``ln C_r``; numpy or torch arrays alike (both fused walks)."""
+    return (1 - P) * (safe_log(1 - P, eps) - lnCr[0]) + P * (safe_log(P, eps) - lnCr[2])
+
+
 class _RockWalkNumpy:
     """:class:`_RockWalk` in numpy (the default backend): the same steps, a microsecond per operation on these
     small arrays where a torch call costs several; the random numbers are still the generator's.
@@ -1017,9 +1030,7 @@ class _RockWalkNumpy:
             acc = T["acc"][cp, ci]
             og = P * acc + (1 - P) * (1 - acc)
             ob = P * (1 - acc) + (1 - P) * acc
-            lnCs = T["lnCs"][ci]
-            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
-                     + T["H"][cp, ci])
+            g[c] += _check_g1(og, ob, T["lnCs"][ci], T["H"][cp, ci], t.eps)
             if self.sampled:   # a reading drawn from P(o | b, a) and the rock's posterior (eq. 5, one marginal)
                 good = torch.rand(c.size, generator=generator, dtype=torch.float64).numpy() < og
                 pg[c, ci] = np.where(good, P * acc / np.maximum(og, 1e-300), P * (1 - acc) / np.maximum(ob, 1e-300))
@@ -1028,7 +1039,7 @@ class _RockWalkNumpy:
         if s.size:                                                              # eq. (8): the reward's risk
             ri = r[s]
             P = pg[s, ri]
-            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - T["lnCr"][0]) + P * (safe_log(P, t.eps) - T["lnCr"][2]))
+            g[s] += _sample_g1(P, T["lnCr"], t.eps)
             pg[s, ri] = 0.0                                                     # a sampled rock turns bad
         g += self.pending
         self.pending = np.zeros(n)
@@ -1088,16 +1099,14 @@ class _RockWalk:
             acc = t.acc[cp, ci]
             og = P * acc + (1 - P) * (1 - acc)
             ob = P * (1 - acc) + (1 - P) * acc
-            lnCs = t.lnCs[ci]
-            g[c] += (og * (safe_log(og, t.eps) - lnCs[:, GOOD]) + ob * (safe_log(ob, t.eps) - lnCs[:, BAD])
-                     + t.H[cp, ci])
+            g[c] += _check_g1(og, ob, t.lnCs[ci], t.H[cp, ci], t.eps)
         r = t.rock_at[pos]
         samp = (a == SAMPLE) & (r >= 0)
         if bool(samp.any()):                                                    # eq. (8): the reward's risk
             s = samp.nonzero().flatten()
             ri = r[s]
             P = pg[s, ri]
-            g[s] += ((1 - P) * (safe_log(1 - P, t.eps) - t.lnCr[0]) + P * (safe_log(P, t.eps) - t.lnCr[2]))
+            g[s] += _sample_g1(P, t.lnCr, t.eps)
             pg[s, ri] = 0.0                                                     # a sampled rock turns bad
         self.pos = t.npos[a, pos]
         return g
