@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("agent", ("torchact.agent", "torchact.explain", "torchact.plan")),
     ("planners", ("torchact.planners", "torchact.uct", "torchact.pomcp")),
     ("problems", ("problems*",)),
-    ("run", ("torchact.config", "torchact.flags", "torchact.results", "torchact.workers", "torchact.run",
+    ("run", ("torchact.config", "torchact.flags", "torchact.results", "torchact.workers", "torchact.ray_session", "torchact.run",
              "torchact.sweep", "torchact.monitor", "torchact.viz", "torchact.neuronal")),
     ("front", ("torchact", "torchact.reproduce*", "train*")),
 ]

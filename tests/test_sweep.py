@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -110,7 +111,16 @@ def test_unreachable_ray_address_is_a_clear_error(tmp_path, capsys, monkeypatch)
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                     reason="ray is not installed (pip install 'torchact[ray]')")
-def test_ray_sweep_gives_the_same_records_as_the_local_backend(tmp_path):
+def test_ray_sweep_gives_the_same_records_as_the_local_backend(tmp_path, monkeypatch):
+    import torchact.ray_session as ray_session
+    import torchact.sweep as sweep
+
+    sessions, start_local = [], ray_session.start_local
+
+    def recorded(*a, **k):
+        sessions.append(start_local(*a, **k))
+        return sessions[-1]
+    monkeypatch.setattr(sweep.ray_session, "start_local", recorded)
     local, ray_dir = tmp_path / "local", tmp_path / "ray"
     grid = ["--grid", "sims=8,24"]
     assert main([*BASE, *grid, "--out-dir", str(local), "--quiet", "--threads", "1"]) == 0
@@ -119,6 +129,10 @@ def test_ray_sweep_gives_the_same_records_as_the_local_backend(tmp_path):
     assert (ray_dir / "summary.csv").read_text().count("\n") == 3
     import ray
     assert not ray.is_initialized()  # the local instance was shut down
+    # under its own temp dir, with a watchdog that was waited for: nothing of the instance is left
+    (s,) = sessions
+    assert s.watchdog.returncode == 0 and not os.path.exists(s.temp_dir)
+    assert ray_session.session_processes(s.temp_dir) == {}
 
 
 def test_sweep_logdir_gives_one_tensorboard_run_per_point(tmp_path):

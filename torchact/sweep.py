@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator, Optional, Sequence
 
 from . import run as runner
+from . import ray_session
 from . import workers as workers_
 from .config import ConfigError, ResultsError, RunConfig, check_out_path, config_keys, positive_int
 from .flags import UsageError, config_from_argv
@@ -208,7 +209,9 @@ def _star_task(t: tuple) -> tuple:
 
 
 def start_ray(address: Optional[str], cpus: int):
-    """Join the cluster at ``address`` or start a local instance with ``cpus`` CPUs; returns the ray module."""
+    """Join the cluster at ``address`` or start a local instance with ``cpus`` CPUs; returns a session:
+    ``.ray`` (the module) and ``.shutdown()``. A local instance runs under its own temp dir with a watchdog
+    that ends it if this process dies, even by SIGKILL (:mod:`torchact.ray_session`)."""
     if address:
         check_ray_address(address)
     ray = _import_ray()
@@ -220,13 +223,15 @@ def start_ray(address: Optional[str], cpus: int):
         path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
         kw.update(num_cpus=cpus, runtime_env={"env_vars": {"PYTHONPATH": path}})
     try:
-        ray.init(**kw)
+        if address:
+            ray.init(**kw)
+            return ray_session.LocalRay(ray)  # a cluster we joined: shutdown() only disconnects
+        return ray_session.start_local(ray, **kw)
     except Exception as e:  # noqa: BLE001 -- ray raises many kinds; all mean the same to the user
         try:
             ray.shutdown()
         finally:
             raise SweepError(f"cannot start or join Ray ({address or 'local instance'}): {type(e).__name__}: {e}") from None
-    return ray
 
 
 def _ray(tasks: Iterator[tuple], ray, cpus: int, threads: int) -> Iterator[tuple]:
@@ -436,14 +441,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 check_out_path(pt.out, resume=sw.resume, overwrite=sw.overwrite)
             except ResultsError as e:
                 raise SweepError(f"{e} (or --resume / --overwrite for the whole sweep)") from None
-        ray = start_ray(sw.ray_address, sw.ray_cpus) if sw.backend == "ray" else None  # before any file is touched
+        session = start_ray(sw.ray_address, sw.ray_cpus) if sw.backend == "ray" else None  # before any file is touched
     except (GridError, SweepError, ConfigError, UsageError) as e:
         p.error(str(e))
     try:
-        return _run(sw, grid, points, ray)
+        return _run(sw, grid, points, session.ray if session is not None else None)
     finally:
-        if ray is not None:
-            ray.shutdown()
+        if session is not None:
+            session.shutdown()
 
 
 def _run(sw: argparse.Namespace, grid: list, points: list[Point], ray=None) -> int:
