@@ -121,7 +121,8 @@ def end_processes(temp_dir: str, exclude: Iterable[int] = (), grace: float = GRA
 
 class LocalRay:
     """A started local instance: ``ray`` (the module) and :meth:`shutdown`, which also ends the watchdog
-    (and waits for its clean-up, so that nothing of the instance is left when it returns)."""
+    (and waits for its clean-up, so that nothing of the instance is left when it returns). Without a
+    watchdog (a joined cluster, or no ``/proc``) :meth:`shutdown` is ``ray.shutdown()`` only."""
 
     def __init__(self, ray: Any, temp_dir: Optional[str] = None, watchdog: Optional[subprocess.Popen] = None,
                  write_fd: Optional[int] = None):
