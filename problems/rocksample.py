@@ -731,39 +731,45 @@ class RockSampleHeuristic:
         self.accuracy = torch.cat([(1 + eta) / 2, torch.ones(1, k, dtype=torch.float64)])  # exit row: unused
 
     def marginals(self, belief: Belief) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(position [B] (n^2 = exit), P(rock i good) [B, k])`` from a belief batch."""
+        """``(position [B] (n^2 = exit), P(rock i good) [B, k])`` from a belief batch.
+
+        On numpy views of the belief (issue 23: a node batch is a few hundred entries, where torch's per-call
+        cost dominated); the unfactorised model's sums stay one ``torch.bmm`` and one ``torch.sum`` on the
+        same operands as before, so the numbers are the same to the bit (an unchecked rock reads 1/2 up to
+        roundoff there, and the rule's ``P >= 1/2`` test reads that roundoff)."""
         n, k = self.layout.n, self.layout.k
         Q, cells = 2 ** k, n * n
+        v = belief.val[0].numpy()
+        i = None if belief.idx[0] is None else belief.idx[0].numpy()
+        top = v.argmax(1)                                                      # the first maximum, as torch's
+        B = v.shape[0]
         if self.factorised:
-            v, i = belief.val[0], belief.idx[0]
-            top = v.argmax(1)
-            pos = top if i is None else i.gather(1, top.unsqueeze(1)).squeeze(1)
-            pg = []
+            pos = top if i is None else i[np.arange(B), top]
+            pg = np.empty((B, k), dtype=v.dtype)
             for f in range(1, k + 1):
-                vf, idf = belief.val[f], belief.idx[f]
-                pg.append(vf[:, 1] if idf is None else (vf * (idf == 1)).sum(1))
-            return pos, torch.stack(pg, 1)
-        v, i = belief.val[0], belief.idx[0]
+                vf, idf = belief.val[f].numpy(), belief.idx[f]
+                pg[:, f - 1] = vf[:, 1] if idf is None else (vf * (idf.numpy() == 1)).sum(1)
+            return torch.from_numpy(pos), torch.from_numpy(pg)
         if i is None:
-            i = torch.arange(v.shape[1]).expand_as(v)
-        top = v.argmax(1)
-        s = i.gather(1, top.unsqueeze(1)).squeeze(1)
-        pos = torch.where(s < cells * Q, s // Q, torch.full_like(s, cells))
-        q = torch.where(i < cells * Q, i % Q, torch.zeros_like(i))
+            i = np.broadcast_to(np.arange(v.shape[1]), v.shape)
+        s = i[np.arange(B), top]
+        pos = np.where(s < cells * Q, s // Q, cells)
+        q = np.where(i < cells * Q, i % Q, 0)
         if getattr(self, "_bits", None) is None or self._bits.dtype != v.dtype:
-            qs = torch.arange(Q).unsqueeze(1)
-            self._bits = ((qs >> self.shift) & 1).to(v.dtype)                  # [2^k, k] lookup table
-        pg = torch.bmm(v.unsqueeze(1), self._bits[q]).squeeze(1)              # [B, k]
-        pg = pg / v.sum(1, keepdim=True).clamp_min(1e-300)
-        return pos, pg
+            self._bits = ((np.arange(Q)[:, None] >> self.shift.numpy()) & 1).astype(v.dtype)   # [2^k, k] lookup
+        vt = torch.from_numpy(v)
+        bq = np.take(self._bits, q, axis=0)                                   # [B, J, k] (5x bits[q]'s speed)
+        pg = torch.bmm(vt.unsqueeze(1), torch.from_numpy(bq)).squeeze(1)      # [B, k]
+        pg = pg / vt.sum(1, keepdim=True).clamp_min(1e-300)
+        return torch.from_numpy(pos), pg
 
     def __call__(self, model: GenerativeModel, belief: Belief) -> torch.Tensor:
         pos, pg = self.marginals(belief)
-        pref = self.preferred(pos, pg)
-        B, U = pref.shape
-        lp = torch.where(pref, torch.zeros(B, U, dtype=torch.float64),
-                         torch.full((B, U), -self.strength, dtype=torch.float64))
-        return torch.log_softmax(lp, 1)
+        # the rule on numpy views (preferred_numpy, held equal to preferred by a test): a node batch costs a
+        # few numpy calls instead of ~40 small torch calls (issue 23); one log_softmax as before
+        pref = self.preferred_numpy(pos.numpy(), pg.numpy())
+        lp = np.where(pref, 0.0, -float(self.strength))
+        return torch.log_softmax(torch.from_numpy(lp), 1)
 
     def preferred(self, pos: torch.Tensor, pg: torch.Tensor) -> torch.Tensor:
         """The preferred actions ``[B, U]`` (bool) at cell ``pos [B]`` with ``P(rock i good) = pg [B, k]``:

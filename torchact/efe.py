@@ -461,18 +461,23 @@ def kept_by_mass(P_o: torch.Tensor, row: torch.Tensor, M: int, threshold: float)
     kept while the mass kept before it is below ``1 - threshold`` of the edge's total, so the kept mass is
     ``>= 1 - threshold`` and the most probable outcome is always kept (issue 24: a threshold on each outcome
     dropped 99.9 % of a near-uniform modality's mass). ``P_o`` ``[R]`` with the edge ``row`` ``[R]`` of each."""
-    if not P_o.numel():
-        return torch.zeros(0, dtype=torch.bool)
-    o1 = torch.argsort(-P_o, stable=True)
-    order = o1[torch.argsort(row[o1], stable=True)]                      # by edge, then descending P
+    return torch.from_numpy(_kept_by_mass(P_o.numpy(), row.numpy(), M, threshold))
+
+
+def _kept_by_mass(P_o: np.ndarray, row: np.ndarray, M: int, threshold: float) -> np.ndarray:
+    """:func:`kept_by_mass` on numpy arrays (``[R]`` float64, ``[R]`` int64 -> ``[R]`` bool)."""
+    if not P_o.size:
+        return np.zeros(0, dtype=bool)
+    o1 = np.argsort(-P_o, kind="stable")
+    order = o1[np.argsort(row[o1], kind="stable")]                       # by edge, then descending P
     p, r = P_o[order], row[order]
-    total = torch.zeros(M, dtype=P_o.dtype).index_add_(0, row, P_o)
-    excl = torch.cumsum(p, 0) - p                                        # mass before each, over all edges
-    first = torch.ones_like(r, dtype=torch.bool)
+    total = np.bincount(row, weights=P_o, minlength=M)
+    excl = np.cumsum(p) - p                                              # mass before each, over all edges
+    first = np.ones(r.size, dtype=bool)
     first[1:] = r[1:] != r[:-1]
-    seg = torch.cummax(torch.where(first, torch.arange(r.numel()), 0), 0).values   # the edge's first entry
+    seg = np.maximum.accumulate(np.where(first, np.arange(r.size), 0))  # the edge's first entry
     before = excl - excl[seg]                                            # the edge's mass before it (0 at the first)
-    keep = torch.zeros_like(P_o, dtype=torch.bool)
+    keep = np.zeros(P_o.size, dtype=bool)
     keep[order] = before < (1.0 - threshold) * total[r]
     return keep
 
@@ -517,55 +522,61 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
         raise ModelError(f"the joint outcome space of the observed modalities "
                          f"{[model.modalities[m].name for m in obs]} has {n_codes} outcomes: too large to "
                          f"enumerate (limit {MAX_OUTCOME_CODES // max(M, 1)} for a batch of {M})")
-    # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry)
+    # mean-field joint over fo, keeping each factor's state and its local slot (dense: state, sparse: entry).
+    # From here on numpy on views of the tensors (issue 23): the arrays are a few thousand entries, where
+    # torch's per-call and masked-indexing costs dominated; the operations and their order are those of
+    # the torch version (sequential index sums: np.bincount as index_add_), so the numbers are the same.
     cols, _, v, js = _joint_entries(predicted, fo, [model.sizes[f] for f in fo])   # js: [M, n, J] states
     widths = [predicted.val[f].shape[1] for f in fo]
-    offs = torch.cumsum(torch.tensor((0,) + tuple(widths[:-1])), 0)
-    jv = v.prod(1)                                                       # [M, J]
-    rr, jj = (jv > 0).nonzero(as_tuple=True)                             # only the support: [E]
+    offs = np.cumsum((0,) + tuple(widths[:-1]))
+    jv = v.prod(1).numpy()                                               # [M, J]
+    js, cols = js.numpy(), cols.numpy()
+    rr, jj = np.nonzero(jv > 0)                                          # only the support: [E]
     w = jv[rr, jj]                                                       # [E]
     st = js[rr, :, jj]                                                   # [E, n]
-    slot = (cols - offs.view(-1, 1))[:, jj].T                            # [E, n] local slot per factor
+    slot = (cols - offs[:, None])[:, jj].T                               # [E, n] local slot per factor
     # joint outcome code and weight of every (support state, outcome combination) with non-zero weight,
     # modality by modality: the zero-probability combinations are dropped after each modality (in the
     # same order as dropping them at the end, so the entries and their products are the same), so that
     # many modalities that are deterministic under an action (one sensor per rock) do not multiply out
-    e_idx = torch.arange(w.shape[0])                                     # [E2] support entry
-    code = torch.zeros(w.shape[0], dtype=torch.long)
+    e_idx = np.arange(w.shape[0])                                        # [E2] support entry
+    code = np.zeros(w.shape[0], dtype=np.int64)
     wk = w
+    un = u.numpy()
     for m in obs:
         cond = model.A[m]
         pos = [fo.index(p) for p in cond.parents]
-        p = torch.zeros(w.shape[0], dtype=torch.long)
+        p = np.zeros(w.shape[0], dtype=np.int64)
         for k, s in zip(pos, cond.sizes):
             p = p * s + st[:, k]
         tab = cond.table
         Up, P, R = tab.index.shape
-        flat = p if Up == 1 else u[rr] * P + p
-        oi = tab.index.view(-1, R).index_select(0, flat)[e_idx]          # [E2, R]
-        op = tab.prob.view(-1, R).index_select(0, flat)[e_idx]
-        wt = wk.unsqueeze(1) * op
-        keep = wt > 0
-        code = (code.unsqueeze(1) * model.modalities[m].size + oi)[keep]
-        e_idx = e_idx.unsqueeze(1).expand(-1, R)[keep]
-        wk = wt[keep]
+        flat = (p if Up == 1 else un[rr] * P + p)[e_idx]
+        oi = tab.index.numpy().reshape(-1, R)[flat]                      # [E2, R]
+        op = tab.prob.numpy().reshape(-1, R)[flat]
+        wt = wk[:, None] * op
+        ri, ci = np.nonzero(wt > 0)                                      # row-major: the order of a mask
+        code = code[ri] * model.modalities[m].size + oi[ri, ci]
+        e_idx = e_idx[ri]
+        wk = wt[ri, ci]
+    wk = wk.astype(np.float64, copy=False)
     key = rr[e_idx] * n_codes + code
-    uniq, inv = torch.unique(key, sorted=True, return_inverse=True)
-    P_o = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inv, wk.to(torch.float64))
+    uniq, inv = _unique_inverse(key, M * n_codes)
+    P_o = np.bincount(inv, weights=wk, minlength=uniq.size)
     orow = uniq // n_codes
     # threshold: keep the most probable outcomes up to mass 1 - threshold, renormalise them
-    kept = kept_by_mass(P_o, orow, M, threshold)
-    total = torch.zeros(M, dtype=torch.float64).index_add_(0, orow, P_o)
-    kept_mass = torch.zeros(M, dtype=torch.float64).index_add_(0, orow[kept], P_o[kept])
-    dropped = (total - kept_mass).clamp_min(0) / total
-    child_of = torch.full((uniq.numel(),), -1, dtype=torch.long)
+    kept = _kept_by_mass(P_o, orow, M, threshold)
+    total = np.bincount(orow, weights=P_o, minlength=M)
+    kept_mass = np.bincount(orow[kept], weights=P_o[kept], minlength=M)
+    dropped = np.clip(total - kept_mass, 0, None) / total
+    child_of = np.full(uniq.size, -1, dtype=np.int64)
     n_kept = int(kept.sum())
-    child_of[kept] = torch.arange(n_kept)
+    child_of[kept] = np.arange(n_kept)
     row = orow[kept]
     prob = P_o[kept] / kept_mass[row]
     ocode = uniq[kept] % n_codes
-    outcome = torch.empty(n_kept, len(obs), dtype=torch.long)
-    rest = ocode.clone()
+    outcome = np.empty((n_kept, len(obs)), dtype=np.int64)
+    rest = ocode.copy()
     for j in range(len(obs) - 1, -1, -1):                                # decode C-order codes
         s = model.modalities[obs[j]].size
         outcome[:, j] = rest % s
@@ -574,25 +585,38 @@ def outcome_branches(model: GenerativeModel, predicted: Belief, u: torch.Tensor,
     ch = child_of[inv]                                                   # [E2]
     ok = ch >= 0
     ch, e_ok = ch[ok], e_idx[ok]
-    wn = wk[ok].to(torch.float64) / P_o[kept][ch]
+    wn = wk[ok] / P_o[kept][ch]
     out_val: list = [None] * F
     out_idx: list = [None] * F
     # every observed factor's marginals side by side in one [n_kept, sum of widths] table, filled by one
-    # accumulating scatter (each cell receives the same entries in the same order as factor by factor)
+    # accumulating sum (each cell receives the same entries in the same order as factor by factor)
     width = int(sum(widths))
-    flat_cell = (ch.unsqueeze(1) * width + offs.view(1, -1) + slot[e_ok]).reshape(-1)
-    qall = torch.zeros(n_kept * width, dtype=torch.float64)
-    qall.index_put_((flat_cell,), wn.unsqueeze(1).expand(-1, len(fo)).reshape(-1), accumulate=True)
-    qall = qall.view(n_kept, width)
+    flat_cell = (ch[:, None] * width + offs[None, :] + slot[e_ok]).reshape(-1)
+    qall = np.bincount(flat_cell, weights=np.repeat(wn, len(fo)), minlength=n_kept * width).reshape(n_kept, width)
+    row_t = torch.from_numpy(row)
     for f in range(F):
         if f in fo:
             k = fo.index(f)
-            out_val[f] = qall[:, int(offs[k]):int(offs[k]) + widths[k]].to(predicted.val[f].dtype).contiguous()
+            out_val[f] = torch.from_numpy(np.ascontiguousarray(qall[:, offs[k]:offs[k] + widths[k]])).to(
+                predicted.val[f].dtype)
         else:
-            out_val[f] = predicted.val[f][row]
-        out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row]
-    count = torch.bincount(row, minlength=M)
-    return OutcomeBranches(row, prob, outcome, Belief(out_val, out_idx), count, dropped)
+            out_val[f] = predicted.val[f][row_t]
+        out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][row_t]
+    count = torch.from_numpy(np.bincount(row, minlength=M))
+    return OutcomeBranches(row_t, torch.from_numpy(prob), torch.from_numpy(outcome), Belief(out_val, out_idx),
+                           count, torch.from_numpy(dropped))
+
+
+def _unique_inverse(key: np.ndarray, bound: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(key, return_inverse=True)`` for non-negative ``key < bound``: by a count table when
+    ``bound`` is small against the keys (a node batch's joint outcome codes), else by sorting."""
+    if bound <= 16 * key.size + 1024:
+        seen = np.bincount(key, minlength=bound) > 0
+        uniq = np.flatnonzero(seen)
+        rank = np.cumsum(seen) - 1
+        return uniq, rank[key]
+    uniq, inv = np.unique(key, return_inverse=True)
+    return uniq, inv.reshape(-1)
 
 
 def _separable(model: GenerativeModel, predicted: Belief, obs: list[int]) -> Optional[list]:
@@ -661,26 +685,24 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
             cell = (oi * widths[k] + slot).flatten(1)
             q = torch.zeros(M, O * widths[k], dtype=dt).scatter_add_(1, cell, w.flatten(1)).view(M, O, widths[k])
             post[f] = (mi, q / pm.unsqueeze(-1).clamp_min(1e-300))
-    # joint outcomes: every combination of outcomes with P_m > 0, edge by edge, last modality fastest
-    row = torch.arange(M)
-    code = torch.zeros(M, dtype=torch.long)
-    P_o = torch.ones(M, dtype=dt)
-    choice = torch.zeros(M, 0, dtype=torch.long)
-    for mi, m in enumerate(obs):
-        pm = p_mod[mi][row]                                                   # [N, O]
-        O = pm.shape[1]
-        keep = pm > 0
-        row = row.unsqueeze(1).expand(-1, O)[keep]
-        o = torch.arange(O).expand(keep.shape[0], O)[keep]
-        code = (code.unsqueeze(1) * O + torch.arange(O))[keep]
-        P_o = (P_o.unsqueeze(1) * pm)[keep]
-        choice = torch.cat([choice.unsqueeze(1).expand(-1, O, -1)[keep], o.unsqueeze(1)], 1)
-    kept = kept_by_mass(P_o, row, M, threshold)
-    total = torch.zeros(M, dtype=dt).index_add_(0, row, P_o)
-    kept_mass = torch.zeros(M, dtype=dt).index_add_(0, row[kept], P_o[kept])
-    dropped = (total - kept_mass).clamp_min(0) / total
-    orow, outcome = row[kept], choice[kept]
-    prob = P_o[kept] / kept_mass[orow]
+    # joint outcomes: every combination of outcomes with P_m > 0, edge by edge, last modality fastest (numpy
+    # on views of the tensors from here, the same products and sums in the same order: issue 23)
+    row = np.arange(M)
+    P_o = np.ones(M)
+    choice = np.zeros((M, 0), dtype=np.int64)
+    for mi in range(len(obs)):
+        pm = p_mod[mi].numpy()[row]                                           # [N, O]
+        ri, ci = np.nonzero(pm > 0)                                           # row-major: the order of a mask
+        row = row[ri]
+        P_o = P_o[ri] * pm[ri, ci]
+        choice = np.concatenate([choice[ri], ci[:, None]], 1)
+    kept = _kept_by_mass(P_o, row, M, threshold)
+    total = np.bincount(row, weights=P_o, minlength=M)
+    kept_mass = np.bincount(row[kept], weights=P_o[kept], minlength=M)
+    dropped = np.clip(total - kept_mass, 0, None) / total
+    orow_np, outcome_np = row[kept], choice[kept]
+    prob = P_o[kept] / kept_mass[orow_np]
+    orow, outcome = torch.from_numpy(orow_np), torch.from_numpy(outcome_np)
     out_val: list = [None] * F
     out_idx: list = [None] * F
     for f in range(F):
@@ -692,11 +714,12 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
         out_idx[f] = None if predicted.idx[f] is None else predicted.idx[f][orow]
     for mi, (sel, q) in gated_post.items():   # the member each row's context read gets its Bayes posterior
         members = model.A[obs[mi]].parents[1:]
-        s_row = sel[orow]
+        s_row = sel.numpy()[orow_np]
         q_row = q[orow, outcome[:, mi]]                                          # [R, S]
-        for j, f in enumerate(members):
-            hit = s_row == j
-            if bool(hit.any()):
-                out_val[f] = torch.where(hit.unsqueeze(1), q_row.to(out_val[f].dtype), out_val[f])
-    count = torch.bincount(orow, minlength=M)
-    return OutcomeBranches(orow, prob, outcome, Belief(out_val, out_idx), count, dropped)
+        for j in np.unique(s_row[s_row >= 0]):                                  # -1: the context reads none
+            f = members[j]
+            hit = torch.from_numpy(np.flatnonzero(s_row == j))
+            out_val[f][hit] = q_row[hit].to(out_val[f].dtype)   # a fresh copy (indexed by orow above)
+    count = torch.from_numpy(np.bincount(orow_np, minlength=M))
+    return OutcomeBranches(orow, torch.from_numpy(prob), outcome, Belief(out_val, out_idx), count,
+                           torch.from_numpy(dropped))

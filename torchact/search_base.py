@@ -359,9 +359,10 @@ def checked_prior(prior: HeuristicPrior, model: GenerativeModel, belief: Belief)
         raise ValueError(f"heuristic prior {prior!r} must return a [{belief.batch}, {model.num_actions}] tensor, "
                          f"got {getattr(lp, 'shape', type(lp))}")
     lp = lp.to(torch.float64)
-    if torch.isnan(lp).any() or (lp == math.inf).any():
+    a = lp.detach().numpy()  # the checks on a numpy view: a few calls of ~1 us against torch's ~10 us (issue 23)
+    if np.isnan(a).any() or (a == math.inf).any():
         raise ValueError(f"heuristic prior {prior!r} returned NaN or +inf")
-    if (lp == -math.inf).all(1).any():
+    if (a == -math.inf).all(1).any():
         raise ValueError(f"heuristic prior {prior!r} forbids every action at some node")
     return lp
 
