@@ -11,7 +11,8 @@ spent in the rollout leaf (``torchact.sophisticated.rollout_values``, timed by a
 seconds of the process (:data:`CLOCK`; the wall seconds of the decisions too). The tree's cost
 is the rest. Budgets are in simulations, so every tree builds the same trees when it is bit-identical to the
 other (the root ``q`` of every decision is compared); the seconds depend on the machine's load, so the
-rounds alternate the trees and the ratios are of the medians, printed with the load average.
+rounds alternate the trees and the ratios are of the medians (and of the fastest rounds, the least
+disturbed by other jobs), printed with the load average.
 """
 from __future__ import annotations
 
@@ -110,16 +111,19 @@ def main(argv=None) -> int:
         tot = statistics.median(x["total"] for x in runs[t]) / a.decisions
         tree = statistics.median(x["total"] - x["rollout"] for x in runs[t]) / a.decisions
         summary[t] = {"seconds_per_decision": tot, "tree_seconds_per_decision": tree,
-                      "rollout_seconds_per_decision": tot - tree}
+                      "rollout_seconds_per_decision": tot - tree,
+                      "min_tree_seconds_per_decision": min(x["total"] - x["rollout"] for x in runs[t]) / a.decisions}
     b = trees[0]
     for t in trees:
         s = summary[t]
         s["tree_speedup"] = summary[b]["tree_seconds_per_decision"] / s["tree_seconds_per_decision"]
         s["decision_speedup"] = summary[b]["seconds_per_decision"] / s["seconds_per_decision"]
+        s["min_tree_speedup"] = summary[b]["min_tree_seconds_per_decision"] / s["min_tree_seconds_per_decision"]
         s["wall_seconds_per_decision"] = statistics.median(x["wall"] for x in runs[t]) / a.decisions
         s["same_q_as_baseline"] = runs[t][0]["q"] == runs[b][0]["q"]
         print(f"{t}: CPU {s['seconds_per_decision'] * 1e3:.1f} ms per decision ({s['decision_speedup']:.2f}x), tree "
-              f"{s['tree_seconds_per_decision'] * 1e3:.1f} ms ({s['tree_speedup']:.2f}x), rollout "
+              f"{s['tree_seconds_per_decision'] * 1e3:.1f} ms ({s['tree_speedup']:.2f}x; fastest round "
+              f"{s['min_tree_seconds_per_decision'] * 1e3:.1f} ms, {s['min_tree_speedup']:.2f}x), rollout "
               f"{s['rollout_seconds_per_decision'] * 1e3:.1f} ms; root q equal to the baseline's: "
               f"{s['same_q_as_baseline']} (wall {s['wall_seconds_per_decision'] * 1e3:.1f} ms per decision)")
     print(f"load average (1 min) per round: {', '.join(f'{x:.2f}' for x in loads)}")

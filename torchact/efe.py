@@ -120,8 +120,9 @@ def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor, flat: Optional[torc
     if flat is None:
         flat = _flat_rows(u, jidx, Up, P)
     B, J = jidx.shape
-    return (tab.index.view(-1, R).index_select(0, flat).view(B, J, R),
-            tab.prob.view(-1, R).index_select(0, flat).view(B, J, R))
+    fl = flat.numpy()  # np.take: ~4x index_select's speed on a node batch's few thousand rows (issue 23)
+    return (torch.from_numpy(np.take(tab.index.numpy().reshape(-1, R), fl, axis=0)).view(B, J, R),
+            torch.from_numpy(np.take(tab.prob.numpy().reshape(-1, R), fl, axis=0)).view(B, J, R))
 
 
 def _flat_rows(u: torch.Tensor, jidx: torch.Tensor, Up: int, P: int) -> torch.Tensor:
@@ -142,16 +143,30 @@ def _coalesce(ci: torch.Tensor, w: torch.Tensor, size: int) -> tuple[torch.Tenso
     pos = w > 0
     if W == 1:  # one entry per row (e.g. a known position): nothing to merge
         return torch.where(pos, ci, 0), torch.where(pos, w, 0)
-    sk, perm = torch.sort(torch.where(pos, ci, size), dim=1, stable=True)   # dropped entries sort last
-    sv = torch.gather(w, 1, perm)
+    # numpy on views (issue 23): the same stable sort, and sequential sums in the same order (np.bincount
+    # over the row-major cells as scatter_add_ along each row)
+    ci_np, w_np = ci.numpy(), w.numpy()
+    perm = np.argsort(np.where(pos.numpy(), ci_np, size), axis=1, kind="stable")    # dropped entries sort last
+    sk = np.take_along_axis(np.where(pos.numpy(), ci_np, size), perm, 1)
+    sv = np.take_along_axis(w_np, perm, 1)
     valid = sk < size
-    new = torch.ones_like(valid)
+    new = np.ones_like(valid)
     new[:, 1:] = sk[:, 1:] != sk[:, :-1]
-    slot = torch.where(valid, new.cumsum(1) - 1, W)                          # column W: the dropped ones
+    slot = np.where(valid, new.cumsum(1) - 1, W)                                 # column W: the dropped ones
     K = max(int((new & valid).sum(1).max()) if n else 1, 1)
-    out_v = torch.zeros(n, W + 1, dtype=w.dtype).scatter_add_(1, slot, torch.where(valid, sv, 0))
-    out_i = torch.zeros(n, W + 1, dtype=ci.dtype).scatter_(1, slot, torch.where(valid, sk, 0))
-    return out_i[:, :K], out_v[:, :K]
+    cell = (np.arange(n)[:, None] * (W + 1) + slot).reshape(-1)
+    vals = np.where(valid, sv, 0).reshape(-1)
+    if vals.dtype == np.float64:
+        out_v = np.bincount(cell, weights=vals, minlength=n * (W + 1)).reshape(n, W + 1)
+    else:  # bincount sums in float64: a float32 model's sums stay float32, in order
+        out_v = np.zeros(n * (W + 1), dtype=vals.dtype)
+        np.add.at(out_v, cell, vals)
+        out_v = out_v.reshape(n, W + 1)
+    out_i = np.zeros(n * (W + 1), dtype=ci_np.dtype)
+    out_i[cell] = np.where(valid, sk, 0).reshape(-1)
+    out_i = out_i.reshape(n, W + 1)
+    return (torch.from_numpy(np.ascontiguousarray(out_i[:, :K])),
+            torch.from_numpy(np.ascontiguousarray(out_v[:, :K])))
 
 
 def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief:
@@ -185,8 +200,9 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
             rows = (torch.arange(G).unsqueeze(1) * Up + uu.unsqueeze(0)).reshape(-1)  # [G*B]
             P, R = index.shape[1], index.shape[2]
             flat = (rows.unsqueeze(1) * P + jidx).reshape(-1)
-            ci = index.view(-1, R).index_select(0, flat).view(*jidx.shape, R)
-            cp = prob.view(-1, R).index_select(0, flat).view(*jidx.shape, R)
+            fl = flat.numpy()
+            ci = torch.from_numpy(np.take(index.numpy().reshape(-1, R), fl, axis=0)).view(*jidx.shape, R)
+            cp = torch.from_numpy(np.take(prob.numpy().reshape(-1, R), fl, axis=0)).view(*jidx.shape, R)
         w = (jval.unsqueeze(-1) * cp).flatten(1)              # [G*B, J*R]
         ci = ci.flatten(1)
         f = f0
@@ -303,7 +319,7 @@ def _terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belie
         if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
             yield m, risk, None
             continue
-        Hx = model.H[m].view(-1).index_select(0, flat).view_as(jval)            # H_m [U', P]
+        Hx = torch.from_numpy(np.take(model.H[m].numpy().reshape(-1), flat.numpy())).view_as(jval)  # H_m [U', P]
         yield m, risk, (jval * Hx).sum(1)                                        # eq. (8), x . H
 
 
