@@ -59,11 +59,11 @@ def test_heuristic_on_numpy_equals_torch_form(model_kind):
 
 
 def _coalesce_reference(ci, w, size):
-    """Row by row in plain Python: each state's entries summed in their order, zeros dropped, states ascending."""
+    """Row by row in a Python loop: each state's entries summed in their order, zeros dropped, states ascending."""
     rows = []
     for r in range(ci.shape[0]):
         acc = {}
-        for s, x in zip(ci[r].tolist(), w[r].tolist()):
+        for s, x in zip(ci[r].tolist(), w[r]):        # x: a 0-d tensor, so the sums are in the batch's dtype
             if x > 0:
                 acc[s] = acc[s] + x if s in acc else x
         rows.append(sorted(acc.items()))
