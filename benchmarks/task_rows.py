@@ -46,6 +46,8 @@ DESIGNS = {
     "rollout-predicted-d1": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 1},
     "rollout-predicted-d4": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": 4},
     "rollout-predicted-horizon": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None},
+    "rollout-predicted-horizon-fused-numpy": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
+                                              "fused": "numpy", "checks": "predicted"},
     "rollout-predicted-horizon-fused-torch": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None,
                                               "fused": "torch", "checks": "predicted"},
     # the fused walk's on-cell checks (--rollout-checks; the plain design above takes the problem's default)
@@ -98,7 +100,7 @@ def speed(a) -> None:
     torch.set_num_threads(1)
     p = problems.make("rocksample", n=a.n, k=a.k, heuristic=not a.no_heuristic, preferences="task")
     walker = p.model.rollout_walker                    # the fused rollout (problems.rocksample.RockSampleRollout)
-    checks = walker.checks
+    checks, backend = walker.checks, walker.backend     # the problem's defaults (backend: the compiled walk)
     base = {k: v for k, v in p.defaults.items() if k != "simulations"}
     designs = {d: kw for d, kw in DESIGNS.items() if not a.designs or d in a.designs.split(",")}
     sims = {d: [] for d in designs}
@@ -106,7 +108,7 @@ def speed(a) -> None:
     for r in range(a.rounds):
         for d, kw in designs.items():
             kw = dict(kw)
-            fused = kw.pop("fused", "numpy")               # the fused walk's backend, or False: the generic walk
+            fused = kw.pop("fused", backend)               # the fused walk's backend, or False: the generic walk
             p.model.rollout_walker = walker if fused else None
             if fused:
                 walker.backend, walker.checks = fused, kw.pop("checks", checks)
@@ -116,7 +118,7 @@ def speed(a) -> None:
                          prior=p.prior)
             sims[d].append(res.stats.simulations)
         loads.append(open("/proc/loadavg").read().split()[0])
-    p.model.rollout_walker, walker.backend, walker.checks = walker, "numpy", checks
+    p.model.rollout_walker, walker.backend, walker.checks = walker, backend, checks
     out = {"problem": f"rocksample({a.n},{a.k})" + (" no heuristic" if a.no_heuristic else ""),
            "seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}

@@ -360,6 +360,8 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
 #: The agent's preferences over the reward modality (``preferences=``; docs/rocksample.md).
 PREFERENCES = ("paper", "task")
 ROLLOUT_CHECKS = ("predicted", "split", "expected")   # an on-cell check in the fused rollout (RockSampleRollout)
+MODELS = ("auto", "unfactorised", "factorised", "per-rock")   # the agent's model (auto: by the preferences)
+ROLLOUT_BACKENDS = ("auto", "c", "numpy", "torch")    # the fused rollout's (auto: the compiled walk, else numpy)
 
 
 def _utilities(c: float) -> np.ndarray:
@@ -908,11 +910,18 @@ class RockSampleRollout:
     (which draws among the outcome branches), tested against ``perceive`` instead.
     """
 
-    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "numpy", checks: str = "predicted"):
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "auto", checks: str = "predicted"):
         from torchact.model import LN_FLOOR_OUTCOME
 
-        if backend not in ("numpy", "torch"):
-            raise ValueError(f"backend must be 'numpy' or 'torch', got {backend!r}")
+        if backend not in ROLLOUT_BACKENDS:
+            raise ValueError(f"backend must be one of {ROLLOUT_BACKENDS}, got {backend!r}")
+        if backend in ("auto", "c"):
+            from problems import rocksample_kernel
+
+            lib = rocksample_kernel.load()
+            if lib is None and backend == "c":
+                raise ImportError(rocksample_kernel.REASON)  # one line on the CLI
+            backend = "c" if lib is not None else "numpy"
         if checks not in ROLLOUT_CHECKS:
             raise ValueError(f"rollout checks must be one of {ROLLOUT_CHECKS}, got {checks!r}")
         self.backend, self.checks = backend, checks
@@ -945,18 +954,28 @@ class RockSampleRollout:
         self.rock_cell = torch.as_tensor(np.asarray(layout.rocks)[:, 1] * n + np.asarray(layout.rocks)[:, 0])
         self.np = {name: getattr(self, name).numpy()
                    for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H", "rock_cell")}
+        # the compiled walk's tables (problems.rocksample_kernel): contiguous int64 / float64, the heuristic's
+        # own (accuracy with its exit row, the rocks' coordinates) read off a reader of this layout
+        self.c_tables = {name: np.ascontiguousarray(a, np.int64 if a.dtype.kind in "iu" else np.float64)
+                         for name, a in self.np.items()}
+        self.c_tables.update(accuracy=np.ascontiguousarray(self.reader.accuracy.numpy(), np.float64),
+                             rx=np.ascontiguousarray(self.reader.rx.numpy(), np.int64),
+                             ry=np.ascontiguousarray(self.reader.ry.numpy(), np.int64))
 
     def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
         if rollout not in ("predicted", "sampled") or type(evaluator) is not ExactEFE:
             return None
-        if rollout == "sampled" and self.backend != "numpy":
+        if rollout == "sampled" and self.backend == "torch":
             return None
         if prior is not None and not (isinstance(prior, RockSampleHeuristic) and prior.layout == self.layout):
             return None
         pos, pg = self.reader.marginals(belief)
         pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
         resolve = self.checks if rollout == "predicted" else "predicted"
-        if self.backend == "numpy":
+        if self.backend == "c" and rollout == "predicted" and resolve == "predicted" and (
+                pref is None or pref.rule == "paper"):
+            return _RockWalkC(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy())
+        if self.backend in ("numpy", "c"):
             return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(),
                                   sampled=rollout == "sampled", resolve=resolve)
         if resolve != "predicted":
@@ -975,6 +994,35 @@ def _sample_g1(P, lnCr, eps):
     """``sample``'s reward risk on rock ``i``'s cell (eq. (8)): outcomes ``(1 - P, 0, P)`` over (-10, 0, +10)
     against ``ln C_r``; numpy or torch arrays alike (both fused walks)."""
     return (1 - P) * (safe_log(1 - P, eps) - lnCr[0]) + P * (safe_log(P, eps) - lnCr[2])
+
+
+class _RockWalkC:
+    """The compiled walk (:mod:`problems.rocksample_kernel`): :class:`_RockWalkNumpy` with ``rollout
+    "predicted"`` and ``checks "predicted"``, every step of every row in one C call (``walk_all``, read by
+    :func:`torchact.leaf.rollout_values`): the same rule, the same ``G1`` terms in the same order and the same
+    random numbers (one ``torch.rand`` block of ``sum(L) * U`` from the generator, read step by step and row
+    by row as the numpy walk draws them), values equal to 1e-12 (``tests/test_rocksample_kernel.py``)."""
+
+    def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
+                 pg: np.ndarray):
+        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+
+    def walk_all(self, steps: torch.Tensor, delta: float, generator: torch.Generator
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(value, last)`` ``[n]``: row ``r`` walked ``steps[r]`` steps, ``value = sum_j delta^j G1_j``,
+        ``last`` its last ``G1`` (0 where ``steps`` is 0)."""
+        from problems import rocksample_kernel
+
+        t = self.t
+        U = 5 + t.k
+        L = steps.numpy().astype(np.int64)
+        Lmax = int(L.max()) if L.size else 0
+        u = torch.rand(int(L.sum()) * U, generator=generator, dtype=torch.float64).numpy()
+        dj = np.array([delta ** j for j in range(Lmax)], dtype=np.float64)
+        value, last, self.pos, self.pg = rocksample_kernel.rollout(
+            rocksample_kernel.load(), t.c_tables, k=t.k, U=U, cells=t.cells, side=t.layout.n, pos=self.pos,
+            pg=self.pg, L=L, u=u, dj=dj, prior=self.prior, eps=t.eps)
+        return torch.from_numpy(value), torch.from_numpy(last)
 
 
 class _RockWalkNumpy:
@@ -1217,8 +1265,9 @@ def _check_factored(n: int, k: int) -> None:
     Option("k", int, 8, "number of rocks"),
     Option("layout", str, "standard", "rock layout", ("standard", "random")),
     Option("layout_seed", int, 0, "seed of a random layout"),
-    Option("model", str, "unfactorised", "agent's model (per-rock: factorised, one sensor modality per rock)",
-           ("unfactorised", "factorised", "per-rock")),
+    Option("model", str, "auto", "agent's model (per-rock: factorised, one sensor modality per rock; auto: "
+           "unfactorised, the paper's, with --preferences paper, factorised with task: the same beliefs, cheaper)",
+           MODELS),
     Option("heuristic", bool, False, "use the heuristic policy of section 4.3 as a prior over actions"),
     Option("heuristic_strength", float, 3.0, "log-prior penalty of non-preferred actions in the heuristic"),
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
@@ -1234,18 +1283,28 @@ def _check_factored(n: int, k: int) -> None:
     Option("rollout_checks", str, "predicted", "--preferences task, fused rollout: an undecided rock's check on its cell "
            "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
            "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
+    Option("rollout_backend", str, "auto", "--preferences task, fused rollout: compiled C (built at first use "
+           "with the system compiler; auto falls back to numpy without one), numpy, or torch", ROLLOUT_BACKENDS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
            "all factors (2^k entries per node, the former form) instead of gated likelihoods on the marginals"),
 ))
 def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_seed: int = 0,
-                    model: str = "unfactorised", heuristic: bool = False, heuristic_strength: float = 3.0,
+                    model: str = "auto", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
-                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted") -> Problem:
-    """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model."""
+                    joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted",
+                    rollout_backend: str = "auto") -> Problem:
+    """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model
+    (``auto``: unfactorised with the paper's preferences, factorised with the task's; docs/rocksample.md §8)."""
     if n < 1 or k < 1:
         raise ValueError(f"RockSample needs n >= 1 and k >= 1, got n={n}, k={k}")
-    if model not in ("unfactorised", "factorised", "per-rock"):
-        raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    if preferences not in PREFERENCES:
+        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
+    if rollout_backend not in ROLLOUT_BACKENDS:
+        raise ValueError(f"rollout_backend must be one of {ROLLOUT_BACKENDS}, got {rollout_backend!r}")
+    if model == "auto":
+        model = "factorised" if preferences == "task" else "unfactorised"
     if model == "unfactorised" or joint_tables:
         _check_joint_states(n, k)
     if model != "unfactorised":
@@ -1256,8 +1315,6 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         lay = random_layout(n, k, layout_seed)
     else:
         raise ValueError(f"layout must be 'standard' or 'random', got {layout!r}")
-    if preferences not in PREFERENCES:
-        raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
     if rollout_checks not in ROLLOUT_CHECKS:
         raise ValueError(f"rollout_checks must be one of {ROLLOUT_CHECKS}, got {rollout_checks!r}")
     if model == "unfactorised":
@@ -1266,10 +1323,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         m = build_factorised(lay, c, joint=joint_tables, preferences=preferences)
     elif model == "per-rock":
         m = build_per_rock(lay, c, joint=joint_tables, preferences=preferences)
-    else:
-        raise ValueError(f"model must be 'unfactorised', 'factorised' or 'per-rock', got {model!r}")
     if preferences == "task" and fused_rollout and not joint_tables:   # the rollout leaf on (cell, marginals)
-        m.rollout_walker = RockSampleRollout(lay, m, checks=rollout_checks)
+        m.rollout_walker = RockSampleRollout(lay, m, backend=rollout_backend, checks=rollout_checks)
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,

@@ -30,7 +30,10 @@ policy and ``G1`` on a smaller state than the belief (RockSample: the rover's ce
 :class:`problems.rocksample.RockSampleRollout`). A walker has ``step(depth, generator) -> G1 [n]`` (draw the
 default policy's action with :func:`pick`, evaluate, advance) and ``select(keep) -> walker``; it must give
 this module's generic walk's values (a test holds them to 1e-12) and draw the same random numbers, so a
-seeded search takes the same decisions either way. ``None`` (another evaluator, prior or ``rollout``) keeps
+seeded search takes the same decisions either way. A walker may instead offer ``walk_all(steps, delta,
+generator) -> (value, last)``: every row's whole rollout in one call (``steps [n]`` steps for row ``n``,
+``value = sum_j delta^j G1_j``, ``last`` its final ``G1``), drawing the same random numbers in the same order
+(RockSample's compiled walk, :mod:`problems.rocksample_kernel`). ``None`` (another evaluator, prior or ``rollout``) keeps
 the generic walk.
 """
 from __future__ import annotations
@@ -130,7 +133,11 @@ def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional
         walk = _BeliefWalk(model, evaluator, prior, belief, rollout, threshold)
     d = depth
     evaluations = 0
-    for j in range(int(L.max()) if n else 0):
+    whole = getattr(walk, "walk_all", None)
+    if whole is not None:                                                 # a walker that runs every step at once
+        value, last = whole(L, delta, generator)
+        evaluations = int(L.sum())
+    for j in range(int(L.max()) if n and whole is None else 0):
         live = L[rows] > j
         if not bool(live.all()):                                          # rows whose rollout has ended
             keep = live.nonzero().flatten()

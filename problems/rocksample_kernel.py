@@ -1,0 +1,234 @@
+"""The fused RockSample rollout compiled (issue 23, "a fused hot path"; issue 22's task rows): every step of
+every leaf's rollout in one call of a small C function, instead of ~60 numpy calls per step.
+
+:class:`problems.rocksample.RockSampleRollout` steps the default policy (the section 4.3 heuristic's
+preferred set, one action drawn uniformly among it) and the closed-form ``G1`` (eq. (8)-(9)) on the rover's
+cell and the rock marginals; :class:`problems.rocksample._RockWalkNumpy` does it with numpy over all rows,
+a step at a time, so a step costs a few dozen numpy calls (~1-3 us each) on arrays of a few dozen rows. The
+C function here does the same arithmetic in a loop over steps and rows: the same rule, the same ``G1``
+terms in the same order, the same random numbers (one ``torch.rand`` block drawn from the search's
+generator, read in the order the numpy walk draws them: step by step, row by row, ``U`` per row), so a
+seeded search takes the same decisions; the values agree to 1e-12 (``tests/test_rocksample_kernel.py``;
+``log`` may differ from numpy's in the last bit).
+
+Built at first use with the system C compiler (``$CC``, else ``cc``; ``-O2 -ffp-contract=off``, no
+fast-math) into ``$TORCHACT_CACHE`` (else ``~/.cache/torchact``, else the temp dir), keyed by a hash of the
+source and flags, written atomically (parallel workers may build it at once), and loaded with
+:mod:`ctypes`: no torch headers and no build step at install, so it builds in well under a second where
+``torch.utils.cpp_extension`` compiles the torch headers for tens of seconds (docs/performance.md §10).
+Without a compiler, :func:`load` returns ``None`` and says why in :data:`REASON`; the numpy walk is used.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+import tempfile
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["SOURCE", "load", "REASON", "rollout"]
+
+SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+#include <string.h>
+#include <stdlib.h>
+
+enum { NORTH = 0, SOUTH = 1, EAST = 2, WEST = 3, SAMPLE = 4, GOOD = 1, BAD = 2 };
+
+/* the section 4.3 rule (RockSampleHeuristic.preferred_numpy, rule "paper"), one row: pref[U] */
+static void preferred(int64_t p, const double *P, int64_t k, int64_t U, int64_t cells, int64_t side,
+                      const double *accuracy, const int64_t *rx, const int64_t *ry, const int64_t *rock_cell,
+                      double tol, char *pref, char *check, char *worth, int64_t *dist)
+{
+    int64_t pc = p < cells ? p : cells;
+    const double *acc = accuracy + pc * k;
+    int64_t x = p % side, y = p / side, mind = (int64_t)1 << 30;
+    int any_worth = 0, on_unknown = 0, sample_now = 0;
+    memset(pref, 0, (size_t)U);
+    for (int64_t i = 0; i < k; i++) {
+        double g = P[i], mn = g < 1 - g ? g : 1 - g;
+        check[i] = mn > (1 - acc[i]) + tol;
+        worth[i] = (g >= 0.5) && (g > tol);
+        int64_t dx = rx[i] - x, dy = ry[i] - y;
+        dist[i] = worth[i] ? llabs(dx) + llabs(dy) : ((int64_t)1 << 30);
+        if (dist[i] < mind) mind = dist[i];
+        any_worth |= worth[i];
+        pref[5 + i] = check[i];
+        if (p == rock_cell[i] && check[i]) on_unknown = 1;
+        if (p == rock_cell[i] && g >= 1 - tol) sample_now = 1;
+    }
+    for (int64_t i = 0; i < k; i++) {
+        if (!(worth[i] && dist[i] == mind)) continue;
+        int64_t dx = rx[i] - x, dy = ry[i] - y;
+        if (dy > 0) pref[NORTH] = 1;
+        if (dy < 0) pref[SOUTH] = 1;
+        if (dx > 0) pref[EAST] = 1;
+        if (dx < 0) pref[WEST] = 1;
+    }
+    if (!any_worth) pref[EAST] = 1;
+    if (on_unknown) {
+        memset(pref, 0, (size_t)U);
+        for (int64_t i = 0; i < k; i++) pref[5 + i] = (p == rock_cell[i]) && check[i];
+    }
+    if (sample_now) {
+        memset(pref, 0, (size_t)U);
+        pref[SAMPLE] = 1;
+    }
+    int any = 0;
+    for (int64_t a = 0; a < U; a++) any |= pref[a];
+    if (!any) pref[EAST] = 1;
+    if (p >= cells) memset(pref, 1, (size_t)U);
+}
+
+static double safe_log(double x, double eps) { return log(x > eps ? x : eps); }
+
+/* every step of every row's rollout on predicted beliefs (RockSampleRollout / _RockWalkNumpy.step with
+   rollout "predicted" and checks "predicted"): value[r] = sum_{j < L[r]} dj[j] G1_j, last[r] = G1_{L[r]-1}.
+   pos [n] and pg [n, k] are updated in place; u holds sum(L) * U uniforms, read step by step, row by row. */
+int64_t rs_rollout(int64_t n, int64_t k, int64_t U, int64_t cells, int64_t side, int64_t *pos, double *pg,
+                   const int64_t *L, int64_t Lmax, const double *u, const double *dj, int64_t use_prior, double tol,
+                   const double *accuracy, const int64_t *rx, const int64_t *ry, const int64_t *rock_cell,
+                   const int64_t *npos, const double *G0, const double *lnCs, const double *lnCr,
+                   const int64_t *rock_at, const double *acc, const double *H, double eps,
+                   double *value, double *last)
+{
+    int64_t P1 = cells + 1, off = 0;
+    char *pref = malloc((size_t)U), *check = malloc((size_t)k), *worth = malloc((size_t)k);
+    int64_t *dist = malloc(sizeof(int64_t) * (size_t)k);
+    if (!pref || !check || !worth || !dist) { free(pref); free(check); free(worth); free(dist); return -1; }
+    for (int64_t j = 0; j < Lmax; j++) {
+        for (int64_t r = 0; r < n; r++) {
+            if (L[r] <= j) continue;
+            int64_t p = pos[r];
+            double *Pr = pg + r * k;
+            const double *uu = u + off;
+            off += U;
+            int64_t a = 0;
+            double best = -2.0;
+            if (use_prior)
+                preferred(p, Pr, k, U, cells, side, accuracy, rx, ry, rock_cell, tol, pref, check, worth, dist);
+            for (int64_t b = 0; b < U; b++) {
+                double v = (!use_prior || pref[b]) ? uu[b] : -1.0;
+                if (v > best) { best = v; a = b; }
+            }
+            double g = G0[a * P1 + p];
+            if (a >= 5 && p < cells) {                       /* eq. (8)-(9): the sensor's risk + H(a) */
+                int64_t i = a - 5;
+                double Pi = Pr[i], ac = acc[p * k + i];
+                double og = Pi * ac + (1 - Pi) * (1 - ac);
+                double ob = Pi * (1 - ac) + (1 - Pi) * ac;
+                g += og * (safe_log(og, eps) - lnCs[i * 3 + GOOD]) + ob * (safe_log(ob, eps) - lnCs[i * 3 + BAD])
+                     + H[p * k + i];
+            }
+            int64_t ri = rock_at[p];
+            if (a == SAMPLE && ri >= 0) {                    /* eq. (8): the reward's risk */
+                double Pi = Pr[ri];
+                g += (1 - Pi) * (safe_log(1 - Pi, eps) - lnCr[0]) + Pi * (safe_log(Pi, eps) - lnCr[2]);
+                Pr[ri] = 0.0;                                /* a sampled rock turns bad */
+            }
+            value[r] += dj[j] * g;
+            last[r] = g;
+            pos[r] = npos[a * P1 + p];
+        }
+    }
+    free(pref); free(check); free(worth); free(dist);
+    return off;
+}
+"""
+
+FLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-std=c99")
+
+#: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
+REASON = ""
+_LIB: Optional[ctypes.CDLL] = None
+_TRIED = False
+
+_i64 = ctypes.c_int64
+_dbl = ctypes.c_double
+_ptr = ctypes.c_void_p
+
+
+def _cache_dirs() -> list[str]:
+    env = os.environ.get("TORCHACT_CACHE")
+    dirs = [env] if env else []
+    dirs.append(os.path.join(os.path.expanduser("~"), ".cache", "torchact"))
+    dirs.append(os.path.join(tempfile.gettempdir(), "torchact-cache"))
+    return dirs
+
+
+def _build(cc: str, path: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, src = tempfile.mkstemp(suffix=".c", dir=os.path.dirname(path))
+    tmp = src[:-2] + ".so"
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(SOURCE)
+        r = subprocess.run([cc, *FLAGS, "-o", tmp, src, "-lm"], capture_output=True, text=True, timeout=120)
+        if r.returncode:
+            raise OSError(f"{cc} failed: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+        os.replace(tmp, path)                          # atomic: a parallel build of the same key is harmless
+    finally:
+        for f in (src, tmp):
+            if os.path.exists(f):
+                os.remove(f)
+
+
+def load() -> Optional[ctypes.CDLL]:
+    """The compiled rollout (built on first use, then cached), or ``None`` with :data:`REASON` set."""
+    global _LIB, _TRIED, REASON
+    if _TRIED:
+        return _LIB
+    _TRIED = True
+    cc = os.environ.get("CC", "cc")
+    key = hashlib.sha1((SOURCE + " ".join(FLAGS) + cc).encode()).hexdigest()[:16]
+    errors = []
+    for d in _cache_dirs():
+        path = os.path.join(d, f"rs_rollout_{key}.so")
+        try:
+            if not os.path.exists(path):
+                _build(cc, path)
+            lib = ctypes.CDLL(path)
+            f = lib.rs_rollout
+            f.restype = _i64
+            f.argtypes = [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _i64, _dbl,
+                          _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _dbl, _ptr, _ptr]
+            _LIB, REASON = lib, ""
+            return _LIB
+        except (OSError, subprocess.SubprocessError, AttributeError) as e:
+            errors.append(f"{d}: {e}")
+    REASON = "the compiled RockSample rollout is not available (" + "; ".join(errors) + "); using numpy"
+    return None
+
+
+def _p(a: np.ndarray) -> int:
+    return a.ctypes.data
+
+
+def rollout(lib: ctypes.CDLL, tables: dict, *, k: int, U: int, cells: int, side: int, pos: np.ndarray,
+            pg: np.ndarray, L: np.ndarray, u: np.ndarray, dj: np.ndarray, prior, eps: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run :data:`SOURCE`'s ``rs_rollout``: ``(value [n], last [n], pos [n], pg [n, k])``, the last two the
+    cells and marginals after the rollout (contiguous copies of the inputs, stepped in place).
+    ``tables``: :class:`problems.rocksample.RockSampleRollout`'s numpy tables; ``prior``: the heuristic (its
+    ``tol`` and layout) or ``None`` (uniform)."""
+    n = pos.shape[0]
+    c = np.ascontiguousarray
+    pos, pg, L, u, dj = c(pos, np.int64), c(pg, np.float64), c(L, np.int64), c(u, np.float64), c(dj, np.float64)
+    if pos.size and (pos.min() < 0 or pos.max() > cells):
+        raise ValueError(f"rollout cells must be in [0, {cells}], got {pos.min()}..{pos.max()}")
+    if u.size != int(L.sum()) * U:
+        raise ValueError(f"rollout needs sum(L) * U = {int(L.sum()) * U} uniforms, got {u.size}")
+    value, last = np.zeros(n), np.zeros(n)
+    T = tables
+    args = [T[name] for name in ("accuracy", "rx", "ry", "rock_cell", "npos", "G0", "lnCs", "lnCr", "rock_at",
+                                 "acc", "H")]
+    used = lib.rs_rollout(n, k, U, cells, side, _p(pos), _p(pg), _p(L), int(L.max()) if n else 0, _p(u), _p(dj),
+                          int(prior is not None), float(prior.tol) if prior is not None else 0.0,
+                          *[_p(a) for a in args], eps, _p(value), _p(last))
+    if used < 0:
+        raise MemoryError("the compiled RockSample rollout could not allocate its scratch rows")
+    return value, last, pos, pg

@@ -1,0 +1,118 @@
+"""The compiled RockSample rollout (problems.rocksample_kernel): the same values (1e-12), the same random
+numbers and the same decisions as the numpy walk; numpy when no compiler is there; bad input refused."""
+import numpy as np
+import pytest
+import torch
+
+import problems
+from problems import rocksample_kernel as rk
+from torchact.evaluators import ExactEFE
+from torchact.leaf import rollout_values
+from torchact.search import SearchConfig, search
+
+needs_cc = pytest.mark.skipif(rk.load() is None, reason=rk.REASON or "no compiled rollout")
+
+
+def _tree_beliefs(p, sims=60, seed=0):
+    base = {k: v for k, v in p.defaults.items() if k != "simulations"}
+    cfg = SearchConfig(**{**base, "search": "sophisticated", "simulations": sims})
+    res = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(seed),
+                 prior=p.prior)
+    t = res.tree
+    ids = torch.arange(t.num_nodes)
+    return t.read_beliefs(ids), t.depth[:t.num_nodes].clone()
+
+
+@needs_cc
+@pytest.mark.parametrize("heuristic", [True, False])
+@pytest.mark.parametrize("n, k, layout, model", [(7, 8, "standard", "factorised"), (7, 8, "standard", "per-rock"),
+                                                 (5, 3, "random", "unfactorised"), (5, 3, "random", "factorised")])
+def test_compiled_walk_equals_numpy(n, k, layout, model, heuristic):
+    p = problems.make("rocksample", n=n, k=k, layout=layout, model=model, heuristic=heuristic, preferences="task")
+    walker = p.model.rollout_walker
+    assert walker.backend == "c"
+    b, depth = _tree_beliefs(p)
+    assert b.batch > 20
+    out = {}
+    for backend in ("c", "numpy"):
+        walker.backend = backend
+        g = torch.Generator().manual_seed(7)
+        v, ne = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=18, delta=0.95, rollout_depth=None,
+                               rollout="predicted", generator=g)
+        out[backend] = (v, ne, g.get_state())
+    assert float((out["c"][0] - out["numpy"][0]).abs().max()) <= 1e-12
+    assert out["c"][1] == out["numpy"][1] > 0                   # the same one-step evaluations
+    assert torch.equal(out["c"][2], out["numpy"][2])            # the same random numbers drawn
+    assert float(out["c"][0].abs().min()) > 0                   # real values, not zeros
+
+
+@needs_cc
+def test_compiled_walk_short_rollouts_and_tail():
+    """``--rollout-depth 3``: rows stop at different steps (the horizon comes first for deep leaves)."""
+    p = problems.make("rocksample", n=5, k=3, layout="random", heuristic=True, preferences="task")
+    walker = p.model.rollout_walker
+    b, depth = _tree_beliefs(p, sims=40)
+    depth = (depth + torch.arange(depth.numel()) % 17).clamp_max(18)          # leaves from 0 to 18 steps left
+    vals = []
+    for backend in ("c", "numpy"):
+        walker.backend = backend
+        v, _ = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=18, delta=0.95, rollout_depth=3,
+                              rollout="predicted", generator=torch.Generator().manual_seed(1))
+        vals.append(v)
+    assert float((vals[0] - vals[1]).abs().max()) <= 1e-12
+    assert bool((vals[0][depth >= 18] == 0).all())                          # at the horizon: nothing left
+
+
+@needs_cc
+def test_compiled_search_takes_the_same_decision():
+    p = problems.make("rocksample", heuristic=True, preferences="task")
+    walker = p.model.rollout_walker
+    base = {k: v for k, v in p.defaults.items() if k != "simulations"}
+    cfg = SearchConfig(**{**base, "search": "sophisticated", "simulations": 160})
+    res = {}
+    for backend in ("c", "numpy"):
+        walker.backend = backend
+        res[backend] = search(p.model, p.model.initial_belief(), config=cfg,
+                              generator=torch.Generator().manual_seed(3), prior=p.prior)
+    assert res["c"].action == res["numpy"].action
+    q1, q2 = res["c"].q, res["numpy"].q
+    ok = ~torch.isnan(q1)
+    assert torch.equal(ok, ~torch.isnan(q2))
+    assert float((q1[ok] - q2[ok]).abs().max()) <= 1e-9
+    assert res["c"].stats.tree_nodes == res["numpy"].stats.tree_nodes
+
+
+def test_without_a_compiler_numpy_is_used(monkeypatch, tmp_path):
+    monkeypatch.setattr(rk, "_TRIED", False)
+    monkeypatch.setattr(rk, "_LIB", None)
+    monkeypatch.setattr(rk, "REASON", "")
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("TORCHACT_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert rk.load() is None
+    assert "not available" in rk.REASON and "no-such-cc" in rk.REASON
+    p = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task")
+    assert p.model.rollout_walker.backend == "numpy"
+    with pytest.raises(ImportError, match="not available"):
+        problems.make("rocksample", n=3, k=2, layout="random", preferences="task", rollout_backend="c")
+
+
+def test_bad_backend_and_bad_cells_refused():
+    with pytest.raises(ValueError, match="rollout_backend must be one of"):
+        problems.make("rocksample", n=3, k=2, layout="random", preferences="task", rollout_backend="fortran")
+    lib = rk.load()
+    if lib is None:
+        pytest.skip(rk.REASON)
+    p = problems.make("rocksample", n=3, k=2, layout="random", preferences="task")
+    w = p.model.rollout_walker
+    with pytest.raises(ValueError, match="rollout cells must be in"):
+        rk.rollout(lib, w.c_tables, k=2, U=7, cells=9, side=3, pos=np.array([10]), pg=np.full((1, 2), 0.5),
+                   L=np.array([2]), u=np.zeros(14), dj=np.ones(2), prior=None, eps=1e-16)
+    with pytest.raises(ValueError, match="uniforms"):
+        rk.rollout(lib, w.c_tables, k=2, U=7, cells=9, side=3, pos=np.array([1]), pg=np.full((1, 2), 0.5),
+                   L=np.array([2]), u=np.zeros(3), dj=np.ones(2), prior=None, eps=1e-16)
+
+
+def test_auto_model_follows_the_preferences():
+    assert len(problems.make("rocksample", n=3, k=2, layout="random").model.sizes) == 1            # paper: joint
+    assert len(problems.make("rocksample", n=3, k=2, layout="random", preferences="task").model.sizes) == 3
