@@ -63,6 +63,14 @@ DESIGNS = {
     "rollout-sampled-horizon": {"leaf": "rollout", "rollout": "sampled", "rollout_depth": None},
     "rollout-predicted-horizon-K32": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None, "batch": 32},
     "rollout-predicted-horizon-K64": {"leaf": "rollout", "rollout": "predicted", "rollout_depth": None, "batch": 64},
+    # the agent's model and the walk's backend (issue 23): the task rows' former defaults against today's
+    "unfactorised-numpy-K16": {"model": "unfactorised", "fused": "numpy", "checks": "predicted", "batch": 16},
+    "unfactorised-c-K16": {"model": "unfactorised", "fused": "c", "checks": "predicted", "batch": 16},
+    "factorised-numpy-K16": {"model": "factorised", "fused": "numpy", "checks": "predicted", "batch": 16},
+    "factorised-c-K16": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 16},
+    "factorised-c-K32": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 32},
+    "factorised-c-K64": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 64},
+    "default": {},
 }
 
 
@@ -98,16 +106,28 @@ def speed(a) -> None:
     from torchact.search import SearchConfig, search
 
     torch.set_num_threads(1)
-    p = problems.make("rocksample", n=a.n, k=a.k, heuristic=not a.no_heuristic, preferences="task")
-    walker = p.model.rollout_walker                    # the fused rollout (problems.rocksample.RockSampleRollout)
-    checks, backend = walker.checks, walker.backend     # the problem's defaults (backend: the compiled walk)
-    base = {k: v for k, v in p.defaults.items() if k != "simulations"}
-    designs = {d: kw for d, kw in DESIGNS.items() if not a.designs or d in a.designs.split(",")}
+    made = {}
+
+    def problem(model):                                # one problem per agent's model ("auto": the default)
+        if model not in made:
+            made[model] = problems.make("rocksample", n=a.n, k=a.k, heuristic=not a.no_heuristic,
+                                        preferences="task", model=model)
+        return made[model]
+
+    names = a.designs.split(",") if a.designs else list(DESIGNS)      # in the order given: the first is the reference
+    unknown = [d for d in names if d not in DESIGNS]
+    if unknown:
+        a.error(f"unknown designs {unknown}; known: {','.join(DESIGNS)}")
+    designs = {d: DESIGNS[d] for d in names}
     sims = {d: [] for d in designs}
     loads = []
     for r in range(a.rounds):
         for d, kw in designs.items():
             kw = dict(kw)
+            p = problem(kw.pop("model", "auto"))
+            walker = p.model.rollout_walker            # the fused rollout (problems.rocksample.RockSampleRollout)
+            checks, backend = walker.checks, walker.backend   # the problem's defaults (backend: the compiled walk)
+            base = {k: v for k, v in p.defaults.items() if k != "simulations"}
             fused = kw.pop("fused", backend)               # the fused walk's backend, or False: the generic walk
             p.model.rollout_walker = walker if fused else None
             if fused:
@@ -117,8 +137,8 @@ def speed(a) -> None:
             res = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(r),
                          prior=p.prior)
             sims[d].append(res.stats.simulations)
+            p.model.rollout_walker, walker.backend, walker.checks = walker, backend, checks
         loads.append(open("/proc/loadavg").read().split()[0])
-    p.model.rollout_walker, walker.backend, walker.checks = walker, backend, checks
     out = {"problem": f"rocksample({a.n},{a.k})" + (" no heuristic" if a.no_heuristic else ""),
            "seconds": a.seconds, "rounds": a.rounds, "loadavg_1min": loads, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
            "simulations_per_decision": {d: sum(v) / len(v) for d, v in sims.items()}, "raw": sims}

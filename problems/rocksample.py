@@ -1331,9 +1331,11 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
                 "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
     if preferences == "task":  # the exit goes on emitting reward 0: every path has the horizon's length
         # the sophisticated search's leaf: the heuristic (or uniform) rollout on predicted beliefs to the horizon,
-        # chosen by measurement at equal time (docs/rocksample.md §8); the paper search reads neither key
+        # chosen by measurement at equal time (docs/rocksample.md §8; the paper search reads neither key);
+        # K = 64 and the last decision's subtree kept (reuse), measured at equal simulations and timed
+        # interleaved (§8, "fourth pass"; the paper search reads K too)
         defaults.update(absorbing="continue", leaf="rollout", rollout="predicted", rollout_depth=None,
-                        anytime="best-first")
+                        anytime="best-first", batch=64, reuse=True)
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior,
