@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -306,7 +307,8 @@ def _slug(x) -> str:
 # problems
 # --------------------------------------------------------------------------------------------------
 def tiger(a) -> dict:
-    """Our POMCP and pomdp-py's on Tiger at equal simulations per decision (and AcT for reference)."""
+    """Our POMCP and pomdp-py's on Tiger at equal simulations per decision (and AcT for reference); pomdp-py's
+    is left out where ``--planners`` does not name ``pomdp-py-pomcp``."""
     import problems
     budget = ["--sims", str(a.sims)]
     common = ["--pomdp", a.file, "--seed", str(a.seed), "--max-steps", str(a.max_steps), "--threads", "1"]
@@ -314,14 +316,15 @@ def tiger(a) -> dict:
     if a.with_act:
         arms.append(TorchactArm("act-sophisticated", common + ["--search", "sophisticated", *budget]))
     depth = arms[0].built.config.max_depth
-    if have("pomdp_py"):
+    if "pomdp-py-pomcp" in a.planners.split(",") and have("pomdp_py"):
         prob = problems.make("pomdp", file=a.file)
         pl = arms[0].built.planner
-        c = exploration_constant(pl.sim, pl.config)                 # the same c as ours
+        # pomdp-py's leaf is one sampled rollout: the c our rule gives a rollout leaf (exploration "bound")
+        c = exploration_constant(pl.sim, dataclasses.replace(pl.config, exploration="bound"))
         arms.append(PomdpPyArm("pomdp-py-pomcp", prob, TigerAdapter(prob, a.particles), sims=a.sims, seconds=None,
                                max_depth=depth, discount=prob.env.discount, c=c, max_steps=a.max_steps,
                                seed0=a.seed))
-    else:
+    elif "pomdp-py-pomcp" in a.planners.split(","):
         print("pomdp-py is not installed (pip install 'torchact[peers]'): skipping pomdp-py's POMCP")
     print(f"Tiger ({a.file}), {a.sims} simulations per decision, depth {depth}, {a.max_steps} steps, "
           f"{a.episodes} episodes, interleaved")
@@ -372,8 +375,8 @@ def rocksample(a) -> dict:
             depth = ref.config.max_depth if ref else 18
             steps = ref.max_steps if ref else prob.max_steps
             from torchact.pomcp import POMCPConfig, Simulator, reward_model
-            cfg = POMCPConfig(discount=prob.env.discount, max_depth=depth)
-            c = exploration_constant(Simulator(prob.model, reward_model(prob)), cfg)   # the same c as ours
+            cfg = POMCPConfig(discount=prob.env.discount, max_depth=depth, exploration="bound")
+            c = exploration_constant(Simulator(prob.model, reward_model(prob)), cfg)   # our c over a rollout leaf
             arms.append(PomdpPyArm("pomdp-py-pomcp", prob, RockSampleAdapter(prob, a.particles),
                                    sims=None if a.seconds else a.sims, seconds=a.seconds, max_depth=depth,
                                    discount=prob.env.discount, c=c, max_steps=steps, seed0=a.seed))
@@ -509,7 +512,8 @@ def plot(a) -> Optional[str]:
 def tiny(a) -> None:
     """Every part end to end with tiny settings (the fast test)."""
     base = dict(out_dir=a.out_dir, seed=0, particles=100)
-    tiger(argparse.Namespace(**base, file=TIGER, sims=20, episodes=2, max_steps=3, with_act=True))
+    tiger(argparse.Namespace(**base, file=TIGER, sims=20, episodes=2, max_steps=3, with_act=True,
+                           planners="pomcp,pomdp-py-pomcp"))
     tmaze(argparse.Namespace(**base, seconds=None, sims=4, episodes=2, planners="act,pomcp"))
     rocksample(argparse.Namespace(**base, n=3, k=2, layout="random", layout_seed=0, seconds=None, sims=10,
                                   episodes=2, max_steps=4, planners="act,act-sophisticated,act-sophisticated-task,fe,pomcp,pomdp-py-pomcp"))

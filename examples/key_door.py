@@ -11,7 +11,8 @@ only with the key: ``open`` there while holding it leads ``out`` (absorbing: the
 pays +1 (discount 0.95); the agent prefers being out by 3 nats.
 
 A good plan is *right, pick-up; if the hand is empty, right, right, pick-up; then to cell 4 and open*:
-6 steps when the key is in cell 1, 8 when it is in cell 3.
+6 steps when the key is in cell 1 (right, pick-up, right, right, right, open), 7 when it is in cell 3
+(right, pick-up, right, right, pick-up, right, open).
 """
 from __future__ import annotations
 

@@ -50,8 +50,8 @@ def test_tiger_reward_and_exploration_constant():
     default = make_planner("pomcp", prob, SearchConfig(simulations=50, kappa=0.5))
     gen = lambda: torch.Generator().manual_seed(0)                          # noqa: E731
     res = default.plan(prob.model.initial_belief(), generator=gen())
-    assert default.config.leaf == "mdp" and default.config.exploration == "auto"
-    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110)           # over the optimistic leaf: kappa (R_hi - R_lo)
+    assert default.config.leaf == "mixed" and default.config.exploration == "auto"
+    assert res.stats["exploration_c"] == pytest.approx(0.5 * 110)           # over a tabulated leaf: kappa (R_hi - R_lo)
     pl = POMCPPlanner(prob, dataclasses.replace(default.config, leaf="sampled"))
     res = pl.plan(prob.model.initial_belief(), generator=gen())
     horizon = (1 - 0.95 ** 18) / (1 - 0.95)                                 # d_max = 18 (eps 0.4)
@@ -100,22 +100,96 @@ def test_tiger_decisions_that_the_rollout_noise_used_to_decide():
 
 
 def test_mdp_leaf_is_the_known_state_optimum():
-    """``leaf="mdp"`` (the default): the best return with the state known, by value iteration. Tiger with the
+    """``leaf="mdp"`` (the default before ``mixed``): the best return with the state known, by value iteration. Tiger with the
     state known opens the other door every step (+10; the tiger then resets), so ``V_k = 10 (1 - gamma^k) /
     (1 - gamma)`` from either state; the key and door (joint states) with the key in cell 1 is out after 6
     steps from cell 0 (reward +1 on the 6th), ``V_9 = gamma^5``, and never out within 5 steps."""
     from torchact.pomcp import expected_rollout_values
     prob = tiger()
-    pl = make_planner("pomcp", prob, SearchConfig(simulations=10, delta=0.95))
+    base = make_planner("pomcp", prob, SearchConfig(simulations=10, delta=0.95))
+    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="mdp"))
     for k in (0, 1, 7, 18):
         assert pl.leaf_values[k] == pytest.approx([10 * (1 - 0.95 ** k) / (1 - 0.95)] * 2)
     assert pl.leaf_values == expected_rollout_values(pl.sim, 0.95, 18, best=True)
     from benchmarks.pomcp_budget import make
     kd, gamma, depth, _ = make("key-door")
-    pl = POMCPPlanner(kd, POMCPConfig(simulations=10, discount=gamma, max_depth=depth))
+    pl = POMCPPlanner(kd, POMCPConfig(simulations=10, discount=gamma, max_depth=depth, leaf="mdp"))
     start = pl.sim.flat([0])                                # joint state 0: cell 0, key at 1, empty hand
     assert kd.model.parts.factors[0].labels[0] == "c0" and kd.model.parts.factors[1].labels[0] == "at-1"
     assert pl.leaf_values[9][start] == pytest.approx(0.9 ** 5) and pl.leaf_values[5][start] == 0.0
+
+
+def test_blind_leaf_is_the_best_repeated_action():
+    """``leaf="blind"``: the best return of repeating one action (Hauskrecht's blind policies), per state. Tiger:
+    with one step left, opening the safe door pays 10; from two steps on every open meets a reset tiger
+    (``10 + 0.95 (10 - 100) / 2`` and worse), so listening forever wins, ``V_k = -(1 - gamma^k) / (1 - gamma)``.
+    The key and door: no single action gets out from the start; at cell 4 holding the key ``open`` pays 1.
+    ``leaf="mixed"`` is the midpoint of this value and the known-state optimum."""
+    from benchmarks.pomcp_budget import make
+    from torchact.pomcp import blind_values, expected_rollout_values
+    prob = tiger()
+    base = make_planner("pomcp", prob, SearchConfig(simulations=10, delta=0.95))
+    pl = POMCPPlanner(prob, dataclasses.replace(base.config, leaf="blind"))
+    assert pl.leaf_values[0] == [0.0, 0.0] and pl.leaf_values[1] == pytest.approx([10.0, 10.0])
+    for k in (2, 7, 18):
+        assert pl.leaf_values[k] == pytest.approx([-(1 - 0.95 ** k) / (1 - 0.95)] * 2)
+    assert pl.leaf_values == blind_values(pl.sim, 0.95, 18)
+    mixed = base
+    assert mixed.config.leaf == "mixed"                                 # the default
+    best = expected_rollout_values(pl.sim, 0.95, 18, best=True)
+    for k in (1, 18):
+        assert mixed.leaf_values[k] == pytest.approx([(b + v) / 2 for b, v in zip(best[k], pl.leaf_values[k])])
+    kd, gamma, depth, _ = make("key-door")
+    pl = POMCPPlanner(kd, POMCPConfig(simulations=10, discount=gamma, max_depth=depth, leaf="blind"))
+    assert [f.labels for f in kd.model.parts.factors][1:] == [["at-1", "at-3"], ["no", "yes"]]
+    start, at_door = 0, 4 * 4 + 0 * 2 + 1                   # joint states in C order: (cell 4, key at 1, holding)
+    assert pl.leaf_values[depth][start] == 0.0 and pl.leaf_values[depth][at_door] == pytest.approx(1.0)
+
+
+def test_tiger_opens_when_sure_at_5000_simulations():
+    """Issue 25: after three net hears of the left (P(tiger left) = 0.9945) opening the right door is worth
+    2.46 more than listening (value iteration, 18 steps left). At 5,000 simulations the default mixed leaf
+    opens it in 5 of 6 seeded decisions; the known-state leaf (``leaf="mdp"``, the former default) ties the two
+    (root values within 1 of each other) and opens in 2 of 6 (docs/peers.md section 3b)."""
+    from benchmarks.pomcp_budget import p_left, make, tiger_exact_q
+    from torchact.model import Belief
+    prob, gamma, depth, _ = make("tiger")
+    q = tiger_exact_q(3, depth, gamma)
+    assert q[OPEN_RIGHT] - q[LISTEN] == pytest.approx(2.46, abs=0.01)
+    b = Belief([torch.tensor([[p_left(3), 1 - p_left(3)]], dtype=prob.model.dtype)], [None])
+    opens = {}
+    for leaf in ("mixed", "mdp"):
+        pl = POMCPPlanner(prob, POMCPConfig(simulations=5000, discount=gamma, max_depth=depth, leaf=leaf))
+        acts = [pl.plan(b, generator=torch.Generator().manual_seed(s)).action for s in range(6)]
+        assert OPEN_LEFT not in acts
+        opens[leaf] = acts.count(OPEN_RIGHT)
+    assert opens["mixed"] >= 5 and opens["mdp"] <= 3, opens
+
+
+def test_tiger_policy_value_and_exact_q():
+    """The Tiger helpers of benchmarks/pomcp_budget.py: the 20-step optimum from the uniform belief is 11.88;
+    the policy that opens after two net hears is worth 11.64 over 20 steps and after three 9.57 (its value
+    from the frequencies of its own episodes, read back from the records)."""
+    from benchmarks.pomcp_budget import tiger_exact_q, tiger_open_frequencies, tiger_policy_value
+    assert max(tiger_exact_q(0, 20, 0.95)) == pytest.approx(11.8796, abs=1e-4)
+    q = tiger_exact_q(2, 18, 0.95)
+    assert q[OPEN_RIGHT] > q[LISTEN] > q[OPEN_LEFT]                   # two hears of the left: open the right door
+    thr = lambda k: {n: ((1, 0, 1) if n >= k else (0, 0, 1)) for n in range(25)}   # noqa: E731
+    assert tiger_policy_value(thr(2)) == pytest.approx(11.636, abs=1e-3)
+    assert tiger_policy_value(thr(3)) == pytest.approx(9.569, abs=1e-3)
+    prob = tiger()
+    from torchact.agent import run_episode
+
+    class Threshold:                                                  # opens after three net hears
+        def plan(self, belief, generator, **kw):
+            p = float(belief.val[0][0][0])
+            a = OPEN_RIGHT if p > 0.99 else OPEN_LEFT if p < 0.01 else LISTEN
+            return type("R", (), {"action": a, "stats": {}})()
+    recs = [run_episode(prob.env, prob.model, Threshold(), seed=s, max_steps=20).to_dict() for s in range(10)]
+    freq = tiger_open_frequencies(recs)
+    assert all(o == 0 and w == 0 for n, (o, w, d) in freq.items() if n < 3)
+    assert all(o == d and w == 0 for n, (o, w, d) in freq.items() if n >= 3)
+    assert tiger_policy_value(freq) == pytest.approx(9.569, abs=1e-3)
 
 
 def test_particle_filter_matches_exact_belief():

@@ -16,9 +16,12 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 3. **Expansion.** A history not in the tree is added (every action with ``N = V = 0``), and
 4. **Leaf value** of the new history, up to the horizon ``d_max`` (in the runner AcT's
    ``ceil(ln eps / ln delta)``; Silver & Veness stop where ``gamma^d < 0.01``, ``--epsilon 0.01`` here).
-   By default (``leaf="mdp"``, issue 25; a deviation from Silver & Veness) the best return with the state
-   known, tabulated once by value iteration on the joint states (:func:`expected_rollout_values` with
-   ``best=True``): an optimistic value without sampling noise. ``leaf="expected"``: the rollout policy's
+   By default (``leaf="mixed"``, issue 25; a deviation from Silver & Veness) the midpoint of two values
+   tabulated once on the joint states: the best return with the state known (``leaf="mdp"``, value
+   iteration, :func:`expected_rollout_values` with ``best=True``; optimistic: it values every belief as if
+   the state were known) and the best return of repeating one action (``leaf="blind"``,
+   :func:`blind_values`; a policy that ignores its observations, so it cannot over-value information),
+   as AlphaGo mixes its two leaf evaluations half and half. ``leaf="expected"``: the rollout policy's
    expected return; ``leaf="sampled"`` (Silver & Veness, and the fallback where the joint table is too
    large): one rollout, actions from the rollout policy (uniform, or the problem's preferred actions) until
    a terminal state or ``d_max``. docs/peers.md section 3b says why (Tiger got worse with the budget).
@@ -28,11 +31,12 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 A simulated state that is terminal (absorbing in some factor, :attr:`GenerativeModel.absorbing`) ends
 the simulation. Acting: the root action with the highest ``V`` (Silver & Veness), the policy reported is
 the root's visit distribution. The exploration constant (:func:`exploration_constant`, ``--kappa``) is
-``c = kappa * (R_hi - R_lo)``, one step's reward range, over the optimistic ``mdp`` leaf, and ``c = kappa *
+``c = kappa * (R_hi - R_lo)``, one step's reward range, over the tabulated ``mixed`` / ``mdp`` / ``blind``
+leaves, and ``c = kappa *
 (R_hi - R_lo) * sum_{t < d_max} gamma^t``, the range of discounted returns over the horizon, over a rollout
 leaf (``exploration="auto"``; Silver & Veness's ``c = R_hi - R_lo`` is the range of returns seen in trial
 runs). A pessimistic rollout leaf needs the wide ``c`` (else the first-tried action's deeper subtree wins);
-an optimistic leaf corrects itself and needs only one reward range (docs/peers.md section 3b).
+a leaf whose error is a few steps' rewards needs only one reward range (docs/peers.md section 3b).
 
 **Beliefs.** The runner's agent loop tracks every planner's belief exactly (:func:`torchact.efe.perceive`),
 and ``root="exact"`` (the default) draws the root states from that belief. POMCP's own belief, a particle
@@ -66,9 +70,11 @@ from .reward import RewardModel, resolve_reward
 from .search_base import SearchConfig
 
 __all__ = ["POMCPConfig", "Simulator", "RewardModel", "reward_model", "POMCPTree", "POMCPResult", "pomcp_search",
-           "POMCPPlanner", "update_particles", "preferred_rollout", "exploration_constant"]
+           "POMCPPlanner", "update_particles", "preferred_rollout", "exploration_constant", "blind_values"]
 
 
+#: the values of a new history (:attr:`POMCPConfig.leaf`)
+LEAVES = ("mdp", "blind", "mixed", "expected", "sampled")
 #: the rules for UCB1's ``c`` (:attr:`POMCPConfig.exploration`)
 EXPLORATION = ("auto", "bound", "reward", "observed", "values")
 
@@ -84,13 +90,16 @@ class POMCPConfig:
     root: ``"exact"`` (root states drawn from the belief handed to ``plan``) or ``"particles"`` (the
         planner's own particle filter, see :meth:`POMCPPlanner.observe`).
     particles: size of the particle filter's set.
-    leaf: the value of a new history: ``"mdp"`` (the default), the best return with the state known
-        (value iteration on the joint states: an optimistic bound, no sampling noise); ``"expected"``, the
-        rollout policy's expected return from its state; both tabulated once per planner
+    leaf: the value of a new history: ``"mixed"`` (the default), the midpoint of ``"mdp"`` and ``"blind"``;
+        ``"mdp"``, the best return with the state known (value iteration on the joint states: an optimistic
+        bound, no sampling noise; the default before, it over-listens on Tiger, docs/peers.md 3b);
+        ``"blind"``, the best return of repeating one action (:func:`blind_values`); ``"expected"``, the
+        rollout policy's expected return from its state; all tabulated once per planner
         (:func:`expected_rollout_values`; one sampled rollout where the joint table is too large);
         ``"sampled"``, one sampled rollout (Silver & Veness). Issue 25: the sampled rollout's noise decided
         Tiger's actions, and the uniform rollout's pessimism made it worse with the budget (docs/peers.md 3b).
-    exploration: ``c`` of UCB1: ``"auto"`` (the default), ``"reward"`` over the ``mdp`` leaf, else
+    exploration: ``c`` of UCB1: ``"auto"`` (the default), ``"reward"`` over a tabulated ``mixed``, ``mdp`` or
+        ``blind`` leaf, else
         ``"bound"``; ``"bound"``, ``kappa`` times the a-priori bound of :func:`exploration_constant`;
         ``"reward"``, ``kappa (R_hi - R_lo)``, one step's reward range; ``"observed"``, ``kappa`` times the range of the returns seen so far in
         this search (Silver & Veness's ``R_hi - R_lo`` of returns, taken online; the bound until two returns
@@ -105,7 +114,7 @@ class POMCPConfig:
     max_depth: int = 90
     root: Literal["exact", "particles"] = "exact"
     particles: int = 1000
-    leaf: Literal["mdp", "expected", "sampled"] = "mdp"
+    leaf: Literal["mdp", "blind", "mixed", "expected", "sampled"] = "mixed"
     exploration: Literal["auto", "bound", "reward", "observed", "values"] = "auto"
 
     def __post_init__(self):
@@ -125,8 +134,8 @@ class POMCPConfig:
             raise ValueError(f"root must be 'exact' or 'particles', got {self.root!r}")
         if not isinstance(self.particles, int) or self.particles < 1:
             raise ValueError(f"particles must be a positive integer, got {self.particles!r}")
-        if self.leaf not in ("mdp", "expected", "sampled"):
-            raise ValueError(f"leaf must be 'mdp', 'expected' or 'sampled', got {self.leaf!r}")
+        if self.leaf not in LEAVES:
+            raise ValueError(f"leaf must be one of {', '.join(map(repr, LEAVES))}, got {self.leaf!r}")
         if self.exploration not in EXPLORATION:
             raise ValueError(f"exploration must be one of {', '.join(map(repr, EXPLORATION))}, got {self.exploration!r}")
 
@@ -366,13 +375,16 @@ def _parent_index(model: GenerativeModel, parents, joint: np.ndarray) -> np.ndar
 
 
 def expected_rollout_values(sim: Simulator, gamma: float, depth: int,
-                            rollout: Optional[tuple[list, list]] = None, best: bool = False) -> Optional[list]:
+                            rollout: Optional[tuple[list, list]] = None, best: bool = False,
+                            blind: bool = False) -> Optional[list]:
     """The expected return of the rollout policy (uniform, or uniform over the preferred actions of
     :func:`preferred_rollout`) from every joint state, for every number of steps left: ``V[k][s]``,
     ``V_0 = 0``, ``V_k(s) = sum_u pi(u | s) [R(s, u) + sum_s' T(s' | s, u) (R_o(s', u) + gamma [s' not
     terminal] V_{k-1}(s'))]`` (``R_o``: the expected reward of the observation). It is what a sampled rollout
-    estimates, without its sampling noise. None when the joint transition is larger than
-    :data:`MAX_EXPECTED_ROLLOUT` entries (then rollouts are sampled)."""
+    estimates, without its sampling noise. ``best=True``: the max over ``u`` in place of the policy's mean
+    (value iteration, the known-state optimum); ``blind=True``: one chain per action, ``alpha_u^k`` with
+    ``alpha_u^{k-1}`` in the bracket, and ``V_k = max_u alpha_u^k`` (:func:`blind_values`). None when the
+    joint transition is larger than :data:`MAX_EXPECTED_ROLLOUT` entries (then rollouts are sampled)."""
     m = sim.model
     J, U = m.num_states, sim.U
     joint = np.arange(J)
@@ -414,13 +426,25 @@ def expected_rollout_values(sim: Simulator, gamma: float, depth: int,
         for j, k in enumerate(of_state):
             pi[j, actions[k]] = 1.0 / len(actions[k])
     V = [np.zeros(J)]
+    alpha = np.zeros((J, U))                                      # blind: the return of repeating u, per u
     for _ in range(depth):
         cont = np.zeros((J, U))
         for u in range(U):
-            after = r_o[u] + gamma * alive * V[-1]               # [J] over s'
+            after = r_o[u] + gamma * alive * (alpha[:, u] if blind else V[-1])   # [J] over s'
             cont[:, u] = r_sa[u] + (prob[u] * after[nxt[u]]).sum(-1)
-        V.append(cont.max(-1) if best else (pi * cont).sum(-1))
+        alpha = cont
+        V.append(cont.max(-1) if best or blind else (pi * cont).sum(-1))
     return [v.tolist() for v in V]
+
+
+def blind_values(sim: Simulator, gamma: float, depth: int) -> Optional[list]:
+    """The blind-policy values (Hauskrecht 2000, "Value-function approximations for POMDPs", the usual lower
+    bound of HSVI and DESPOT): ``V[k][s] = max_a alpha_a^k(s)``, where ``alpha_a^k`` is the expected return of
+    repeating action ``a`` for ``k`` steps from ``s`` (:func:`expected_rollout_values` with ``blind=True``).
+    A policy that ignores its observations: over-valuing information the way the known-state optimum
+    (``best=True``) does is impossible; the one freedom kept, the action chosen per state, is its gap to the
+    belief-level bound ``max_a sum_s b(s) alpha_a(s)``. None where the table is too large."""
+    return expected_rollout_values(sim, gamma, depth, blind=True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -479,7 +503,7 @@ def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
     """``c = kappa * (R_hi - R_lo) * sum_{t < d_max} gamma^t``: ``kappa`` times the range of the discounted
     returns over the horizon (Silver & Veness set ``c`` to the range of returns seen in trial runs; this is
     that range's a-priori bound from the one-step reward range); with ``exploration="reward"`` (``"auto"``
-    over the ``mdp`` leaf, resolved by :func:`pomcp_search`) ``kappa * (R_hi - R_lo)``."""
+    over a tabulated ``mixed`` / ``mdp`` / ``blind`` leaf, resolved by :func:`pomcp_search`) ``kappa * (R_hi - R_lo)``."""
     g, d = config.discount, config.max_depth
     horizon = d if g >= 1 else (1 - g ** d) / (1 - g)
     if config.exploration == "reward":                       # the one-step reward range, no horizon factor
@@ -490,9 +514,9 @@ def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
 def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
                  rollout: Optional[tuple[list, list]] = None, leaf_values: Optional[list] = None) -> POMCPResult:
     """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
-    if config.exploration == "auto":   # one reward range over an optimistic leaf, the horizon bound over a rollout
-        optimistic = leaf_values is not None and config.leaf == "mdp"
-        config = dataclasses.replace(config, exploration="reward" if optimistic else "bound")
+    if config.exploration == "auto":   # one reward range over a tabulated bound leaf, the horizon bound over a rollout
+        bound_leaf = leaf_values is not None and config.leaf in ("mdp", "blind", "mixed")
+        config = dataclasses.replace(config, exploration="reward" if bound_leaf else "bound")
     t0 = time.perf_counter()
     U, gamma, dmax = sim.U, config.discount, config.max_depth
     c = c0 = exploration_constant(sim, config)
@@ -639,9 +663,16 @@ class POMCPPlanner:
         self.reward = reward if reward is not None else reward_model(problem)
         self.sim = Simulator(self.model, self.reward)
         self.rollout = preferred_rollout(problem, self.sim) if rollout == "problem" else None
-        self.leaf_values = (expected_rollout_values(self.sim, config.discount, config.max_depth, self.rollout,
-                                                    best=config.leaf == "mdp")
-                            if config.leaf != "sampled" else None)
+        if config.leaf in ("blind", "mixed"):
+            self.leaf_values = blind_values(self.sim, config.discount, config.max_depth)
+            if config.leaf == "mixed" and self.leaf_values is not None:
+                hi = expected_rollout_values(self.sim, config.discount, config.max_depth, best=True)
+                self.leaf_values = [(0.5 * (np.asarray(a) + np.asarray(b))).tolist() for a, b in zip(hi, self.leaf_values)]
+        elif config.leaf != "sampled":
+            self.leaf_values = expected_rollout_values(self.sim, config.discount, config.max_depth, self.rollout,
+                                                       best=config.leaf == "mdp")
+        else:
+            self.leaf_values = None
         self.rng = random.Random(0)
         self.particles: Optional[list] = None
         self.exact_since: Optional[int] = None  # the real step at which the filter starved (then: the exact belief)
