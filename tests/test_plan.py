@@ -184,7 +184,7 @@ def test_explain_and_verbose_show_pomcp_plans():
     r = _cli("torchact.explain", "--pomdp", tiger, "--planner", "pomcp", "--sims", "300", "--step", "1")
     assert r.returncode == 0, r.stderr
     assert "decision 1 of seed 0" in r.stdout and "search: planner=pomcp, depth=18, discount=0.95" in r.stdout
-    assert "leaf=mdp" in r.stdout and "principal variation" in r.stdout and "higher is better" in r.stdout
+    assert "leaf=mixed" in r.stdout and "principal variation" in r.stdout and "higher is better" in r.stdout
     run = _cli("torchact.run", "--pomdp", tiger, "--planner", "pomcp", "--sims", "300", "--episodes", "1",
                "--max-steps", "2", "--verbose")
     assert run.returncode == 0, run.stderr
