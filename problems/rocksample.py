@@ -361,6 +361,7 @@ def _sensor_reward_tables(layout: Layout, pos: np.ndarray, q: np.ndarray, cols: 
 PREFERENCES = ("paper", "task")
 ROLLOUT_CHECKS = ("predicted", "split", "expected")   # an on-cell check in the fused rollout (RockSampleRollout)
 MODELS = ("auto", "unfactorised", "factorised", "per-rock")   # the agent's model (auto: by the preferences)
+ROLLOUT_POLICIES = ("heuristic", "target")   # the fused rollout's default policy (--rollout-policy)
 ROLLOUT_BACKENDS = ("auto", "c", "numpy", "torch")    # the fused rollout's (auto: the compiled walk, else numpy)
 
 
@@ -916,8 +917,13 @@ class RockSampleRollout:
     (which draws among the outcome branches), tested against ``perceive`` instead.
     """
 
-    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "auto", checks: str = "predicted"):
+    def __init__(self, layout: Layout, model: GenerativeModel, backend: str = "auto", checks: str = "predicted",
+                 policy: str = "heuristic"):
         from torchact.model import LN_FLOOR_OUTCOME
+
+        if policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"rollout policy must be one of {ROLLOUT_POLICIES}, got {policy!r}")
+        self.policy = policy
 
         if backend not in ROLLOUT_BACKENDS:
             raise ValueError(f"backend must be one of {ROLLOUT_BACKENDS}, got {backend!r}")
@@ -967,6 +973,43 @@ class RockSampleRollout:
         self.c_tables.update(accuracy=np.ascontiguousarray(self.reader.accuracy.numpy(), np.float64),
                              rx=np.ascontiguousarray(self.reader.rx.numpy(), np.int64),
                              ry=np.ascontiguousarray(self.reader.ry.numpy(), np.int64))
+        self.dpow = DISCOUNT ** np.arange(3 * n + 2, dtype=np.float64)                # the target rule's delta^j
+
+    def preferred_target(self, pos: np.ndarray, pg: np.ndarray, tol: float) -> np.ndarray:
+        """The target rule (``--rollout-policy target``) ``[B, U]`` (bool): a rock known good here (``P >= 1 -
+        tol``): sample; an undecided rock here (``P > tol``): check it (the walk then charges the expected
+        sample, ``checks="expected"``); else the moves towards the best of "collect rock ``i``, then exit",
+        ``P_i delta^(d_i + 1) + delta^(d_i + n - x_i)`` (``d_i`` the Manhattan distance; the reward of the check's
+        expected sample one step after the check, the exit's ``n - x_i`` east moves later), and "exit now",
+        ``delta^(n - x - 1)`` (east); every action at the exit. The task's discount ``delta`` = 0.95; the first
+        best rock on ties, the exit on a tie with it. Equal to the compiled rule (``tests/test_rocksample_kernel.py``)."""
+        T, n, k = self.c_tables, self.layout.n, self.k
+        B = pos.shape[0]
+        rx, ry, rock_cell, dpow = T["rx"], T["ry"], T["rock_cell"], self.dpow
+        pref = np.zeros((B, 5 + k), dtype=bool)
+        x, y = pos % n, pos // n
+        here = pos[:, None] == rock_cell[None, :]
+        sample_now = (here & (pg >= 1 - tol)).any(1)
+        undecided = here & (pg > tol)
+        check_here = undecided.any(1) & ~sample_now
+        d = np.abs(rx[None, :] - x[:, None]) + np.abs(ry[None, :] - y[:, None])
+        inside = pos < self.cells
+        dd = np.where(inside[:, None], d, 0)
+        v = np.where((pg > tol) & ~here, pg * dpow[dd + 1] + dpow[dd + n - rx[None, :]], -np.inf)
+        best = v.argmax(1) if k else np.zeros(B, dtype=np.int64)
+        rows = np.arange(B)
+        go = v[rows, best] > dpow[np.where(inside, n - x - 1, 0)]
+        dx, dy = rx[best] - x, ry[best] - y
+        pref[:, NORTH] = go & (dy > 0)
+        pref[:, SOUTH] = go & (dy < 0)
+        pref[:, EAST] = (go & (dx > 0)) | ~go
+        pref[:, WEST] = go & (dx < 0)
+        pref[check_here] = False
+        pref[:, 5:] |= undecided & check_here[:, None]
+        pref[sample_now] = False
+        pref[sample_now, SAMPLE] = True
+        pref[~inside] = True
+        return pref
 
     def __call__(self, belief: Belief, prior, evaluator, rollout: str) -> Optional["_RockWalk"]:
         if rollout not in ("predicted", "sampled") or type(evaluator) is not ExactEFE:
@@ -978,12 +1021,17 @@ class RockSampleRollout:
         pos, pg = self.reader.marginals(belief)
         pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
         resolve = self.checks if rollout == "predicted" else "predicted"
-        if self.backend == "c" and rollout == "predicted" and resolve == "predicted" and (
+        target = self.policy == "target" and pref is not None and rollout == "predicted"
+        if target:
+            if self.backend == "torch":
+                raise ValueError("rollout policy 'target' needs the numpy or the compiled backend")
+            resolve = "expected"                  # the target rule checks a rock on its cell once: expected
+        if self.backend == "c" and rollout == "predicted" and (resolve == "predicted" or target) and (
                 pref is None or pref.rule == "paper"):
-            return _RockWalkC(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy())
+            return _RockWalkC(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(), target=target)
         if self.backend in ("numpy", "c"):
             return _RockWalkNumpy(self, pref, pos.numpy().copy(), pg.to(torch.float64).numpy().copy(),
-                                  sampled=rollout == "sampled", resolve=resolve)
+                                  sampled=rollout == "sampled", resolve=resolve, target=target)
         if resolve != "predicted":
             raise ValueError(f"rollout checks {resolve!r} need the numpy backend")
         return _RockWalk(self, pref, pos.clone(), pg.to(torch.float64).clone())
@@ -1010,8 +1058,8 @@ class _RockWalkC:
     by row as the numpy walk draws them), values equal to 1e-12 (``tests/test_rocksample_kernel.py``)."""
 
     def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
-                 pg: np.ndarray):
-        self.t, self.prior, self.pos, self.pg = tables, prior, pos, pg
+                 pg: np.ndarray, target: bool = False):
+        self.t, self.prior, self.pos, self.pg, self.target = tables, prior, pos, pg, target
 
     def walk_all(self, steps: torch.Tensor, delta: float, generator: torch.Generator
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1027,7 +1075,7 @@ class _RockWalkC:
         dj = np.array([delta ** j for j in range(Lmax)], dtype=np.float64)
         value, last, self.pos, self.pg = rocksample_kernel.rollout(
             rocksample_kernel.load(), t.c_tables, k=t.k, U=U, cells=t.cells, side=t.layout.n, pos=self.pos,
-            pg=self.pg, L=L, u=u, dj=dj, prior=self.prior, eps=t.eps)
+            pg=self.pg, L=L, u=u, dj=dj, prior=self.prior, eps=t.eps, target=t.dpow if self.target else None)
         return torch.from_numpy(value), torch.from_numpy(last)
 
 
@@ -1051,8 +1099,9 @@ class _RockWalkNumpy:
     """
 
     def __init__(self, tables: RockSampleRollout, prior: Optional[RockSampleHeuristic], pos: np.ndarray,
-                 pg: np.ndarray, sampled: bool = False, resolve: str = "predicted"):
+                 pg: np.ndarray, sampled: bool = False, resolve: str = "predicted", target: bool = False):
         self.t, self.prior, self.pos, self.pg, self.sampled = tables, prior, pos, pg, sampled
+        self.target = target and prior is not None
         self.resolve = resolve
         n = pos.shape[0]
         self.w, self.owner, self.leaves = np.ones(n), np.arange(n), n                    # rows of each leaf
@@ -1072,7 +1121,12 @@ class _RockWalkNumpy:
 
         t, T, pos, pg = self.t, self.t.np, self.pos, self.pg
         n = pos.shape[0]
-        pref = None if self.prior is None else torch.from_numpy(self.prior.preferred_numpy(pos, pg))
+        if self.prior is None:
+            pref = None
+        elif self.target:                                                       # --rollout-policy target
+            pref = torch.from_numpy(t.preferred_target(pos, pg, self.prior.tol))
+        else:
+            pref = torch.from_numpy(self.prior.preferred_numpy(pos, pg))
         a = pick(pref, n, 5 + t.k, generator).numpy()
         g = T["G0"][a, pos]
         inside = pos < t.cells
@@ -1289,6 +1343,9 @@ def _check_factored(n: int, k: int) -> None:
     Option("rollout_checks", str, "predicted", "--preferences task, fused rollout: an undecided rock's check on its cell "
            "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
            "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
+    Option("rollout_policy", str, "heuristic", "--preferences task with --heuristic, fused rollout: the default "
+           "policy is the section 4.3 heuristic (heuristic) or the target rule (target: the best of each rock's "
+           "P delta^d and the exit, an on-cell check resolved in expectation; docs/rocksample.md §8)", ROLLOUT_POLICIES),
     Option("rollout_backend", str, "auto", "--preferences task, fused rollout: compiled C (built at first use "
            "with the system compiler; auto falls back to numpy without one), numpy, or torch", ROLLOUT_BACKENDS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
@@ -1298,7 +1355,7 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
                     model: str = "auto", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
                     joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted",
-                    rollout_backend: str = "auto") -> Problem:
+                    rollout_backend: str = "auto", rollout_policy: str = "heuristic") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model
     (``auto``: unfactorised with the paper's preferences, factorised with the task's; docs/rocksample.md §8)."""
     if n < 1 or k < 1:
@@ -1330,7 +1387,8 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     elif model == "per-rock":
         m = build_per_rock(lay, c, joint=joint_tables, preferences=preferences)
     if preferences == "task" and fused_rollout and not joint_tables:   # the rollout leaf on (cell, marginals)
-        m.rollout_walker = RockSampleRollout(lay, m, backend=rollout_backend, checks=rollout_checks)
+        m.rollout_walker = RockSampleRollout(lay, m, backend=rollout_backend, checks=rollout_checks,
+                                             policy=rollout_policy)
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,

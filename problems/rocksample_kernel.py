@@ -84,6 +84,35 @@ static void preferred(int64_t p, const double *P, int64_t k, int64_t U, int64_t 
     if (p >= cells) memset(pref, 1, (size_t)U);
 }
 
+/* the target rule (RockSampleRollout.preferred_target, --rollout-policy target), one row: a rock known good
+   here: sample; an undecided rock here: check it; else the moves towards the best of "collect rock i, then
+   exit" (P_i dpow[d_i + 1] + dpow[d_i + side - x_i]) and "exit now" (dpow[side - x - 1]), east for the exit */
+static void preferred_target(int64_t p, const double *P, int64_t k, int64_t U, int64_t cells, int64_t side,
+                             const int64_t *rx, const int64_t *ry, const int64_t *rock_cell, double tol,
+                             const double *dpow, char *pref)
+{
+    memset(pref, 0, (size_t)U);
+    if (p >= cells) { memset(pref, 1, (size_t)U); return; }
+    int64_t x = p % side, y = p / side, target = -1;
+    for (int64_t i = 0; i < k; i++)
+        if (p == rock_cell[i] && P[i] >= 1 - tol) { pref[SAMPLE] = 1; return; }
+    for (int64_t i = 0; i < k; i++)
+        if (p == rock_cell[i] && P[i] > tol) { pref[5 + i] = 1; return; }
+    double best = dpow[side - x - 1];
+    for (int64_t i = 0; i < k; i++) {
+        if (!(P[i] > tol) || p == rock_cell[i]) continue;
+        int64_t d = llabs(rx[i] - x) + llabs(ry[i] - y);
+        double v = P[i] * dpow[d + 1] + dpow[d + side - rx[i]];
+        if (v > best) { best = v; target = i; }
+    }
+    if (target < 0) { pref[EAST] = 1; return; }
+    int64_t dx = rx[target] - x, dy = ry[target] - y;
+    if (dy > 0) pref[NORTH] = 1;
+    if (dy < 0) pref[SOUTH] = 1;
+    if (dx > 0) pref[EAST] = 1;
+    if (dx < 0) pref[WEST] = 1;
+}
+
 static double safe_log(double x, double eps) { return log(x > eps ? x : eps); }
 
 /* every step of every row's rollout on predicted beliefs (RockSampleRollout / _RockWalkNumpy.step with
@@ -94,12 +123,15 @@ int64_t rs_rollout(int64_t n, int64_t k, int64_t U, int64_t cells, int64_t side,
                    const double *accuracy, const int64_t *rx, const int64_t *ry, const int64_t *rock_cell,
                    const int64_t *npos, const double *G0, const double *lnCs, const double *lnCr,
                    const int64_t *rock_at, const double *acc, const double *H, double eps,
-                   double *value, double *last)
+                   int64_t target_rule, const double *dpow, double *value, double *last)
 {
     int64_t P1 = cells + 1, off = 0;
     char *pref = malloc((size_t)U), *check = malloc((size_t)k), *worth = malloc((size_t)k);
     int64_t *dist = malloc(sizeof(int64_t) * (size_t)k);
-    if (!pref || !check || !worth || !dist) { free(pref); free(check); free(worth); free(dist); return -1; }
+    double *pending = calloc((size_t)(n > 0 ? n : 1), sizeof(double));
+    if (!pref || !check || !worth || !dist || !pending) {
+        free(pref); free(check); free(worth); free(dist); free(pending); return -1;
+    }
     for (int64_t j = 0; j < Lmax; j++) {
         for (int64_t r = 0; r < n; r++) {
             if (L[r] <= j) continue;
@@ -109,7 +141,9 @@ int64_t rs_rollout(int64_t n, int64_t k, int64_t U, int64_t cells, int64_t side,
             off += U;
             int64_t a = 0;
             double best = -2.0;
-            if (use_prior)
+            if (use_prior && target_rule)
+                preferred_target(p, Pr, k, U, cells, side, rx, ry, rock_cell, tol, dpow, pref);
+            else if (use_prior)
                 preferred(p, Pr, k, U, cells, side, accuracy, rx, ry, rock_cell, tol, pref, check, worth, dist);
             for (int64_t b = 0; b < U; b++) {
                 double v = (!use_prior || pref[b]) ? uu[b] : -1.0;
@@ -130,12 +164,22 @@ int64_t rs_rollout(int64_t n, int64_t k, int64_t U, int64_t cells, int64_t side,
                 g += (1 - Pi) * (safe_log(1 - Pi, eps) - lnCr[0]) + Pi * (safe_log(Pi, eps) - lnCr[2]);
                 Pr[ri] = 0.0;                                /* a sampled rock turns bad */
             }
+            g += pending[r];                                 /* the target rule: last step's expected sample */
+            pending[r] = 0.0;
             value[r] += dj[j] * g;
             last[r] = g;
             pos[r] = npos[a * P1 + p];
+            if (target_rule && a >= 5 && p < cells) {        /* an exact reading on the rock's cell: expected */
+                int64_t i = a - 5;
+                double Pi = Pr[i];
+                if (p == rock_cell[i] && Pi > 0 && Pi < 1) {
+                    pending[r] = Pi * (lnCr[1] - lnCr[2]);
+                    Pr[i] = 0.0;
+                }
+            }
         }
     }
-    free(pref); free(check); free(worth); free(dist);
+    free(pref); free(check); free(worth); free(dist); free(pending);
     return off;
 }
 """
@@ -195,7 +239,8 @@ def load() -> Optional[ctypes.CDLL]:
             f = lib.rs_rollout
             f.restype = _i64
             f.argtypes = [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _i64, _dbl,
-                          _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _dbl, _ptr, _ptr]
+                          _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _dbl, _i64, _ptr, _ptr,
+                          _ptr]
             _LIB, REASON = lib, ""
             return _LIB
         except (OSError, subprocess.SubprocessError, AttributeError) as e:
@@ -209,10 +254,12 @@ def _p(a: np.ndarray) -> int:
 
 
 def rollout(lib: ctypes.CDLL, tables: dict, *, k: int, U: int, cells: int, side: int, pos: np.ndarray,
-            pg: np.ndarray, L: np.ndarray, u: np.ndarray, dj: np.ndarray, prior, eps: float
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            pg: np.ndarray, L: np.ndarray, u: np.ndarray, dj: np.ndarray, prior, eps: float,
+            target: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run :data:`SOURCE`'s ``rs_rollout``: ``(value [n], last [n], pos [n], pg [n, k])``, the last two the
-    cells and marginals after the rollout (contiguous copies of the inputs, stepped in place).
+    cells and marginals after the rollout (contiguous copies of the inputs, stepped in place). ``target``: the
+    discount's powers ``delta^j`` (``j < 3 side + 2``) for the target rule (``--rollout-policy target``, with the
+    on-cell check resolved in expectation), ``None`` for the heuristic's rule.
     ``tables``: :class:`problems.rocksample.RockSampleRollout`'s numpy tables; ``prior``: the heuristic (its
     ``tol`` and layout) or ``None`` (uniform)."""
     n = pos.shape[0]
@@ -226,9 +273,14 @@ def rollout(lib: ctypes.CDLL, tables: dict, *, k: int, U: int, cells: int, side:
     T = tables
     args = [T[name] for name in ("accuracy", "rx", "ry", "rock_cell", "npos", "G0", "lnCs", "lnCr", "rock_at",
                                  "acc", "H")]
+    if target is not None:
+        target = c(target, np.float64)
+        if target.size < 3 * side + 2:
+            raise ValueError(f"the target rule needs {3 * side + 2} powers of the discount, got {target.size}")
     used = lib.rs_rollout(n, k, U, cells, side, _p(pos), _p(pg), _p(L), int(L.max()) if n else 0, _p(u), _p(dj),
                           int(prior is not None), float(prior.tol) if prior is not None else 0.0,
-                          *[_p(a) for a in args], eps, _p(value), _p(last))
+                          *[_p(a) for a in args], eps, int(target is not None),
+                          _p(target) if target is not None else 0, _p(value), _p(last))
     if used < 0:
         raise MemoryError("the compiled RockSample rollout could not allocate its scratch rows")
     return value, last, pos, pg

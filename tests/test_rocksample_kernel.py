@@ -23,6 +23,19 @@ def _tree_beliefs(p, sims=60, seed=0):
     return t.read_beliefs(ids), t.depth[:t.num_nodes].clone()
 
 
+def _both_backends(p, b, depth, seed):
+    """``{backend: (values, evaluations, generator state after)}`` of the compiled and the numpy walk."""
+    walker, out = p.model.rollout_walker, {}
+    for backend in ("c", "numpy"):
+        walker.backend = backend
+        g = torch.Generator().manual_seed(seed)
+        v, ne = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=18, delta=0.95, rollout_depth=None,
+                               rollout="predicted", generator=g)
+        out[backend] = (v, ne, g.get_state())
+    walker.backend = "c"
+    return out
+
+
 @needs_cc
 @pytest.mark.parametrize("heuristic", [True, False])
 @pytest.mark.parametrize("n, k, layout, model", [(7, 8, "standard", "factorised"), (7, 8, "standard", "per-rock"),
@@ -33,13 +46,7 @@ def test_compiled_walk_equals_numpy(n, k, layout, model, heuristic):
     assert walker.backend == "c"
     b, depth = _tree_beliefs(p)
     assert b.batch > 20
-    out = {}
-    for backend in ("c", "numpy"):
-        walker.backend = backend
-        g = torch.Generator().manual_seed(7)
-        v, ne = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=18, delta=0.95, rollout_depth=None,
-                               rollout="predicted", generator=g)
-        out[backend] = (v, ne, g.get_state())
+    out = _both_backends(p, b, depth, seed=7)
     assert float((out["c"][0] - out["numpy"][0]).abs().max()) <= 1e-12
     assert out["c"][1] == out["numpy"][1] > 0                   # the same one-step evaluations
     assert torch.equal(out["c"][2], out["numpy"][2])            # the same random numbers drawn
@@ -116,3 +123,58 @@ def test_bad_backend_and_bad_cells_refused():
 def test_auto_model_follows_the_preferences():
     assert len(problems.make("rocksample", n=3, k=2, layout="random").model.sizes) == 1            # paper: joint
     assert len(problems.make("rocksample", n=3, k=2, layout="random", preferences="task").model.sizes) == 3
+
+
+@needs_cc
+@pytest.mark.parametrize("n, k, layout", [(7, 8, "standard"), (5, 3, "random"), (11, 11, "standard")])
+def test_target_rule_compiled_equals_numpy(n, k, layout):
+    """``--rollout-policy target``: the compiled walk equals the numpy walk (values, draws)."""
+    p = problems.make("rocksample", n=n, k=k, layout=layout, heuristic=True, preferences="task",
+                      rollout_policy="target")
+    b, depth = _tree_beliefs(p, sims=40)
+    out = _both_backends(p, b, depth, seed=5)
+    assert float((out["c"][0] - out["numpy"][0]).abs().max()) <= 1e-12
+    assert out["c"][1] == out["numpy"][1]
+    assert torch.equal(out["c"][2], out["numpy"][2])
+
+
+def test_target_rule_on_a_hand_made_row():
+    """The rule's choices on RS(5,3)'s cells, against the closed form of its scores."""
+    p = problems.make("rocksample", n=5, k=3, layout="random", heuristic=True, preferences="task",
+                      rollout_policy="target")
+    w, lay = p.model.rollout_walker, p.model.rollout_walker.layout
+    n, tol, d = lay.n, p.prior.tol, 0.95
+    (x0, y0), (x1, y1), _ = lay.rocks
+    cell0 = y0 * n + x0
+    pg = np.array([[1.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    pos = np.array([cell0, cell0, cell0])
+    pref = w.preferred_target(pos, pg, tol)
+    assert pref[0].nonzero()[0].tolist() == [4]                     # known good here: sample
+    assert pref[1].nonzero()[0].tolist() == [5]                     # undecided here: check it
+    assert pref[2].nonzero()[0].tolist() == [2]                     # nothing left: east, to the exit
+    # away from every rock: the best of P_i d^(dist + 1) + d^(dist + n - x_i) and the exit's d^(n - x - 1)
+    for cell in range(n * n):
+        if cell in [r[1] * n + r[0] for r in lay.rocks]:
+            continue
+        x, y = cell % n, cell // n
+        P = np.array([0.9, 0.6, 0.2])
+        score = [P[i] * d ** (abs(rx - x) + abs(ry - y) + 1) + d ** (abs(rx - x) + abs(ry - y) + n - rx)
+                 for i, (rx, ry) in enumerate(lay.rocks)]
+        got = w.preferred_target(np.array([cell]), P[None, :], tol)[0]
+        i = int(np.argmax(score))
+        if score[i] > d ** (n - x - 1):
+            rx, ry = lay.rocks[i]
+            want = {a for a, ok in ((0, ry > y), (1, ry < y), (2, rx > x), (3, rx < x)) if ok}
+        else:
+            want = {2}
+        assert set(got.nonzero()[0].tolist()) == want, (cell, score)
+    assert w.preferred_target(np.array([n * n]), pg[:1], tol).all()  # the exit: every action
+
+
+def test_target_rule_refuses_the_torch_backend():
+    p = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task",
+                      rollout_policy="target", rollout_backend="torch")
+    with pytest.raises(ValueError, match="target"):
+        p.model.rollout_walker(p.model.initial_belief(), p.prior, ExactEFE(), "predicted")
+    with pytest.raises(ValueError, match="rollout_policy must be one of|rollout policy must be one of"):
+        problems.make("rocksample", n=3, k=2, layout="random", preferences="task", rollout_policy="greedy")
