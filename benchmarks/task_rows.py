@@ -150,7 +150,8 @@ def speed(a) -> None:
     print("load average (1 min) per round:", " ".join(loads))
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line; runner flags after ``--`` go to every row (``extra``)."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks.task_rows", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=("rows", "speed"))
@@ -168,8 +169,16 @@ def main(argv=None) -> None:
     ap.add_argument("--out-dir", default=OUT)
     ap.add_argument("--overwrite", action="store_true", help="replace existing row / speed files (tracked results)")
     ap.add_argument("extra", nargs="*", help="after --: more runner flags for every row")
-    a = ap.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cut = argv.index("--") if "--" in argv else len(argv)   # argparse drops a positional list given after options
+    a = ap.parse_args(argv[:cut])
+    a.extra = [*a.extra, *argv[cut + 1:]]
     a.error = ap.error
+    return a
+
+
+def main(argv=None) -> None:
+    a = parse_args(argv)
     rows(a) if a.what == "rows" else speed(a)
 
 

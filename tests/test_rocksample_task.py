@@ -139,3 +139,15 @@ def test_optimistic_bound_leaf_value_by_hand():
     with pytest.raises(ValueError, match="preferences task"):
         from torchact.evaluators import make_evaluator
         make_evaluator("rocksample-bound", problems.make("rocksample", model="factorised"))
+
+
+def test_task_rows_passes_runner_flags_after_the_separator():
+    """``benchmarks.task_rows rows ... -- FLAGS``: the flags reach every row (argparse alone dropped them)."""
+    from benchmarks.task_rows import parse_args
+
+    a = parse_args(["rows", "--rows", "rs78", "--episodes", "10", "--", "--leaf", "horizon", "--rollout-policy",
+                    "target"])
+    assert a.what == "rows" and a.rows == "rs78" and a.episodes == 10
+    assert a.extra == ["--leaf", "horizon", "--rollout-policy", "target"]
+    assert parse_args(["speed", "--rounds", "2"]).extra == []
+
