@@ -964,15 +964,14 @@ class RockSampleRollout:
         self.acc = acc
         self.H = -(acc * safe_log(acc, self.eps) + (1 - acc) * safe_log(1 - acc, self.eps))  # eq. (9): H(a)
         self.rock_cell = torch.as_tensor(np.asarray(layout.rocks)[:, 1] * n + np.asarray(layout.rocks)[:, 0])
-        self.np = {name: getattr(self, name).numpy()
-                   for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H", "rock_cell")}
-        # the compiled walk's tables (problems.rocksample_kernel): contiguous int64 / float64, the heuristic's
-        # own (accuracy with its exit row, the rocks' coordinates) read off a reader of this layout
-        self.c_tables = {name: np.ascontiguousarray(a, np.int64 if a.dtype.kind in "iu" else np.float64)
-                         for name, a in self.np.items()}
-        self.c_tables.update(accuracy=np.ascontiguousarray(self.reader.accuracy.numpy(), np.float64),
-                             rx=np.ascontiguousarray(self.reader.rx.numpy(), np.int64),
-                             ry=np.ascontiguousarray(self.reader.ry.numpy(), np.int64))
+        # the numpy walk's and the compiled walk's tables (problems.rocksample_kernel reads them by pointer:
+        # contiguous int64 / float64), with the heuristic's own (accuracy with its exit row, the rocks'
+        # coordinates) read off a reader of this layout
+        tables = {name: getattr(self, name) for name in ("npos", "G0", "lnCs", "lnCr", "rock_at", "acc", "H",
+                                                         "rock_cell")}
+        tables.update(accuracy=self.reader.accuracy, rx=self.reader.rx, ry=self.reader.ry)
+        self.np = {name: np.ascontiguousarray(a.numpy(), np.float64 if a.dtype.is_floating_point else np.int64)
+                   for name, a in tables.items()}
         self.dpow = DISCOUNT ** np.arange(3 * n + 2, dtype=np.float64)                # the target rule's delta^j
 
     def preferred_target(self, pos: np.ndarray, pg: np.ndarray, tol: float) -> np.ndarray:
@@ -983,7 +982,7 @@ class RockSampleRollout:
         expected sample one step after the check, the exit's ``n - x_i`` east moves later), and "exit now",
         ``delta^(n - x - 1)`` (east); every action at the exit. The task's discount ``delta`` = 0.95; the first
         best rock on ties, the exit on a tie with it. Equal to the compiled rule (``tests/test_rocksample_kernel.py``)."""
-        T, n, k = self.c_tables, self.layout.n, self.k
+        T, n, k = self.np, self.layout.n, self.k
         B = pos.shape[0]
         rx, ry, rock_cell, dpow = T["rx"], T["ry"], T["rock_cell"], self.dpow
         pref = np.zeros((B, 5 + k), dtype=bool)
@@ -1052,7 +1051,8 @@ def _sample_g1(P, lnCr, eps):
 
 class _RockWalkC:
     """The compiled walk (:mod:`problems.rocksample_kernel`): :class:`_RockWalkNumpy` with ``rollout
-    "predicted"`` and ``checks "predicted"``, every step of every row in one C call (``walk_all``, read by
+    "predicted"`` and ``checks "predicted"`` (or, with ``target``, the target rule and ``checks "expected"``),
+    every step of every row in one C call (``walk_all``, read by
     :func:`torchact.leaf.rollout_values`): the same rule, the same ``G1`` terms in the same order and the same
     random numbers (one ``torch.rand`` block of ``sum(L) * U`` from the generator, read step by step and row
     by row as the numpy walk draws them), values equal to 1e-12 (``tests/test_rocksample_kernel.py``)."""
@@ -1074,7 +1074,7 @@ class _RockWalkC:
         u = torch.rand(int(L.sum()) * U, generator=generator, dtype=torch.float64).numpy()
         dj = np.array([delta ** j for j in range(Lmax)], dtype=np.float64)
         value, last, self.pos, self.pg = rocksample_kernel.rollout(
-            rocksample_kernel.load(), t.c_tables, k=t.k, U=U, cells=t.cells, side=t.layout.n, pos=self.pos,
+            rocksample_kernel.load(), t.np, k=t.k, U=U, cells=t.cells, side=t.layout.n, pos=self.pos,
             pg=self.pg, L=L, u=u, dj=dj, prior=self.prior, eps=t.eps, target=t.dpow if self.target else None)
         return torch.from_numpy(value), torch.from_numpy(last)
 

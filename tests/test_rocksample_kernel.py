@@ -113,10 +113,10 @@ def test_bad_backend_and_bad_cells_refused():
     p = problems.make("rocksample", n=3, k=2, layout="random", preferences="task")
     w = p.model.rollout_walker
     with pytest.raises(ValueError, match="rollout cells must be in"):
-        rk.rollout(lib, w.c_tables, k=2, U=7, cells=9, side=3, pos=np.array([10]), pg=np.full((1, 2), 0.5),
+        rk.rollout(lib, w.np, k=2, U=7, cells=9, side=3, pos=np.array([10]), pg=np.full((1, 2), 0.5),
                    L=np.array([2]), u=np.zeros(14), dj=np.ones(2), prior=None, eps=1e-16)
     with pytest.raises(ValueError, match="uniforms"):
-        rk.rollout(lib, w.c_tables, k=2, U=7, cells=9, side=3, pos=np.array([1]), pg=np.full((1, 2), 0.5),
+        rk.rollout(lib, w.np, k=2, U=7, cells=9, side=3, pos=np.array([1]), pg=np.full((1, 2), 0.5),
                    L=np.array([2]), u=np.zeros(3), dj=np.ones(2), prior=None, eps=1e-16)
 
 

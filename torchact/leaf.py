@@ -133,22 +133,22 @@ def rollout_values(model: GenerativeModel, evaluator: Evaluator, prior: Optional
         walk = _BeliefWalk(model, evaluator, prior, belief, rollout, threshold)
     d = depth
     evaluations = 0
-    whole = getattr(walk, "walk_all", None)
-    if whole is not None:                                                 # a walker that runs every step at once
-        value, last = whole(L, delta, generator)
+    if hasattr(walk, "walk_all"):                                         # a walker that runs every step at once
+        value, last = walk.walk_all(L, delta, generator)
         evaluations = int(L.sum())
-    for j in range(int(L.max()) if n and whole is None else 0):
-        live = L[rows] > j
-        if not bool(live.all()):                                          # rows whose rollout has ended
-            keep = live.nonzero().flatten()
-            rows, walk, d = rows[keep], walk.select(keep), d[keep]
-        if not rows.numel():
-            break
-        g = walk.step(d, generator)
-        evaluations += rows.numel()
-        value[rows] += delta ** j * g
-        last[rows] = g
-        d = d + 1
+    else:
+        for j in range(int(L.max()) if n else 0):
+            live = L[rows] > j
+            if not bool(live.all()):                                      # rows whose rollout has ended
+                keep = live.nonzero().flatten()
+                rows, walk, d = rows[keep], walk.select(keep), d[keep]
+            if not rows.numel():
+                break
+            g = walk.step(d, generator)
+            evaluations += rows.numel()
+            value[rows] += delta ** j * g
+            last[rows] = g
+            d = d + 1
     # the steps left after the rollout: its last G1 for each (the tail weight sum_{i < left - L} delta^i)
     tail = left - L
     if bool((tail > 0).any()):
