@@ -923,6 +923,12 @@ class RockSampleRollout:
 
         if policy not in ROLLOUT_POLICIES:
             raise ValueError(f"rollout policy must be one of {ROLLOUT_POLICIES}, got {policy!r}")
+        if policy == "target" and backend == "torch":
+            raise ValueError("--rollout-policy target needs the numpy or the compiled walk (--rollout-backend "
+                             "auto|c|numpy); with --rollout-backend torch use --rollout-policy heuristic")
+        if policy == "target" and checks != "predicted":
+            raise ValueError(f"--rollout-checks {checks} applies to --rollout-policy heuristic (the target rule "
+                             "resolves an on-cell check in expectation itself)")
         self.policy = policy
 
         if backend not in ROLLOUT_BACKENDS:
@@ -1020,10 +1026,11 @@ class RockSampleRollout:
         pos, pg = self.reader.marginals(belief)
         pref = None if prior is None or prior.strength <= 1e-12 else prior    # strength 0: every action
         resolve = self.checks if rollout == "predicted" else "predicted"
-        target = self.policy == "target" and pref is not None and rollout == "predicted"
+        target = self.policy == "target" and pref is not None
         if target:
-            if self.backend == "torch":
-                raise ValueError("rollout policy 'target' needs the numpy or the compiled backend")
+            if rollout != "predicted":
+                raise ValueError("--rollout-policy target walks predicted beliefs; with --rollout sampled use "
+                                 "--rollout-policy heuristic")
             resolve = "expected"                  # the target rule checks a rock on its cell once: expected
         if self.backend == "c" and rollout == "predicted" and (resolve == "predicted" or target) and (
                 pref is None or pref.rule == "paper"):
@@ -1343,9 +1350,10 @@ def _check_factored(n: int, k: int) -> None:
     Option("rollout_checks", str, "predicted", "--preferences task, fused rollout: an undecided rock's check on its cell "
            "keeps the predicted belief (predicted), splits the walk into the two exact readings (split), or charges "
            "the expected sample on one walk (expected); docs/rocksample.md §8", ROLLOUT_CHECKS),
-    Option("rollout_policy", str, "heuristic", "--preferences task with --heuristic, fused rollout: the default "
-           "policy is the section 4.3 heuristic (heuristic) or the target rule (target: the best of each rock's "
-           "P delta^d and the exit, an on-cell check resolved in expectation; docs/rocksample.md §8)", ROLLOUT_POLICIES),
+    Option("rollout_policy", str, "target", "--preferences task with --heuristic, fused rollout: the default "
+           "policy is the target rule (target: the best of each rock's P delta^d and the exit, an on-cell check "
+           "resolved in expectation; predicted rollouts on the numpy or compiled walk) or the section 4.3 "
+           "heuristic (heuristic); docs/rocksample.md §8", ROLLOUT_POLICIES),
     Option("rollout_backend", str, "auto", "--preferences task, fused rollout: compiled C (built at first use "
            "with the system compiler; auto falls back to numpy without one), numpy, or torch", ROLLOUT_BACKENDS),
     Option("joint_tables", bool, False, "factorised / per-rock: the sensor and reward as tables over the joint of "
@@ -1355,7 +1363,7 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
                     model: str = "auto", heuristic: bool = False, heuristic_strength: float = 3.0,
                     heuristic_rule: str = "paper", c: float = 1.0, preferences: str = "paper",
                     joint_tables: bool = False, fused_rollout: bool = True, rollout_checks: str = "predicted",
-                    rollout_backend: str = "auto", rollout_policy: str = "heuristic") -> Problem:
+                    rollout_backend: str = "auto", rollout_policy: str = "target") -> Problem:
     """RockSample(n, k) of section 4.3: rover, k rocks, sensor, exit east; unfactorised or factorised model
     (``auto``: unfactorised with the paper's preferences, factorised with the task's; docs/rocksample.md §8)."""
     if n < 1 or k < 1:

@@ -109,7 +109,9 @@ def test_uniform_default_policy_without_a_prior():
 
 @pytest.mark.parametrize("rollout", ["predicted", "sampled"])
 def test_search_with_rollout_leaves_is_seeded(rollout):
-    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task")
+    # the target rule (the default) walks predicted beliefs only; sampled rollouts take the heuristic rule
+    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task",
+                      rollout_policy="target" if rollout == "predicted" else "heuristic")
     cfg = SearchConfig(search="sophisticated", simulations=48, batch=16, leaf="rollout", rollout=rollout,
                        rollout_depth=3, greedy=True)
     res = [search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(3),

@@ -171,10 +171,22 @@ def test_target_rule_on_a_hand_made_row():
     assert w.preferred_target(np.array([n * n]), pg[:1], tol).all()  # the exit: every action
 
 
-def test_target_rule_refuses_the_torch_backend():
-    p = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task",
-                      rollout_policy="target", rollout_backend="torch")
-    with pytest.raises(ValueError, match="target"):
-        p.model.rollout_walker(p.model.initial_belief(), p.prior, ExactEFE(), "predicted")
+def test_target_rule_refuses_what_it_does_not_walk():
+    """The target rule (the default policy under ``--preferences task``) needs the numpy or compiled walk of
+    predicted beliefs: the torch backend, another ``--rollout-checks`` and sampled rollouts are refused with the
+    flag to use, never silently walked by the heuristic rule."""
+    with pytest.raises(ValueError, match="--rollout-backend torch use --rollout-policy heuristic"):
+        problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task",
+                      rollout_backend="torch")
+    with pytest.raises(ValueError, match="--rollout-checks split applies to --rollout-policy heuristic"):
+        problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task",
+                      rollout_checks="split")
+    p = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task")
+    assert p.model.rollout_walker.policy == "target"                      # the default
+    with pytest.raises(ValueError, match="--rollout sampled use --rollout-policy heuristic"):
+        p.model.rollout_walker(p.model.initial_belief(), p.prior, ExactEFE(), "sampled")
+    q = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task",
+                      rollout_policy="heuristic", rollout_backend="torch", rollout_checks="predicted")
+    assert q.model.rollout_walker(q.model.initial_belief(), q.prior, ExactEFE(), "predicted") is not None
     with pytest.raises(ValueError, match="rollout_policy must be one of|rollout policy must be one of"):
         problems.make("rocksample", n=3, k=2, layout="random", preferences="task", rollout_policy="greedy")

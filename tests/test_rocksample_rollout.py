@@ -47,7 +47,7 @@ def _both(p, belief, depth, rollout_depth, prior):
     ("factorised", True, None, "numpy"), ("factorised", True, 4, "torch"), ("factorised", False, None, "torch"),
     ("per-rock", True, None, "torch"), ("per-rock", False, 4, "numpy"), ("per-rock", True, 4, "numpy")])
 def test_fused_equals_generic_factored(model, heuristic, rollout_depth, backend):
-    p = problems.make("rocksample", model=model, heuristic=heuristic, preferences="task", rollout_checks="predicted")
+    p = problems.make("rocksample", model=model, heuristic=heuristic, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     p.model.rollout_walker.backend = backend
     b = _batch(p, _beliefs(p, 3, 10) + _beliefs(p, 4, 10))
     depth = torch.arange(b.batch) % 5
@@ -60,7 +60,7 @@ def test_fused_equals_generic_factored(model, heuristic, rollout_depth, backend)
 def test_fused_equals_generic_unfactorised_uniform():
     """The unfactorised model (joint beliefs) without a heuristic: G1 is linear in the belief through one
     marginal, so the closed form holds for any joint belief (to 1e-13 relative)."""
-    p = problems.make("rocksample", heuristic=False, preferences="task", rollout_checks="predicted")
+    p = problems.make("rocksample", heuristic=False, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     for b in _beliefs(p, 5, 9)[::3]:
         (v1, n1, r1), (v2, n2, r2) = _both(p, b, torch.tensor([1]), None, None)
         assert n1 == n2 and torch.equal(r1, r2)
@@ -71,8 +71,8 @@ def test_fused_unfactorised_equals_generic_factorised():
     """With the heuristic on the unfactorised model: the fused walk on the joint belief equals the generic
     walk on the factorised model's belief with the same marginals (the exact reference: there a rock at 1/2
     stays at 1/2; the generic walk on the joint re-reads it as 1/2 +- 4e-16, see RockSampleRollout)."""
-    pu = problems.make("rocksample", heuristic=True, preferences="task", rollout_checks="predicted")
-    pf = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_checks="predicted")
+    pu = problems.make("rocksample", heuristic=True, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
+    pf = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     for b in _beliefs(pu, 6, 9)[::3]:
         pos, pg = pu.prior.marginals(b)
         bf = pf.model.belief_from_dense([torch.nn.functional.one_hot(pos, 50).to(torch.float64)]
@@ -88,7 +88,7 @@ def test_fused_unfactorised_equals_generic_factorised():
 def test_preferred_numpy_equals_torch():
     """The heuristic's preferred set on numpy arrays (the fused walk's) is :meth:`preferred`'s, on random
     marginals with exact 0.5s and known-good / known-bad rocks mixed in, on every cell and the exit."""
-    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_checks="predicted")
+    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     rng = np.random.default_rng(0)
     B, k = 400, 8
     pg = rng.choice([0.0, 0.5, 0.997, 1.0, 0.3, 0.7], size=(B, k))
@@ -100,7 +100,7 @@ def test_preferred_numpy_equals_torch():
 
 
 def test_fused_stands_aside():
-    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_checks="predicted")
+    p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     b = p.model.initial_belief()
     hook = p.model.rollout_walker
     assert hook(b, p.prior, ExactEFE(), "predicted") is not None
@@ -114,9 +114,9 @@ def test_fused_stands_aside():
     assert hook(b, p.prior, Other(), "predicted") is None                    # another evaluator
     assert hook(b, lambda m, bb: torch.zeros(bb.batch, m.num_actions), ExactEFE(), "predicted") is None
     assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", preferences="paper").model, "rollout_walker")
-    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", preferences="task", fused_rollout=False).model,
+    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", preferences="task", rollout_policy="heuristic", fused_rollout=False).model,
                        "rollout_walker")
-    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", model="factorised", preferences="task",
+    assert not hasattr(problems.make("rocksample", n=3, k=2, layout="random", model="factorised", preferences="task", rollout_policy="heuristic",
                                      joint_tables=True).model,
                        "rollout_walker")
 
@@ -127,7 +127,7 @@ def test_fused_search_same_decision():
     from torchact.search import SearchConfig, search
     qs = []
     for backend in ("numpy", "torch", None):
-        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task",
+        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_policy="heuristic",
                           fused_rollout=backend is not None, rollout_checks="predicted")
         if backend is not None:
             p.model.rollout_walker.backend = backend
@@ -143,7 +143,7 @@ def test_fused_search_same_decision():
 def test_fused_sampled_reading_is_the_posterior():
     """``rollout="sampled"`` on the fused walk: a check draws its reading with probability P(o | b, a) and the
     rock's marginal becomes perceive's posterior after that reading (eq. 5)."""
-    p = problems.make("rocksample", model="factorised", heuristic=False, preferences="task", rollout_checks="predicted")
+    p = problems.make("rocksample", model="factorised", heuristic=False, preferences="task", rollout_policy="heuristic", rollout_checks="predicted")
     b0 = p.model.initial_belief()
     n = 4000
     walk = p.model.rollout_walker(b0.select(torch.zeros(n, dtype=torch.long)), None, ExactEFE(), "sampled")
@@ -219,7 +219,7 @@ def test_rollout_checks_split_seeded():
     per leaf, and below the predicted walk's on average (it sees the undecided rocks' worth)."""
     vals = {}
     for checks in ("split", "split", "predicted"):
-        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_checks=checks)
+        p = problems.make("rocksample", model="factorised", heuristic=True, preferences="task", rollout_policy="heuristic", rollout_checks=checks)
         b = _batch(p, _beliefs(p, 3, 10) + _beliefs(p, 4, 10))
         g = torch.Generator().manual_seed(11)
         v, _ = rollout_values(p.model, ExactEFE(), p.prior, b, torch.arange(b.batch) % 5, dmax=18, delta=0.95,
