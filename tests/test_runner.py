@@ -18,7 +18,8 @@ from torchact.run import main, read_records
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["tmaze", "--sims", "16"]
 EPISODE_KEYS = {"problem", "episode", "seed", "steps", "return", "discounted_return", "simulations", "evaluations",
-                "seconds", "seconds_per_decision", "actions", "rewards", "observations", "done", "context"}
+                "seconds", "seconds_per_decision", "max_decision_seconds", "actions", "rewards", "observations", "done",
+                "context"}
 
 
 def _lines(path) -> list[dict]:

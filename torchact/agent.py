@@ -66,6 +66,7 @@ class EpisodeRecord:
             "evaluations": int(sum(self.evaluations)),
             "seconds": float(sum(self.seconds)),
             "seconds_per_decision": float(sum(self.seconds) / max(1, self.steps)),
+            "max_decision_seconds": float(max(self.seconds, default=0.0)),  # the time budget's worst decision
             "actions": list(self.actions),
             "rewards": list(self.rewards),
             "observations": [list(o) for o in self.observations],
