@@ -70,6 +70,7 @@ DESIGNS = {
     "factorised-c-K16": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 16},
     "factorised-c-K32": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 32},
     "factorised-c-K64": {"model": "factorised", "fused": "c", "checks": "predicted", "batch": 64},
+    "K32": {"batch": 32}, "K64": {"batch": 64}, "K128": {"batch": 128}, "K256": {"batch": 256},   # today's defaults
     "default": {},
 }
 
