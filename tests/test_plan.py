@@ -211,3 +211,30 @@ def test_log_images_draw_the_and_or_and_pomcp_trees(tmp_path, planner):
     acc.Reload()
     imgs = acc.Images("images/tree")
     assert len(imgs) == steps >= 1 and all(i.width > 100 and i.height > 100 for i in imgs)
+
+
+def test_pv_goes_on_through_beliefs_shared_across_depths():
+    """Tiger under deepening with ``share_depths``: after an open the belief is the root's again, a node with no
+    edges of its own (an alias). The principal variation goes on through the shared node's edges to the tree's
+    deepest depth (marked ``shared``), where without sharing the same tree's PV runs through its own nodes."""
+    import problems
+    from torchact.search import SearchConfig, search
+
+    p = problems.make("pomdp")
+    m, b = p.model, p.model.initial_belief()
+    runs = {}
+    for share in (True, False):
+        cfg = SearchConfig(search="sophisticated", simulations=10 ** 6, batch=8, delta=0.95,
+                           epsilon=0.95 ** 6 + 1e-12, outcome_threshold=1e-9, share_depths=share)
+        res = search(m, b, config=cfg, generator=torch.Generator().manual_seed(0))
+        runs[share] = (res, principal_variation(res.tree, m))
+    (res, pv), (res0, pv0) = runs[True], runs[False]
+    assert res.stats["solved"] and res0.stats["solved"]
+    assert bool((res.tree.alias[:res.tree.num_nodes] >= 0).any())          # sharing happened
+    assert [s.depth for s in pv] == list(range(6)) == [s.depth for s in pv0]
+    assert [s.action for s in pv] == [s.action for s in pv0]               # the same plan, shared or not
+    assert [s.shared for s in pv] == [False] * 3 + [True] * 3              # the root's belief again at depth 3
+    assert not any(s.shared for s in pv0)     # without sharing the alias is a merged node of the same depth
+    assert all(abs(a.q - b.q) < 1e-9 for a, b in zip(pv[:3], pv0[:3]))
+    assert pv[3].q == pytest.approx(pv[0].q, abs=1e-12) and pv0[3].q < pv[3].q  # fewer steps to go: lower
+    assert "(shared)" in format_pv(pv)

@@ -45,6 +45,7 @@ class PVStep:
     p: float = 1.0
     belief: dict = field(default_factory=dict)
     higher_better: bool = False
+    shared: bool = False  # on a shallower node's edges with the same belief (--share-depths): its q has more steps to go
 
 
 def _belief_summary(model: GenerativeModel, belief: Belief) -> dict:
@@ -61,7 +62,12 @@ def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 5
     """The tree's most likely action-outcome path from the root: at each node the expanded action of least
     value (the search's greedy choice), then that action's most probable outcome child (the sophisticated
     search's AND-OR tree) or its one child (the paper's tree), until a node with nothing expanded.
-    ``model`` is the model the search ran on (it names actions, outcomes and states)."""
+    ``model`` is the model the search ran on (it names actions, outcomes and states).
+
+    With beliefs shared across depths (``share_depths``) a node whose belief was met at a shallower depth holds
+    no edges of its own (an *alias*): the path goes on through that node's edges (this step and the ones after it
+    are marked ``shared``: their q are the shallower nodes', with more steps to go), up to the tree's deepest depth, so
+    the variation does not stop at the first shared belief (Tiger: after an open the belief is the root's)."""
     from .efe import observed_modalities
     from .tree import ROOT, UNVISITED, AndOrTree, Tree
 
@@ -69,7 +75,11 @@ def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 5
     if isinstance(tree, AndOrTree):
         obs = observed_modalities(model)
         node = ROOT
-        while len(out) < max_steps:
+        deepest = int(tree.depth[:tree.num_nodes].max()) if tree.num_nodes else 0
+        while len(out) < min(max_steps, max(deepest, 1)):
+            if int(tree.alias[node]) >= 0:   # an alias: its target's edges (same depth: merged; shallower: shared)
+                node = int(tree.alias[node])
+            shared = int(tree.depth[node]) < len(out)   # on a shallower node's subtree from here on
             edges = tree.edge[node]
             edges = edges[edges != UNVISITED]
             if edges.numel() == 0:
@@ -77,8 +87,8 @@ def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 5
             e = int(edges[torch.argmin(tree.Q[edges])])
             start, n = int(tree.child_start[e]), int(tree.n_child[e])
             if n == 0:
-                out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
-                                  float(tree.G1[e]), float(tree.e_visits[e])))
+                out.append(PVStep(len(out), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+                                  float(tree.G1[e]), float(tree.e_visits[e]), shared=shared))
                 break
             child = start + int(torch.argmax(tree.prob[start:start + n]))
             o = tree.outcome[child].tolist()
@@ -86,9 +96,9 @@ def principal_variation(tree: Any, model: GenerativeModel, *, max_steps: int = 5
             for k, m in enumerate(obs):
                 lab = model.modalities[m].labels
                 names[model.modalities[m].name] = lab[o[k]] if lab else str(o[k])
-            out.append(PVStep(int(tree.depth[node]), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
+            out.append(PVStep(len(out), model.actions[int(tree.e_action[e])], float(tree.Q[e]),
                               float(tree.G1[e]), float(tree.e_visits[e]), names, float(tree.prob[child]),
-                              _belief_summary(model, tree.read_beliefs(torch.tensor([child])))))
+                              _belief_summary(model, tree.read_beliefs(torch.tensor([child]))), shared=shared))
             node = child
         return out
     if isinstance(tree, Tree):
@@ -176,7 +186,8 @@ def format_pv(pv: Sequence[PVStep]) -> str:
             f" (p {s.p:.3f})"
         b = "; ".join(f"{k}={v} {p:.2f}" for k, (v, p) in s.belief.items())
         g1 = "" if ret else f" G1={s.G1:.4f}"
-        lines.append(f"  {s.depth:>2} {s.action}  Q={s.q:.4f}{g1} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
+        sh = " (shared)" if s.shared else ""
+        lines.append(f"  {s.depth:>2} {s.action}{sh}  Q={s.q:.4f}{g1} N={s.visits:g}{o}" + (f" | {b}" if b else ""))
     return "\n".join(lines)
 
 
