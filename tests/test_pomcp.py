@@ -368,7 +368,8 @@ def test_pomcp_particles_in_the_agent_loop():
     from torchact.agent import run_episode
     prob = tiger()
     planner = make_planner("pomcp-particles", prob, SearchConfig(simulations=300, delta=0.95))
-    assert planner.own_belief and not make_planner("pomcp", prob, SearchConfig(simulations=10)).own_belief
+    assert planner.own_belief and make_planner("pomcp", prob, SearchConfig(simulations=10)).own_belief   # reuse
+    assert not POMCPPlanner(prob, POMCPConfig(simulations=10, reuse=False)).own_belief
     listened_first = 0
     for seed in range(20):
         rec = run_episode(prob.env, prob.model, planner, seed=seed, max_steps=2)
@@ -420,3 +421,95 @@ def test_a_bad_reward_is_a_clear_error():
         reward_model(dataclasses.replace(tm, reward=lambda: [1.0]))
     with pytest.raises(TypeError, match="reward must be a torchact.reward.RewardModel"):
         dataclasses.replace(tm, reward=[1.0, -1.0])
+
+
+def _walk_equal(big, node, sub, snode, U):
+    """The subtree of ``big`` below ``node`` and ``sub`` below ``snode`` hold the same counts, values and edges."""
+    assert big.hN[node] == sub.hN[snode]
+    assert big.aN[node * U:(node + 1) * U] == sub.aN[snode * U:(snode + 1) * U]
+    assert big.aV[node * U:(node + 1) * U] == sub.aV[snode * U:(snode + 1) * U]
+    edges = {(an % U, k): c for (an, k), c in big.children.items() if an // U == node}
+    sedges = {(an % U, k): c for (an, k), c in sub.children.items() if an // U == snode}
+    assert edges.keys() == sedges.keys()
+    return sum(_walk_equal(big, edges[e], sub, sedges[e], U) for e in edges) + 1
+
+
+def test_subtree_keeps_counts_values_and_particles():
+    """POMCPTree.subtree (reuse): the history (listen, hear-left) of a 300-simulation Tiger tree as a tree of
+    its own: every count, value and edge below it, renumbered, its particles the same states, depths from 0."""
+    prob = tiger()
+    pl = POMCPPlanner(prob, POMCPConfig(simulations=300, discount=0.95, max_depth=18))
+    tree = pl.plan(prob.model.initial_belief(), generator=torch.Generator().manual_seed(0)).tree
+    child = tree.child(0, LISTEN, 0)
+    sub, kept = tree.subtree(child)
+    assert kept == sub.num_nodes == _walk_equal(tree, child, sub, 0, 3) > 10
+    assert sorted(sub.particles(0)) == sorted(tree.particles(child)) and len(sub.particles(0)) == tree.hN[child]
+    below = [h for h in range(tree.num_nodes) if _below(tree, child, h)]
+    assert sub.depth == sorted(sub.depth) and sub.depth[0] == 0
+    assert max(sub.depth) == max(tree.depth[h] for h in below) - tree.depth[child]
+    assert len(sub.p_node) == sum(1 for h in tree.p_node if h in set(below))
+
+
+def _below(tree, top, h):
+    """Whether history ``h`` lies in the subtree of ``top``."""
+    parent = {c: an // tree.num_actions for (an, _), c in tree.children.items()}
+    while h != top and h in parent:
+        h = parent[h]
+    return h == top
+
+
+def test_reuse_continues_the_real_histories_subtree():
+    """POMCPConfig.reuse: after the real (listen, hear-left) the next decision adds its simulations to the kept
+    subtree (root visits = kept + new), reported as reused_nodes; an (action, observation) the last tree never
+    reached starts a new tree; a new episode drops the tree; the agent loop drives it (own_belief), seeded."""
+    from torchact.agent import run_episode
+    prob = tiger()
+    cfg = POMCPConfig(simulations=200, discount=0.95, max_depth=18, reuse=True)
+    pl = POMCPPlanner(prob, cfg)
+    assert pl.own_belief and pl.particles is None
+    gen = lambda s: torch.Generator().manual_seed(s)                        # noqa: E731
+    b0 = prob.model.initial_belief()
+    pl.reset(0, b0)
+    r1 = pl.plan(b0, generator=gen(0))
+    assert r1.stats["reused_nodes"] == 0
+    child = r1.tree.child(0, LISTEN, 0)
+    kept_visits, kept_nodes = r1.tree.hN[child], r1.tree.subtree(child)[1]
+    assert pl.observe(LISTEN, [0, None]) is None
+    b1 = perceive(prob.model, b0, LISTEN, [0, None])
+    r2 = pl.plan(b1, generator=gen(1))
+    assert r2.stats["reused_nodes"] == kept_nodes > 1 and r2.tree.hN[0] == kept_visits + 200
+    # one simulation tries one root action: observing another leaves nothing to keep
+    one = POMCPPlanner(prob, dataclasses.replace(cfg, simulations=1))
+    one.reset(0, b0)
+    tried = one.plan(b0, generator=gen(0)).action
+    one.observe((tried + 1) % 3, [0, None])
+    assert one.plan(b1, generator=gen(1)).stats["reused_nodes"] == 0
+    # the agent loop: no reuse at the first decision, then kept subtrees; the same seed the same episode
+    recs = [run_episode(prob.env, prob.model, pl, seed=4, max_steps=6) for _ in range(2)]
+    assert recs[0].reused_nodes[0] == 0 and all(n > 0 for n in recs[0].reused_nodes[1:])
+    assert recs[0].actions == recs[1].actions and recs[0].reused_nodes == recs[1].reused_nodes
+    with pytest.raises(ValueError, match="reuse must be True or False"):
+        POMCPConfig(reuse="yes")
+
+
+@pytest.mark.slow
+def test_tiger_reuse_opens_after_two_net_hears_at_5000_simulations():
+    """Issue 25: after two net hears (P(tiger left) = 0.9698) opening the right door is worth 0.76 more than
+    listening (18 steps left). With the tree kept from the decisions at 0 and 1 hears (reuse), 5,000 simulations
+    open it in at least 7 of 8 seeded decisions (8 of 8 measured, docs/peers.md section 3d); a fresh tree
+    is a coin toss there (4 of 8 at 5,000, 5 of 8 at 20,000)."""
+    from benchmarks.pomcp_budget import p_left, make, tiger_exact_q
+    from torchact.model import Belief
+    prob, gamma, depth, _ = make("tiger")
+    q = tiger_exact_q(2, depth, gamma)
+    assert q[OPEN_RIGHT] - q[LISTEN] == pytest.approx(0.76, abs=0.01)
+    bel = lambda n: Belief([torch.tensor([[p_left(n), 1 - p_left(n)]], dtype=prob.model.dtype)], [None])  # noqa: E731
+    pl = POMCPPlanner(prob, POMCPConfig(simulations=5000, discount=gamma, max_depth=depth, reuse=True))
+    acts = []
+    for seed in range(8):
+        pl.reset(seed)
+        for k in range(2):
+            pl.plan(bel(k), generator=torch.Generator().manual_seed(1000 * seed + k))
+            pl.observe(LISTEN, [0, None])
+        acts.append(pl.plan(bel(2), generator=torch.Generator().manual_seed(seed)).action)
+    assert acts.count(OPEN_RIGHT) >= 7, acts

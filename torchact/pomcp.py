@@ -28,6 +28,15 @@ One simulation (Silver & Veness's Algorithm 1, iteratively):
 5. **Backup.** ``R = r + gamma R'`` along the path; ``N(h) += 1``, ``N(ha) += 1``,
    ``V(ha) += (R - V(ha)) / N(ha)``.
 
+**Tree reuse** (``reuse=True``, the default; Silver & Veness's section 3.2; issue 25, docs/peers.md section 3d): after the real action ``a`` and
+observation ``o`` (the agent loop's :meth:`POMCPPlanner.observe`) the subtree of the history ``hao``, its
+counts, values and particles, is the next decision's tree (:meth:`POMCPTree.subtree`) and the new
+simulations are added to it; where the last tree never reached ``hao`` the search starts a new one. With
+``root="exact"`` the root states are still drawn from the agent's exact belief, which is the law of the
+states the kept subtree's simulations reached ``hao`` with (``b(h)`` pushed through ``a`` and conditioned on
+``o``; exactly so on a joint belief, while a mean-field one drops correlations the subtree keeps), so no
+particle has to be topped up; the kept values were gathered with one step less to ``d_max``.
+
 A simulated state that is terminal (absorbing in some factor, :attr:`GenerativeModel.absorbing`) ends
 the simulation. Acting: the root action with the highest ``V`` (Silver & Veness), the policy reported is
 the root's visit distribution. The exploration constant (:func:`exploration_constant`, ``--kappa``) is
@@ -105,6 +114,11 @@ class POMCPConfig:
         this search (Silver & Veness's ``R_hi - R_lo`` of returns, taken online; the bound until two returns
         differ); ``"values"``, ``kappa`` times the range of the action values ``V(ha)`` the tree has held
         (min-max normalised values, as MuZero's).
+    reuse: keep the tree between decisions (the default, issue 25; Silver & Veness, section 3.2): after the real action ``a`` and
+        observation ``o`` the subtree of the history ``hao`` (its counts, values and particles) is the next
+        decision's tree (:meth:`POMCPTree.subtree`), the new simulations added to it; a new tree where the
+        last one never reached ``hao``. Needs the agent loop's ``reset`` / ``observe`` hooks
+        (:attr:`POMCPPlanner.own_belief`).
     """
 
     simulations: Optional[int] = 1000
@@ -116,6 +130,7 @@ class POMCPConfig:
     particles: int = 1000
     leaf: Literal["mdp", "blind", "mixed", "expected", "sampled"] = "mixed"
     exploration: Literal["auto", "bound", "reward", "observed", "values"] = "auto"
+    reuse: bool = True
 
     def __post_init__(self):
         if self.simulations is None and self.seconds is None:
@@ -138,6 +153,8 @@ class POMCPConfig:
             raise ValueError(f"leaf must be one of {', '.join(map(repr, LEAVES))}, got {self.leaf!r}")
         if self.exploration not in EXPLORATION:
             raise ValueError(f"exploration must be one of {', '.join(map(repr, EXPLORATION))}, got {self.exploration!r}")
+        if not isinstance(self.reuse, bool):
+            raise ValueError(f"reuse must be True or False, got {self.reuse!r}")
 
     @classmethod
     def from_search_config(cls, config: SearchConfig) -> "POMCPConfig":
@@ -481,6 +498,34 @@ class POMCPTree:
     def child(self, node: int, action: int, key: int) -> Optional[int]:
         return self.children.get((node * self.num_actions + action, key))
 
+    def subtree(self, node: int) -> tuple["POMCPTree", int]:
+        """The subtree below history ``node`` as a tree of its own (``node`` its root, depth 0; counts, values
+        and particles kept, nodes renumbered breadth first). Returns ``(tree, nodes kept)``."""
+        U = self.num_actions
+        kids: dict = {}
+        for (an, key), ch in self.children.items():
+            kids.setdefault(an // U, []).append((an % U, key, ch))
+        new, order = {node: 0}, [node]
+        for h in order:                                   # breadth first: the list grows as it is read
+            for _, _, ch in kids.get(h, ()):
+                new[ch] = len(order)
+                order.append(ch)
+        t = POMCPTree(U)
+        d0 = self.depth[node]
+        for h in order:
+            t.hN.append(self.hN[h])
+            t.depth.append(self.depth[h] - d0)
+            t.aN.extend(self.aN[h * U:(h + 1) * U])
+            t.aV.extend(self.aV[h * U:(h + 1) * U])
+            for a, key, ch in kids.get(h, ()):
+                t.children[(new[h] * U + a, key)] = new[ch]
+        for h, st in zip(self.p_node, self.p_state):
+            j = new.get(h)
+            if j is not None:
+                t.p_node.append(j)
+                t.p_state.append(st)
+        return t, len(order)
+
     def particles(self, node: int) -> list:
         """The flat joint states of the particles that reached history ``node`` (``B(h)``)."""
         pn = np.asarray(self.p_node)
@@ -512,8 +557,10 @@ def exploration_constant(sim: Simulator, config: POMCPConfig) -> float:
 
 
 def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng: random.Random,
-                 rollout: Optional[tuple[list, list]] = None, leaf_values: Optional[list] = None) -> POMCPResult:
-    """Run POMCP from root states ``root_sample(rand)`` (module docstring). Returns :class:`POMCPResult`."""
+                 rollout: Optional[tuple[list, list]] = None, leaf_values: Optional[list] = None,
+                 tree: Optional[POMCPTree] = None) -> POMCPResult:
+    """Run POMCP from root states ``root_sample(rand)`` (module docstring), adding the simulations to ``tree``
+    (its node 0 the root: a kept subtree, :attr:`POMCPConfig.reuse`) or to a new tree. Returns :class:`POMCPResult`."""
     if config.exploration == "auto":   # one reward range over a tabulated bound leaf, the horizon bound over a rollout
         bound_leaf = leaf_values is not None and config.leaf in ("mdp", "blind", "mixed")
         config = dataclasses.replace(config, exploration="reward" if bound_leaf else "bound")
@@ -523,8 +570,12 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
     observed_c = config.exploration == "observed"
     values_c = config.exploration == "values"
     lo_ret, hi_ret = math.inf, -math.inf
-    tree = POMCPTree(U)
-    tree.add(0)
+    reused = tree is not None
+    if tree is None:
+        tree = POMCPTree(U)
+        tree.add(0)
+    elif tree.num_actions != U or not tree.hN:
+        raise ValueError(f"the tree to continue has {tree.num_actions} actions and {tree.num_nodes} nodes; the model has {U} actions")
     hN, aN, aV, children, depth = tree.hN, tree.aN, tree.aV, tree.children, tree.depth
     p_node, p_state = tree.p_node, tree.p_state
     rand, randrange = rng.random, rng.randrange
@@ -534,6 +585,7 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
     deadline = t0 + config.seconds if config.seconds is not None else math.inf
     log, sqrt = math.log, math.sqrt
     n = rollout_steps = 0
+    reused_nodes = tree.num_nodes if reused else (0 if config.reuse else None)
     path_a: list = []
     path_r: list = []
     while n < budget and (n == 0 or time.perf_counter() < deadline):
@@ -616,7 +668,8 @@ def pomcp_search(sim: Simulator, root_sample: Callable, config: POMCPConfig, rng
     visits = tree.root_visits()
     best = max((a for a in range(U) if aN[a]), key=lambda a: (aV[a], aN[a]))
     stats = {"simulations": n, "evaluations": 0, "rollout_steps": rollout_steps, "seconds": time.perf_counter() - t0,
-             "tree_nodes": tree.num_nodes, "max_depth": max(depth), "root_value": aV[best], "exploration_c": c}
+             "tree_nodes": tree.num_nodes, "max_depth": max(depth), "root_value": aV[best], "exploration_c": c,
+             "reused_nodes": reused_nodes}
     return POMCPResult(action=best, policy=visits / visits.sum(), tree=tree, q=q, stats=stats)
 
 
@@ -677,31 +730,44 @@ class POMCPPlanner:
         self.particles: Optional[list] = None
         self.exact_since: Optional[int] = None  # the real step at which the filter starved (then: the exact belief)
         self._steps = 0
+        self._last: Optional[POMCPTree] = None  # reuse: the last decision's tree, then the kept subtree
+        self._kept: Optional[POMCPTree] = None
 
-    # the planner's own belief (root="particles") ------------------------------------------------------
+    # the loop's hooks: the planner's own belief (root="particles") and the kept tree (reuse) -----------
     @property
     def own_belief(self) -> bool:
-        """Whether the agent loop must drive :meth:`reset` / :meth:`observe` (``root="particles"``)."""
-        return self.config.root == "particles"
+        """Whether the agent loop must drive :meth:`reset` / :meth:`observe` (``root="particles"``, or
+        ``reuse``: the kept subtree is the real action's and observation's)."""
+        return self.config.root == "particles" or self.config.reuse
 
     def reset(self, seed: int, belief: Optional[Belief] = None) -> None:
-        """Start an episode: the particle set drawn from ``belief`` (the agent's first belief, after the first
-        observation; each factor from its marginal), or from ``D``."""
+        """Start an episode: no tree kept; with ``root="particles"`` the particle set drawn from ``belief``
+        (the agent's first belief, after the first observation; each factor from its marginal), or from ``D``."""
         self.rng = random.Random(seed)
         self.exact_since, self._steps = None, 0
-        sample = _RootSampler(self.model, self.model.initial_belief() if belief is None else belief)
-        self.particles = [self.sim.flat(sample(self.rng.random)) for _ in range(self.config.particles)]
+        self._last = self._kept = None
+        if self.config.root == "particles":
+            sample = _RootSampler(self.model, self.model.initial_belief() if belief is None else belief)
+            self.particles = [self.sim.flat(sample(self.rng.random)) for _ in range(self.config.particles)]
 
-    def observe(self, action: int, observation: Sequence[Optional[int]]) -> str:
-        """Update the particle set with the real ``action`` and ``observation`` (one entry per modality)."""
+    def observe(self, action: int, observation: Sequence[Optional[int]]) -> Optional[str]:
+        """The real ``action`` and ``observation`` (one entry per modality): with ``reuse`` the last tree's
+        history ``h a o`` becomes the kept subtree; with ``root="particles"`` the particle set is updated
+        (returns ``"rejection"``, ``"importance"``, or ``"exact"`` once the filter has starved)."""
         self._steps += 1
+        key = self.sim.obs_key(observation)
+        if self._last is not None:
+            child = self._last.child(0, int(action), key)
+            self._kept = self._last.subtree(child)[0] if child is not None else None
+            self._last = None
+        if self.config.root != "particles":
+            return None
         if self.exact_since is not None:
             return "exact"
         if self.particles is None:
             raise ValueError("call reset(seed) before observe()")
         try:
-            self.particles, how = update_particles(self.sim, self.particles, action, self.sim.obs_key(observation),
-                                                   self.config.particles, self.rng)
+            self.particles, how = update_particles(self.sim, self.particles, action, key, self.config.particles, self.rng)
         except ValueError:  # particle deprivation: plan from the exact belief handed to plan() from now on
             self.particles, self.exact_since = None, self._steps
             return "exact"
@@ -716,7 +782,10 @@ class POMCPPlanner:
         else:
             self.model.check_belief(belief)
             root = _RootSampler(self.model, belief)
-        res = pomcp_search(self.sim, root, self.config, rng, self.rollout, self.leaf_values)
+        kept, self._kept = self._kept, None
+        res = pomcp_search(self.sim, root, self.config, rng, self.rollout, self.leaf_values, tree=kept)
+        if self.config.reuse:
+            self._last = res.tree
         if progress is not None:
             progress(res.stats["simulations"])
         return res
