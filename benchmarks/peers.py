@@ -85,16 +85,17 @@ class PomdpPyArm:
 
     ``adapter`` maps between the two: ``agent(seed)`` -> a fresh pomdp-py agent, ``action(a_py)`` -> our
     action index, ``observation(obs)`` -> pomdp-py's observation of our environment's outcome.
-    Each decision plans on a fresh tree from the agent's particle belief (no tree reuse, as ours); the
-    belief is pomdp-py's: the particles of the tree's ``(action, observation)`` child, reinvigorated.
+    With ``reuse`` (as our POMCP's ``POMCPConfig.reuse``, the default) each decision continues the subtree of
+    the real ``(action, observation)`` (pomdp-py's ``POMCP.update``, Silver & Veness), else it plans on a fresh
+    tree; the belief is pomdp-py's: the particles of the tree's ``(action, observation)`` child, reinvigorated.
     """
 
     def __init__(self, name: str, problem, adapter, *, sims: Optional[int], seconds: Optional[float],
-                 max_depth: int, discount: float, c: float, max_steps: int, seed0: int):
+                 max_depth: int, discount: float, c: float, max_steps: int, seed0: int, reuse: bool):
         import pomdp_py
         self.pomdp_py, self.name, self.problem, self.adapter = pomdp_py, name, problem, adapter
         self.sims, self.seconds, self.max_depth, self.discount, self.c = sims, seconds, max_depth, discount, c
-        self.max_steps, self.seed0 = max_steps, seed0
+        self.max_steps, self.seed0, self.reuse = max_steps, seed0, reuse
 
     def episode(self, ep: int) -> dict:
         from torchact.agent import EpisodeRecord
@@ -134,7 +135,9 @@ class PomdpPyArm:
                         raise
                     deprived += 1
                     agent.set_belief(self.refill(agent, a_py, o_py))
-            agent.tree = None                                        # a fresh tree every decision
+                    agent.tree = None                                # no child of the tree holds the reading
+            if not self.reuse:
+                agent.tree = None                                    # a fresh tree every decision
         rec.info = dict(env.info(), particle_deprivations=deprived)
         return {"problem": self.problem.name, "episode": ep, **rec.to_dict(), "planner": "pomdp-py-pomcp"}
 
@@ -323,7 +326,7 @@ def tiger(a) -> dict:
         c = exploration_constant(pl.sim, dataclasses.replace(pl.config, exploration="bound"))
         arms.append(PomdpPyArm("pomdp-py-pomcp", prob, TigerAdapter(prob, a.particles), sims=a.sims, seconds=None,
                                max_depth=depth, discount=prob.env.discount, c=c, max_steps=a.max_steps,
-                               seed0=a.seed))
+                               seed0=a.seed, reuse=pl.config.reuse))
     elif "pomdp-py-pomcp" in a.planners.split(","):
         print("pomdp-py is not installed (pip install 'torchact[peers]'): skipping pomdp-py's POMCP")
     print(f"Tiger ({a.file}), {a.sims} simulations per decision, depth {depth}, {a.max_steps} steps, "
@@ -379,7 +382,8 @@ def rocksample(a) -> dict:
             c = exploration_constant(Simulator(prob.model, reward_model(prob)), cfg)   # our c over a rollout leaf
             arms.append(PomdpPyArm("pomdp-py-pomcp", prob, RockSampleAdapter(prob, a.particles),
                                    sims=None if a.seconds else a.sims, seconds=a.seconds, max_depth=depth,
-                                   discount=prob.env.discount, c=c, max_steps=steps, seed0=a.seed))
+                                   discount=prob.env.discount, c=c, max_steps=steps, seed0=a.seed,
+                                   reuse=cfg.reuse))
         else:
             print("pomdp-py is not installed (pip install 'torchact[peers]'): skipping pomdp-py's POMCP")
     b = f"{a.seconds}s" if a.seconds else f"{a.sims}sims"

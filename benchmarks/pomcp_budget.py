@@ -1,15 +1,19 @@
-"""POMCP against its budget (issue 25): Tiger, the key-and-door plugin and a small RockSample, with the leaf value and the
+"""POMCP against its budget (issue 25): Tiger, the key-and-door plugin, a small RockSample and the T-maze, with the leaf value and the
 exploration constant as arms (``POMCPConfig.leaf``, ``.exploration``). One JSONL record per episode.
 
-    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100      # the defaults: leaf mdp, c auto
+    python -m benchmarks.pomcp_budget tiger --sims 100,500,5000 --episodes 100      # POMCPConfig's defaults
     python -m benchmarks.pomcp_budget key-door --sims 1000,5000,20000 --episodes 100
     python -m benchmarks.pomcp_budget rocksample --sims 500 --episodes 20 --leaf mixed   # RS(5,5), random layout 0, heuristic
+    python -m benchmarks.pomcp_budget tmaze --sims 500 --episodes 100
     python -m benchmarks.pomcp_budget tiger --sims 500 --leaf expected --exploration bound   # an arm
     python -m benchmarks.pomcp_budget tiger-decisions --sims 5000 --leaf mdp,blind --kappa 0.3,1
+    python -m benchmarks.pomcp_budget tiger --sims 5000 --reuse off         # a fresh tree every decision
 
 ``tiger-decisions`` is the diagnosis of single decisions: root ``V(ha)``, visits and the action chosen by
 value and by visits at the beliefs after ``n = 0..5`` net hears, next to the exact ``Q`` (value
-iteration on the belief, ``d_max`` steps left), 4 seeds each (JSON under ``--out-dir``). A Tiger row also
+iteration on the belief, ``d_max`` steps left), 4 seeds each (JSON under ``--out-dir``); with reuse (the default) the
+decision at ``n`` continues the subtree kept from the decision at ``n - 1`` (listen, then a hear of the left),
+as in an episode that has listened ``n`` times. A Tiger row also
 prints the exact expected 20-step return of the policy its episodes played: the open frequency at each
 net count ``|n|`` (of the same-side hears since the last open), evaluated on Tiger's belief chain
 (:func:`tiger_policy_value`): the figure without the luck of which opens met the tiger.
@@ -40,6 +44,8 @@ def make(problem: str):
     from torchact.joint import choose_belief, joint_model
     if problem == "tiger":
         return problems.make("pomdp", file=os.path.join(ROOT, "examples", "tiger.pomdp")), 0.95, 18, 20
+    if problem == "tmaze":                      # the runner's T-maze POMCP settings (delta 0.9, d_max 9, 4 steps)
+        return problems.make("tmaze"), 0.9, 9, 4
     if problem == "rocksample":                 # a small RockSample with the heuristic's preferred rollouts
         prob = problems.make("rocksample", n=5, k=5, layout="random", layout_seed=0, heuristic=True)
         return prob, 0.95, 18, prob.max_steps
@@ -127,18 +133,25 @@ def tiger_decisions(a) -> None:
     for leaf in a.leaf.split(","):
         for kappa in map(float, a.kappa.split(",")):
             cfg = POMCPConfig(simulations=int(a.sims), discount=gamma, max_depth=depth, kappa=kappa, leaf=leaf,
-                              exploration=a.exploration)
+                              exploration=a.exploration, reuse=a.reuse == "on")
             planner = POMCPPlanner(prob, cfg)
+            belief = lambda n: Belief([torch.tensor([[p_left(n), 1 - p_left(n)]], dtype=m.dtype)], [None])  # noqa: E731
             for n in range(6):
-                b = Belief([torch.tensor([[p_left(n), 1 - p_left(n)]], dtype=m.dtype)], [None])
+                b = belief(n)
                 q_true = tiger_exact_q(n, depth, gamma)
                 for seed in range(a.seeds):
+                    if cfg.reuse:   # the decisions at 0 .. n - 1 of an episode that listened and heard the left each time
+                        planner.reset(seed)
+                        for k in range(n):
+                            planner.plan(belief(k), generator=torch.Generator().manual_seed(1000 * seed + k))
+                            planner.observe(0, [0, None])            # listen, hear the tiger on the left
                     res = planner.plan(b, generator=torch.Generator().manual_seed(seed))
                     rows.append({"leaf": leaf, "kappa": kappa, "n": n, "seed": seed, "q": res.q.tolist(),
                                  "visits": res.tree.aN[:m.num_actions], "by_value": res.action,
                                  "by_visits": max(range(m.num_actions), key=lambda u: res.tree.aN[u]),
                                  "exact_q": list(q_true), "exact_best": max(range(3), key=lambda u: q_true[u]),
-                                 "exploration_c": res.stats["exploration_c"]})
+                                 "exploration_c": res.stats["exploration_c"], "reuse": cfg.reuse,
+                                 "reused_nodes": res.stats["reused_nodes"]})
                 mine = [r for r in rows if r["leaf"] == leaf and r["kappa"] == kappa and r["n"] == n]
                 print(f"leaf={leaf} kappa={kappa} n={n}: right by value {sum(r['by_value'] == r['exact_best'] for r in mine)}"
                       f"/{a.seeds}, by visits {sum(r['by_visits'] == r['exact_best'] for r in mine)}/{a.seeds}, "
@@ -152,7 +165,8 @@ def tiger_decisions(a) -> None:
                 print(f"leaf={leaf} kappa={kappa}: acting {by.replace('_', ' ')}, the policy's exact expected "
                       f"{steps}-step return {tiger_policy_value(freq, gamma, steps):.2f} (optimum "
                       f"{max(tiger_exact_q(0, steps, gamma)):.2f})", flush=True)
-    out = os.path.join(a.out_dir, f"tiger_decisions_{a.sims}sims_{a.leaf.replace(',', '-')}_{a.seeds}seeds.json")
+    tag = "_reuse" if a.reuse == "on" else ""
+    out = os.path.join(a.out_dir, f"tiger_decisions_{a.sims}sims_{a.leaf.replace(',', '-')}{tag}_{a.seeds}seeds.json")
     with output_file(out) as f:
         json.dump(rows, f)
     print(f"-> {out}")
@@ -163,13 +177,15 @@ def main(argv=None) -> None:
     from torchact.pomcp import EXPLORATION, LEAVES, POMCPConfig, POMCPPlanner
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("problem", choices=("tiger", "key-door", "rocksample", "tiger-decisions"))
+    ap.add_argument("problem", choices=("tiger", "key-door", "rocksample", "tmaze", "tiger-decisions"))
     ap.add_argument("--sims", default="100,500,5000")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--leaf", default=POMCPConfig.leaf, help=f"one of {', '.join(LEAVES)} (tiger-decisions: a list)")
     ap.add_argument("--kappa", default="1", help="tiger-decisions: a list of kappa")
     ap.add_argument("--seeds", type=int, default=4, help="tiger-decisions: seeded decisions per belief")
     ap.add_argument("--exploration", default=POMCPConfig.exploration, choices=EXPLORATION)
+    ap.add_argument("--reuse", default="on" if POMCPConfig.reuse else "off", choices=("off", "on"),
+                    help="keep the tree between decisions (POMCPConfig.reuse)")
     ap.add_argument("--out-dir", default="docs/results/pomcp25")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -181,9 +197,11 @@ def main(argv=None) -> None:
         return tiger_decisions(a)
     prob, gamma, depth, steps = make(a.problem)
     for sims in map(int, a.sims.split(",")):
-        cfg = POMCPConfig(simulations=sims, discount=gamma, max_depth=depth, leaf=a.leaf, exploration=a.exploration)
+        cfg = POMCPConfig(simulations=sims, discount=gamma, max_depth=depth, leaf=a.leaf, exploration=a.exploration,
+                          reuse=a.reuse == "on")
         planner = POMCPPlanner(prob, cfg)
-        out = os.path.join(a.out_dir, f"{a.problem}_{a.leaf}_{a.exploration}_{sims}sims.jsonl")
+        tag = "_reuse" if cfg.reuse else ""
+        out = os.path.join(a.out_dir, f"{a.problem}_{a.leaf}_{a.exploration}{tag}_{sims}sims.jsonl")
         done = [json.loads(x) for x in open(out)] if os.path.exists(out) else []
         with output_file(out, append=True) as f:  # continued, one writer at a time
             for ep in range(len(done), a.episodes):
@@ -199,7 +217,7 @@ def main(argv=None) -> None:
             freq = tiger_open_frequencies(done)
             extra = (f"; opens / decisions at |n| = {dict(freq)}; the policy played, exactly: "
                      f"{tiger_policy_value(freq, gamma, steps):.2f}")
-        print(f"{a.problem} leaf={a.leaf} exploration={a.exploration} sims={sims}: {r.mean():.2f} ± {se:.2f} "
+        print(f"{a.problem} leaf={a.leaf} exploration={a.exploration} reuse={a.reuse} sims={sims}: {r.mean():.2f} ± {se:.2f} "
               f"(N={len(r)}){extra} -> {out}", flush=True)
 
 
