@@ -72,7 +72,10 @@ class Bench:
         return self.cache[name]
 
     def config(self, name: str, search_kind: str, batch: int | None, sims: int | None):
-        from torchact.search_base import SearchConfig
+        try:
+            from torchact.search_base import SearchConfig
+        except ImportError:  # a revision from before search_base (e.g. 9d697b6): the front door held it
+            from torchact.search import SearchConfig
         p, _, _ = self.problem(name)
         kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
         default = 200 if PROBLEMS[name][0] == "tmaze" else kw.get("simulations", 200)

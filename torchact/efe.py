@@ -169,14 +169,52 @@ def _coalesce(ci: torch.Tensor, w: torch.Tensor, size: int) -> tuple[torch.Tenso
             torch.from_numpy(np.ascontiguousarray(out_v[:, :K])))
 
 
+def _joint_np(vals: list, idxs: list, sizes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`joint` on numpy arrays (``vals[j]`` ``[B, W_j]``, ``idxs[j]`` ``[B, W_j]`` or ``None`` for a
+    dense parent): the same chain of outer products, parent by parent, so the values are its bits."""
+    if len(vals) == 1:
+        v, i = vals[0], idxs[0]
+        return (np.broadcast_to(np.arange(sizes[0]), v.shape) if i is None else i), v
+    B = vals[0].shape[0]
+    stride = 1
+    terms = []
+    for v, i, s in zip(reversed(vals), reversed(idxs), reversed(sizes)):
+        terms.append(np.arange(s)[None, :] * stride if i is None else i * stride)  # state * C-order stride
+        stride *= int(s)
+    terms.reverse()
+    val, idx = vals[0], terms[0]
+    for v, t in zip(vals[1:], terms[1:]):
+        val = (val[:, :, None] * v[:, None, :]).reshape(B, -1)
+        idx = idx[:, :, None] + t[:, None, :]
+        idx = idx.reshape(idx.shape[0], -1)
+    return (idx if idx.shape[0] == B else np.broadcast_to(idx, (B, idx.shape[1]))), val
+
+
+def _scatter_rows(ci: np.ndarray, w: np.ndarray, size: int) -> np.ndarray:
+    """``zeros(n, size).scatter_add_(1, ci, w)`` in numpy: every cell's entries summed in input order
+    (``np.bincount`` accumulates sequentially, as the scatter does on one thread)."""
+    n = ci.shape[0]
+    cell = (np.arange(n)[:, None] * size + ci).reshape(-1)
+    if w.dtype == np.float64:
+        return np.bincount(cell, weights=w.reshape(-1), minlength=n * size).reshape(n, size)
+    out = np.zeros(n * size, dtype=w.dtype)  # bincount sums in float64: a float32 model's sums stay float32
+    np.add.at(out, cell, w.reshape(-1))
+    return out.reshape(n, size)
+
+
 def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief:
     """Predicted belief ``x' = B(u) x`` for every row (eq. 9, first line), factor by factor.
 
     A factor whose transition has other parents (e.g. a rock that turns bad when sampled at its cell)
     takes the mean-field joint of those parents. ``u``: ``[B]`` action indices. Dense factors whose
     transitions have the same shape (RockSample's k rocks) are propagated together as one stacked batch.
+    Numpy on views of the tensors (issue 23: a node batch's ops are a few microseconds of torch overhead
+    each); the products and the sums (in input order) are the torch form's, so the numbers are its bits.
     """
     B = belief.batch
+    un = u.numpy()
+    bval = [v.numpy() for v in belief.val]
+    bidx = [None if i is None else i.numpy() for i in belief.idx]
     vals: list = [None] * len(model.B)
     idxs: list = [None] * len(model.B)
     for group in model.transition_groups:
@@ -184,65 +222,86 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
         f0 = members[0]
         cond = model.B[f0]
         G = len(members)
+        tab = cond.table
+        Up, P, R = tab.index.shape
         if G == 1:
-            jidx, jval = joint(belief, cond.parents, cond.sizes)
-            ci, cp = _gather(cond, u, jidx)                       # [B, J, R]
+            jidx, jval = _joint_np([bval[p] for p in cond.parents], [bidx[p] for p in cond.parents], cond.sizes)
+            flat = (jidx if Up == 1 else un[:, None] * P + jidx).reshape(-1)
+            index, prob = tab.index, tab.prob
         else:
             # stack the members' parents slot by slot: batch [G*B]
-            sv = [torch.cat([belief.val[model.B[f].parents[j]] for f in members], 0)
-                  for j in range(len(cond.parents))]
-            si = [None if belief.idx[model.B[f0].parents[j]] is None else
-                  torch.cat([belief.idx[model.B[f].parents[j]] for f in members], 0)
-                  for j in range(len(cond.parents))]
-            jidx, jval = joint(Belief(sv, si), tuple(range(len(sv))), cond.sizes)
-            Up = cond.table.index.shape[0]
-            uu = u if Up > 1 else torch.zeros_like(u)
-            rows = (torch.arange(G).unsqueeze(1) * Up + uu.unsqueeze(0)).reshape(-1)  # [G*B]
+            sv = [np.concatenate([bval[model.B[f].parents[j]] for f in members], 0) for j in range(len(cond.parents))]
+            si = [None if bidx[cond.parents[j]] is None else
+                  np.concatenate([bidx[model.B[f].parents[j]] for f in members], 0) for j in range(len(cond.parents))]
+            jidx, jval = _joint_np(sv, si, cond.sizes)
+            uu = un if Up > 1 else np.zeros_like(un)
+            rows = (np.arange(G)[:, None] * Up + uu[None, :]).reshape(-1)              # [G*B]
             P, R = index.shape[1], index.shape[2]
-            flat = (rows.unsqueeze(1) * P + jidx).reshape(-1)
-            fl = flat.numpy()
-            ci = torch.from_numpy(np.take(index.numpy().reshape(-1, R), fl, axis=0)).view(*jidx.shape, R)
-            cp = torch.from_numpy(np.take(prob.numpy().reshape(-1, R), fl, axis=0)).view(*jidx.shape, R)
-        w = (jval.unsqueeze(-1) * cp).flatten(1)              # [G*B, J*R]
-        ci = ci.flatten(1)
+            flat = (rows[:, None] * P + jidx).reshape(-1)
+        ci = np.take(index.numpy().reshape(-1, R), flat, axis=0).reshape(*jidx.shape, R)   # [B, J, R]
+        cp = np.take(prob.numpy().reshape(-1, R), flat, axis=0).reshape(*jidx.shape, R)
+        w = (jval[:, :, None] * cp).reshape(cp.shape[0], -1)                            # [G*B, J*R]
+        ci = ci.reshape(ci.shape[0], -1)
         f = f0
         if model.dense[f]:
-            out = torch.zeros(w.shape[0], model.sizes[f], dtype=w.dtype).scatter_add_(1, ci, w)
+            out = torch.from_numpy(_scatter_rows(ci, w, model.sizes[f]))
             for g, fm in enumerate(members):
                 vals[fm] = out[g * B:(g + 1) * B]
-        elif cond.table.index.shape[-1] == 1 and cond.parents == (f,):
+        elif R == 1 and cond.parents == (f,):
             # a deterministic map: rows whose action is injective keep their entries distinct as they are;
             # only the others (e.g. RockSample's "sample", which merges good and bad) need coalescing
-            inj = model.injective[f]
-            ok = inj[u] if inj.numel() > 1 else inj.expand(B)
-            if bool(ok.all()):
-                vals[f], idxs[f] = w, ci
+            inj = model.injective[f].numpy()
+            ok = inj[un] if inj.size > 1 else np.broadcast_to(inj, (B,))
+            if ok.all():
+                vals[f], idxs[f] = torch.from_numpy(w), torch.from_numpy(ci)
             else:
-                bad = (~ok).nonzero().flatten()
-                i2, v2 = _coalesce(ci[bad], w[bad], model.sizes[f])
+                bad = np.flatnonzero(~ok)
+                i2, v2 = _coalesce(torch.from_numpy(ci[bad]), torch.from_numpy(w[bad]), model.sizes[f])
                 K = max(ci.shape[1], i2.shape[1])
-                pad = lambda t: torch.nn.functional.pad(t, (0, K - t.shape[1]))  # noqa: E731
-                out_i, out_v = pad(ci), pad(w)
-                out_i[bad], out_v[bad] = pad(i2), pad(v2)
-                vals[f], idxs[f] = out_v, out_i
+                out_i = np.zeros((B, K), dtype=ci.dtype)
+                out_v = np.zeros((B, K), dtype=w.dtype)
+                out_i[:, :ci.shape[1]], out_v[:, :w.shape[1]] = ci, w
+                out_i[bad], out_v[bad] = 0, 0
+                out_i[bad, :i2.shape[1]], out_v[bad, :v2.shape[1]] = i2.numpy(), v2.numpy()
+                vals[f], idxs[f] = torch.from_numpy(out_v), torch.from_numpy(out_i)
         else:
-            idxs[f], vals[f] = _coalesce(ci, w, model.sizes[f])
+            idxs[f], vals[f] = _coalesce(torch.from_numpy(ci), torch.from_numpy(w), model.sizes[f])
     return Belief(vals, idxs)
 
 
 def _gated_contexts(cond: Cond, x: Belief, u: torch.Tensor):
     """The contexts of a gated modality at every (row, gate support entry): ``(gate value [B, Kg], context
-    [B, Kg], member marginals [B, k, S], the selected member's marginal [B, Kg, S])``."""
+    [B, Kg], member marginals [B, k, S], the selected member's marginal [B, Kg, S])``, numpy arrays (views
+    or gathers of the tensors: issue 23, per-op overhead)."""
     g = cond.gated
     gate, members = cond.parents[0], cond.parents[1:]
-    gv, gi = x.val[gate], x.idx[gate]
-    if gi is None:
-        gi = _arange(g.gate_size).expand(gv.shape[0], -1)
-    ctx = gi if g.select.shape[0] == 1 else u.unsqueeze(1) * g.gate_size + gi
-    X = torch.stack([x.val[f] for f in members], 1)                              # [B, k, S]
-    sel = g.select.view(-1)[ctx].clamp_min(0)                                    # [B, Kg] (-1 reads none: any)
-    xs = X.gather(1, sel.unsqueeze(-1).expand(-1, -1, g.member_size))            # [B, Kg, S]
+    gv, gi = x.val[gate].numpy(), x.idx[gate]
+    gi = np.broadcast_to(np.arange(g.gate_size), gv.shape) if gi is None else gi.numpy()
+    ctx = gi if g.select.shape[0] == 1 else u.numpy()[:, None] * g.gate_size + gi
+    X = np.stack([x.val[f].numpy() for f in members], 1)                          # [B, k, S]
+    sel = np.maximum(g.select.numpy().reshape(-1)[ctx], 0)                       # [B, Kg] (-1 reads none: any)
+    xs = X[np.arange(X.shape[0])[:, None], sel]                                  # [B, Kg, S]
     return gv, ctx, X, xs
+
+
+#: reductions of at most this many terms are taken in numpy (a sequential sum or product, as torch's on a
+#: small inner dimension: the same bits, tests/test_efe_numpy.py); longer ones stay torch calls on numpy
+#: views, whose order (vectorised partial sums) numpy's pairwise sums do not reproduce
+SMALL_REDUCE = 4
+
+
+def _sum(a: np.ndarray, axis: int) -> np.ndarray:
+    """``a.sum(axis)`` with torch's float order: numpy for at most :data:`SMALL_REDUCE` terms, else torch."""
+    if a.shape[axis] <= SMALL_REDUCE:
+        return a.sum(axis)
+    return torch.from_numpy(np.ascontiguousarray(a)).sum(axis).numpy()
+
+
+def _prod(a: np.ndarray, axis: int) -> np.ndarray:
+    """``a.prod(axis)`` with torch's float order (as :func:`_sum`)."""
+    if a.shape[axis] <= SMALL_REDUCE:
+        return a.prod(axis)
+    return torch.from_numpy(np.ascontiguousarray(a)).prod(axis).numpy()
 
 
 def gated_outcome(cond: Cond, x: Belief, u: torch.Tensor, ambiguity: bool = True
@@ -252,25 +311,35 @@ def gated_outcome(cond: Cond, x: Belief, u: torch.Tensor, ambiguity: bool = True
     ``g``, ``sum_s A(o | u, g, s) x_sel(s)`` for the one member the context reads, or in a product context
     ``P(hit) = prod_j (allow . x_j)`` (a product of marginals, e.g. RockSample's ``prod_i (1 - P_i)``); then
     weighted by the gate's marginal. Equal to the mean-field joint's ``A x`` up to the order of the sums."""
+    o, amb = _gated_outcome_np(cond, x, u, ambiguity)
+    return torch.from_numpy(o), (None if amb is None else torch.from_numpy(amb))
+
+
+def _gated_outcome_np(cond: Cond, x: Belief, u: torch.Tensor, ambiguity: bool = True
+                      ) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """:func:`gated_outcome` on numpy arrays: the products and sums of the torch form it replaced, in the
+    same order (issue 23: that form was ~20 torch calls of a few microseconds each on ``[B, k, 2]``)."""
     g = cond.gated
     gv, ctx, X, xs = _gated_contexts(cond, x, u)
     B, Kg = ctx.shape
     O, S = g.child_size, g.member_size
-    L = g.local.view(-1, O, S).index_select(0, ctx.reshape(-1)).view(B, Kg, O, S)
-    oc = (L * xs.unsqueeze(2)).sum(-1)                                           # [B, Kg, O]
+    cf = ctx.reshape(-1)
+    L = g.local.numpy().reshape(-1, O, S)[cf].reshape(B, Kg, O, S)
+    oc = _sum(L * xs[:, :, None, :], -1)                                         # [B, Kg, O]
     if g.has_product:
-        pm = g.product.view(-1)[ctx]                                             # [B, Kg]
-        allow = g.allow.view(-1, S).index_select(0, ctx.reshape(-1)).view(B, Kg, 1, S)
-        hit = (X.unsqueeze(1) * allow).sum(-1).prod(-1)                          # prod_j allow . x_j   [B, Kg]
-        po = torch.zeros_like(oc)
-        po[..., g.hit] = hit
-        po[..., g.miss] = 1 - hit
-        oc = torch.where(pm.unsqueeze(-1), po, oc)
-    o = (gv.unsqueeze(-1) * oc).sum(1)                                           # [B, O]
+        pm = g.product.numpy().reshape(-1)[ctx]                                  # [B, Kg]
+        if pm.any():  # only rows in a product context read it (the others' values are discarded)
+            allow = g.allow.numpy().reshape(-1, S)[cf].reshape(B, Kg, 1, S)
+            hit = _prod(_sum(X[:, None] * allow, -1), -1)                        # prod_j allow . x_j   [B, Kg]
+            po = np.zeros_like(oc)
+            po[..., g.hit] = hit
+            po[..., g.miss] = 1 - hit
+            oc = np.where(pm[..., None], po, oc)
+    o = _sum(gv[..., None] * oc, 1)                                              # [B, O]
     if not ambiguity:
         return o, None
-    H = g.H.view(-1, S).index_select(0, ctx.reshape(-1)).view(B, Kg, S)          # 0 in product contexts
-    return o, (gv * (H * xs).sum(-1)).sum(1)
+    H = g.H.numpy().reshape(-1, S)[cf].reshape(B, Kg, S)                         # 0 in product contexts
+    return o, _sum(gv * _sum(H * xs, -1), 1)
 
 
 def _gated_loglik(cond: Cond, u: int, o: int, q: list) -> dict:
@@ -302,25 +371,40 @@ def _gated_prob(cond: Cond, u: int, o: int, q: list) -> torch.Tensor:
     return (q[cond.parents[0]] * (g.local[uu, :, o, :] * xs).sum(-1)).sum()
 
 
+def _risk(o: np.ndarray, lnC: torch.Tensor) -> torch.Tensor:
+    """``o . (ln o - ln C)`` per row (eq. 8, risk): the floored log through torch (``safe_log``'s, the same
+    bits for an entry wherever it sits), the rest on numpy views."""
+    ln = torch.log(torch.from_numpy(np.maximum(o, EPS))).numpy()                # safe_log(o, EPS)
+    return torch.from_numpy(_sum(o * (ln - lnC.numpy()), 1))
+
+
 def _terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief):
-    """Per modality ``m``: ``(m, risk_m [B], ambiguity_m [B] or None)`` (eq. 8; ``None``: ``H_m = 0``)."""
+    """Per modality ``m``: ``(m, risk_m [B], ambiguity_m [B] or None)`` (eq. 8; ``None``: ``H_m = 0``).
+    Numpy on views of the tensors (issue 23), the products and sums in the torch form's order."""
+    un = None
     for m, cond in enumerate(model.A):
         x = parent if model.modalities[m].pre_action else child
         if cond.gated is not None:   # context-specific: on the marginals, O(k) per node
-            o, amb_m = gated_outcome(cond, x, u, ambiguity=not model.unambiguous[m])
-            yield m, (o * (safe_log(o, EPS) - model.lnC[m])).sum(1), amb_m      # eq. (8): risk, x . H
+            o, amb_m = _gated_outcome_np(cond, x, u, ambiguity=not model.unambiguous[m])
+            yield m, _risk(o, model.lnC[m]), (None if amb_m is None else torch.from_numpy(amb_m))  # eq. (8)
             continue
-        jidx, jval = joint(x, cond.parents, cond.sizes)
-        flat = _flat_rows(u, jidx, *cond.table.index.shape[:2])               # rows of A_m and of H_m
-        oi, op = _gather(cond, u, jidx, flat)                                   # [B, J, R]
-        o = torch.zeros(x.batch, cond.table.child_size, dtype=jval.dtype)
-        o.scatter_add_(1, oi.flatten(1), (jval.unsqueeze(-1) * op).flatten(1))  # o_m = A_m x   [B, O_m]
-        risk = (o * (safe_log(o, EPS) - model.lnC[m])).sum(1)                   # eq. (8), risk
+        jidx, jval = _joint_np([x.val[p].numpy() for p in cond.parents],
+                               [None if x.idx[p] is None else x.idx[p].numpy() for p in cond.parents], cond.sizes)
+        tab = cond.table
+        Up, P, R = tab.index.shape
+        if Up > 1 and un is None:
+            un = u.numpy()
+        flat = (jidx if Up == 1 else un[:, None] * P + jidx).reshape(-1)            # rows of A_m and of H_m
+        B, J = jval.shape
+        oi = np.take(tab.index.numpy().reshape(-1, R), flat, axis=0).reshape(B, J * R)
+        op = np.take(tab.prob.numpy().reshape(-1, R), flat, axis=0).reshape(B, J, R)
+        o = _scatter_rows(oi, (jval[:, :, None] * op).reshape(B, J * R), tab.child_size)  # o_m = A_m x [B, O_m]
+        risk = _risk(o, model.lnC[m])                                                    # eq. (8), risk
         if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
             yield m, risk, None
             continue
-        Hx = torch.from_numpy(np.take(model.H[m].numpy().reshape(-1), flat.numpy())).view_as(jval)  # H_m [U', P]
-        yield m, risk, (jval * Hx).sum(1)                                        # eq. (8), x . H
+        Hx = np.take(model.H[m].numpy().reshape(-1), flat).reshape(B, J)                 # H_m [U', P]
+        yield m, risk, torch.from_numpy(_sum(jval * Hx, 1))                              # eq. (8), x . H
 
 
 def modality_terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief
@@ -362,14 +446,14 @@ def efe(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belief) 
 
 def is_terminal(model: GenerativeModel, belief: Belief, tol: float = 1e-9) -> torch.Tensor:
     """``[B]`` bool: the belief lies entirely on absorbing states of some factor (DESIGN §4)."""
-    out = torch.zeros(belief.batch, dtype=torch.bool)
+    out = np.zeros(belief.batch, dtype=bool)
     for f, mask in enumerate(model.absorbing):
         if mask is None:
             continue
-        v, i = belief.val[f], belief.idx[f]
-        on = (v * mask).sum(1) if i is None else (v * mask[i]).sum(1)
+        v, i, mk = belief.val[f].numpy(), belief.idx[f], mask.numpy()
+        on = _sum(v * mk if i is None else v * mk[i.numpy()], 1)   # numpy views (issue 23), torch's sums
         out |= on >= 1 - tol
-    return out
+    return torch.from_numpy(out)
 
 
 def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequence[Optional[int]],
@@ -676,12 +760,14 @@ def _outcome_branches_separable(model: GenerativeModel, predicted: Belief, u: to
         cond, O = model.A[m], model.modalities[m].size
         if cond.gated is not None:        # the gate is one known state: the context reads one member
             g = cond.gated
-            gv, ctx, _, xs = _gated_contexts(cond, predicted, u)                 # [M, 1], [M, 1, S]
-            L = g.local.view(-1, O, g.member_size).index_select(0, ctx[:, 0])    # [M, O, S]
-            w = gv[:, :1].unsqueeze(-1).to(dt) * L.to(dt) * xs.to(dt)            # [M, O, S]
-            pm = w.sum(-1)                                                       # P(o_m | b, u), eq. 9
-            p_mod.append(pm)
-            gated_post[mi] = (g.select.view(-1)[ctx[:, 0]], w / pm.unsqueeze(-1).clamp_min(1e-300))  # eq. 5
+            gv, ctx, _, xs = _gated_contexts(cond, predicted, u)                 # [M, 1], [M, 1, S] (numpy)
+            L = g.local.numpy().reshape(-1, O, g.member_size)[ctx[:, 0]]         # [M, O, S]
+            w = (gv[:, :1, None].astype(np.float64) * L.astype(np.float64)
+                 * xs.astype(np.float64))                                        # [M, O, S]
+            pm = _sum(w, -1)                                                     # P(o_m | b, u), eq. 9
+            p_mod.append(torch.from_numpy(pm))
+            gated_post[mi] = (torch.from_numpy(g.select.numpy().reshape(-1)[ctx[:, 0]]),
+                              torch.from_numpy(w / np.maximum(pm[..., None], 1e-300)))             # eq. 5
             continue
         cols, _, v, js = _joint_entries(predicted, cond.parents, cond.sizes)   # [M, n, J]
         jv = v.prod(1).to(dt)                                                 # [M, J]

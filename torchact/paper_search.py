@@ -108,9 +108,10 @@ def _expand_and_evaluate(model: GenerativeModel, tree: Tree, parents_np: np.ndar
         lp = checked_prior(prior, model, cb)
         tree.ln_heuristic[ids] = lp
         tree.n_allowed[ids] = (lp > -math.inf).sum(1)
-    g = checked_values(evaluator, evaluator(model, pb, acts, cb, depth), M)   # one call for every new node
-    tree.G_node[ids] = g
-    tree.G_delta[ids] = torch.exp(depth.to(torch.float64) * math.log(config.delta)) * g  # G_Delta = delta^tau G
+    g = checked_values(evaluator, evaluator(model, pb, acts, cb, depth), M).numpy()  # one call, every new node
+    tree.G_node.numpy()[ids] = g
+    disc = torch.exp(torch.from_numpy(depth_np.astype(np.float64) * math.log(config.delta))).numpy()  # delta^tau
+    tree.G_delta.numpy()[ids] = disc * g                                       # G_Delta = delta^tau G
     return new_ids
 
 

@@ -116,8 +116,12 @@ def _dense_rows(model: GenerativeModel, belief: Belief) -> np.ndarray:
 
 
 def _first_of_equal(keys: np.ndarray) -> np.ndarray:
-    """For each row of ``keys``, the first row equal to it (``[n]``; ``i`` where row ``i`` is the first)."""
-    _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    """For each row of ``keys``, the first row equal to it (``[n]``; ``i`` where row ``i`` is the first).
+    Each row is compared as one opaque byte string (``np.unique`` of a void view, ~8x ``axis=0``'s speed on a
+    node batch, issue 23); ``+ 0.0`` makes ``-0.0`` the bytes of ``0.0``, so equal numbers are equal bytes."""
+    k = np.ascontiguousarray(keys + 0.0)
+    rows = k.view(np.dtype((np.void, k.dtype.itemsize * k.shape[1]))).reshape(-1)
+    _, first, inv = np.unique(rows, return_index=True, return_inverse=True)
     return first[inv.reshape(-1)]
 
 

@@ -136,8 +136,11 @@ def grow_beliefs(belief_val: list, belief_idx: list, new: int, widths: Optional[
 
 
 def read_beliefs(belief_val: list, belief_idx: list, nodes: torch.Tensor) -> Belief:
-    """The beliefs at rows ``nodes`` as a :class:`Belief` batch."""
-    return Belief([v[nodes] for v in belief_val], [None if i is None else i[nodes] for i in belief_idx])
+    """The beliefs at rows ``nodes`` as a :class:`Belief` batch (``np.take`` on views: a gather, ~3x torch's
+    indexing per factor on a node batch, issue 23)."""
+    n = nodes.numpy()
+    take = lambda t: torch.from_numpy(np.take(t.numpy(), n, axis=0))  # noqa: E731
+    return Belief([take(v) for v in belief_val], [None if i is None else take(i) for i in belief_idx])
 
 
 def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.Tensor:
@@ -152,9 +155,10 @@ def root_values(ids: torch.Tensor, values: torch.Tensor, fill: float) -> torch.T
 def write_beliefs(belief_val: list, belief_idx: list, nodes, belief: Belief) -> None:
     """Store ``belief`` (batch ``[len(nodes)]``) at rows ``nodes`` (an index tensor or, cheaper, a slice of
     contiguous rows), widening a sparse store when needed."""
+    rows = nodes.numpy() if isinstance(nodes, torch.Tensor) else nodes
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
         if i is None:
-            belief_val[f][nodes] = v
+            belief_val[f].numpy()[rows] = v.numpy()  # a copy into the store's view (issue 23)
             continue
         K = v.shape[1]
         if K > belief_val[f].shape[1]:  # widen the padded store
