@@ -400,7 +400,7 @@ def checked_values(evaluator: Evaluator, g: torch.Tensor, M: int) -> torch.Tenso
     g = g.to(torch.float64)
     if g.shape != (M,):
         raise ValueError(f"evaluator {evaluator!r} returned shape {tuple(g.shape)}, expected ({M},)")
-    if not torch.isfinite(g).all():
+    if not np.isfinite(g.detach().numpy()).all():  # a numpy view: one call (issue 23)
         raise ValueError(f"evaluator {evaluator!r} returned a non-finite G")
     return g
 
@@ -416,12 +416,17 @@ def walker_ranks(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """For walkers grouped by ``groups`` (e.g. the node each one reached): the unique groups, each walker's
     group, and each walker's rank within its group (0, 1, ...), so that walkers meeting at one place take
     distinct choices."""
-    uniq, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
-    srt = np.argsort(inv, kind="stable")
-    starts = np.cumsum(counts) - counts
-    rank = np.empty_like(inv)
-    rank[srt] = np.arange(inv.size) - starts[inv[srt]]
-    return uniq, inv, rank
+    srt = np.argsort(groups, kind="stable")  # one stable sort (np.unique's own, and its ~15 calls, avoided)
+    g = groups[srt]
+    first = np.empty(g.size, dtype=bool)
+    first[:1] = True
+    np.not_equal(g[1:], g[:-1], out=first[1:])
+    slot = np.cumsum(first) - 1                                           # each sorted walker's group
+    inv = np.empty(g.size, dtype=np.int64)
+    inv[srt] = slot
+    rank = np.empty(g.size, dtype=np.int64)
+    rank[srt] = np.arange(g.size) - np.flatnonzero(first)[slot]
+    return g[first], inv, rank
 
 
 def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_heuristic: np.ndarray, noise: np.ndarray,
