@@ -202,3 +202,19 @@ def test_tree_belief_store_roundtrip():
     t.write_beliefs(torch.tensor([1, 2, 4]), b)
     again = t.read_beliefs(torch.tensor([1, 2, 4]))
     assert all(torch.equal(a, c) for a, c in zip(again.val, b.val))
+
+
+def test_walker_ranks_is_the_unique_form():
+    """walker_ranks by one stable sort: the groups, each walker's group and its rank within it are those of
+    the former ``np.unique(return_inverse, return_counts)`` form, for any walker count (none included)."""
+    from torchact.search_base import walker_ranks
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 2, 5, 16, 64, 300):
+        for _ in range(20):
+            groups = rng.integers(0, max(1, n // 2), n)
+            uniq, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
+            srt = np.argsort(inv, kind="stable")
+            rank = np.empty_like(inv)
+            rank[srt] = np.arange(inv.size) - (np.cumsum(counts) - counts)[inv[srt]]
+            got = walker_ranks(groups)
+            assert np.array_equal(got[0], uniq) and np.array_equal(got[1], inv) and np.array_equal(got[2], rank)

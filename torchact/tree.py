@@ -138,7 +138,8 @@ def grow_beliefs(belief_val: list, belief_idx: list, new: int, widths: Optional[
 def read_beliefs(belief_val: list, belief_idx: list, nodes: torch.Tensor) -> Belief:
     """The beliefs at rows ``nodes`` as a :class:`Belief` batch (``np.take`` on views: a gather, ~3x torch's
     indexing per factor on a node batch, issue 23)."""
-    n = nodes.numpy()
+    n = np.asarray(nodes)
+    n = np.flatnonzero(n) if n.dtype == bool else n  # a mask selects its rows, as torch indexing does
     take = lambda t: torch.from_numpy(np.take(t.numpy(), n, axis=0))  # noqa: E731
     return Belief([take(v) for v in belief_val], [None if i is None else take(i) for i in belief_idx])
 

@@ -1,7 +1,8 @@
 """torch.compile of the gated EFE kernel (the former torch form of gated_outcome + risk) on CPU: compile time,
 recompiles over batch sizes (dynamic=True), bits against eager, and per-call time against the numpy path."""
-import sys, time, statistics, os
-sys.path.insert(0, '/work/wt/s7-23'); sys.path.insert(0, '/work/wt/s7-23/tests')
+import os, statistics, sys, time
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+sys.path.insert(0, ROOT); sys.path.insert(0, os.path.join(ROOT, 'tests'))
 import torch, numpy as np
 torch.set_num_threads(1)
 import torch._dynamo
