@@ -31,6 +31,7 @@ from torchact.evaluators import ExactEFE
 from torchact.planners import make_planner
 from torchact.results import check_output_flags, output_file
 from torchact.run import summarise
+from torchact.config import SearchOptions
 from torchact.search_base import SearchConfig
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 
@@ -298,10 +299,78 @@ def leaf_main(argv: Sequence[str]) -> int:
     return 0
 
 
+def cost_main(argv: Sequence[str]) -> int:
+    """``python -m benchmarks.amortised cost --checkpoint CKPT [--n 7 --k 8] [--rounds 200]``: the learned leaf's
+    cost against the rollout leaf's (the task rows' compiled walk) on the same leaves, interleaved call by call
+    in one process (issue 27). The leaves are the unexpanded, non-terminal nodes of seeded searches of the
+    task rows' configuration on random layouts (``--layouts``), taken ``--batch`` at a time (the search's K);
+    each round times one call of each, alternating which goes first. Prints µs per leaf for each, their ratio
+    (the median over rounds of per-round ratios) and the load average."""
+    import os
+
+    from torchact.amortised import load_leaf_checkpoint
+    from torchact.leaf import rollout_values
+    from torchact.search import search
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.amortised cost")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--n", type=int, default=7)
+    p.add_argument("--k", type=int, default=8)
+    p.add_argument("--layouts", type=int, default=4, help="random layouts 0.. whose search trees give the leaves")
+    p.add_argument("--batch", type=int, default=64, help="leaves per call (default 64, the task rows' K)")
+    p.add_argument("--rounds", type=int, default=200)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    arms = {"rollout": [], "learned": []}
+    ratios = []
+    for lay in range(args.layouts):
+        problem = problem_registry.make("rocksample", n=args.n, k=args.k, heuristic=True, preferences="task",
+                                        layout="random", layout_seed=lay)
+        cfg = SearchOptions(search="sophisticated", simulations=600).resolve({**problem.defaults, "seconds": None})
+        try:
+            leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
+        except (ValueError, TypeError) as e:
+            p.error(str(e))
+        b0 = problem.model.initial_belief()
+        res = search(problem.model, b0, config=cfg, generator=torch.Generator().manual_seed(lay), prior=problem.prior)
+        t = res.tree
+        m = t.num_nodes
+        ids = ((~t.terminal[:m]) & (t.n_edges[:m] == 0)).nonzero().flatten()[: args.batch]
+        b, depth = t.read_beliefs(ids), t.depth[ids].long()
+        gen = torch.Generator().manual_seed(0)
+        ev = ExactEFE()
+        for r in range(args.rounds // args.layouts):
+            order = ["rollout", "learned"] if r % 2 == 0 else ["learned", "rollout"]
+            dt = {}
+            for arm in order:
+                t0 = time.perf_counter()
+                if arm == "rollout":
+                    rollout_values(problem.model, ev, problem.prior, b, depth, dmax=cfg.max_depth, delta=cfg.delta,
+                                   rollout_depth=cfg.rollout_depth, rollout=cfg.rollout, generator=gen,
+                                   threshold=cfg.outcome_threshold)
+                else:
+                    leaf.leaf_value(problem.model, b, depth)
+                dt[arm] = (time.perf_counter() - t0) / ids.numel()
+                arms[arm].append(dt[arm])
+            ratios.append(dt["learned"] / dt["rollout"])
+    med = lambda x: float(torch.tensor(x).median())  # noqa: E731
+    rec = {"n": args.n, "k": args.k, "batch": args.batch, "rounds": len(ratios), "checkpoint": args.checkpoint,
+           "rollout_us_per_leaf": 1e6 * med(arms["rollout"]), "learned_us_per_leaf": 1e6 * med(arms["learned"]),
+           "ratio_learned_over_rollout": med(ratios), "loadavg": os.getloadavg(), "threads": 1}
+    print(json.dumps(rec))
+    if args.out:
+        with output_file(args.out, append=True, what="--out") as fh:
+            fh.write(json.dumps(rec) + "\n")
+    return 0
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["leaf"]:
         return leaf_main(argv[1:])
+    if argv[:1] == ["cost"]:
+        return cost_main(argv[1:])
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--problem", default="tmaze")
     known, _ = pre.parse_known_args(argv)

@@ -49,7 +49,8 @@ from .model import Belief, GenerativeModel
 __all__ = ["FeatureLayout", "ValueNet", "AmortisedEFE", "CheckpointError", "features", "model_fingerprint",
            "AmortisedLeaf", "LeafNet", "MarginalFeatures", "RockFeatures", "leaf_features_for", "leaf_net_for",
            "model_identity", "save_leaf_checkpoint", "load_leaf_checkpoint", "LEAF_FORMAT",
-           "model_signature", "save_checkpoint", "load_checkpoint", "TARGETS", "FORMAT"]
+           "model_signature", "save_checkpoint", "load_checkpoint", "TARGETS", "FORMAT", "RockStepFeatures",
+           "rock_step_features", "STEP_SCALE", "PROXIMITY", "POOLS", "SIZE_FREE_OPTIONS"]
 
 #: checkpoint format tag (bumped when the feature layout or the file changes meaning)
 FORMAT = "torchact.amortised/1"
@@ -492,15 +493,19 @@ class RockFeatures:
     def global_width(self) -> int:
         return 4 + self.max_depth + 2
 
-    def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def moments(self, belief: Belief) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``E x / n, E y / n`` (the exit weighs 0), ``P(exit)`` ``[M]`` and ``P(good)`` ``[M, k]`` of a belief."""
         s, v = belief.idx[0], belief.val[0].to(torch.float32)
         # expectations under the belief of the per-state table: one gather and one contraction
         m = torch.einsum("mk,mkc->mc", v, self.table[s]) if s is not None else v @ self.table   # [M, 3 (+ k)]
-        ex, ey, p_exit = m[:, 0], m[:, 1], m[:, 2]
         if self.factorised:
             good = torch.stack([belief.val[1 + i][:, 1] for i in range(self.k)], 1).to(torch.float32)   # [M, k]
         else:
             good = m[:, 3:]
+        return m[:, 0], m[:, 1], m[:, 2], good
+
+    def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ex, ey, p_exit, good = self.moments(belief)
         dx = self.rx / self.n - ex.unsqueeze(1)                                    # [M, k]
         dy = self.ry / self.n - ey.unsqueeze(1)
         dist = (dx.abs() + dy.abs()) / 2
@@ -514,7 +519,58 @@ class RockFeatures:
                 "max_depth": self.max_depth}
 
 
-_FEATURES = {"marginals": MarginalFeatures, "rocksample": RockFeatures}
+#: the distance scale of :func:`rock_step_features` (cells): features in steps, not in fractions of ``n``
+STEP_SCALE = 10.0
+#: the per-step proximity factor of :func:`rock_step_features` (a fixed feature transform, not the search's delta)
+PROXIMITY = 0.95
+
+
+def rock_step_features(ex: torch.Tensor, ey: torch.Tensor, p_exit: torch.Tensor, good: torch.Tensor,
+                       rx: torch.Tensor, ry: torch.Tensor, n: int, remaining: torch.Tensor, max_depth: int
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """RockSample leaf features in *steps* (issue 27), so that one network serves every size: per rock
+    ``[P(good), dx / S, dy / S, d / S, on the rock, (n - x_rock) / S, q^d, P(good) q^d]`` with ``d`` the
+    Manhattan distance from the rover's expected cell (in cells), ``S`` = :data:`STEP_SCALE` and
+    ``q`` = :data:`PROXIMITY`; globally ``[P(exit), (n - E x) / S, q^(n - E x), n / S, k / S | remaining]``
+    (the steps to the exit on the east edge; ``n`` and ``k`` because the preferences' constants depend on
+    ``k``). ``ex, ey`` are in cells, ``good [M, k]``, ``rx, ry [k]``; float32 ``glob [M, 5 + d_max + 2]``,
+    ``rock [M, k, 8]``. The one definition: the featuriser (:class:`RockStepFeatures`) and the training
+    rows (``train.selfplay``) both call it."""
+    ex, ey, p_exit, good = (x.to(torch.float32) for x in (ex, ey, p_exit, good))
+    dx = rx.to(torch.float32) - ex.unsqueeze(1)                               # [M, k] (cells)
+    dy = ry.to(torch.float32) - ey.unsqueeze(1)
+    d = dx.abs() + dy.abs()
+    near = PROXIMITY ** d
+    to_exit = (n - rx.to(torch.float32)).expand_as(d)
+    rock = torch.stack([good, dx / STEP_SCALE, dy / STEP_SCALE, d / STEP_SCALE, (d < 1e-3).float(),
+                        to_exit / STEP_SCALE, near, good * near], 2)
+    steps_out = n - ex
+    k = good.shape[1]
+    glob = torch.cat([p_exit.unsqueeze(1), (steps_out / STEP_SCALE).unsqueeze(1), (PROXIMITY ** steps_out).unsqueeze(1),
+                      torch.full_like(ex, n / STEP_SCALE).unsqueeze(1), torch.full_like(ex, k / STEP_SCALE).unsqueeze(1),
+                      _remaining_block(remaining, max_depth)], 1)
+    return glob, rock
+
+
+class RockStepFeatures(RockFeatures):
+    """:func:`rock_step_features` of a RockSample belief (factorised or not, as :class:`RockFeatures`): a
+    network on them is free of the size and the layout (``size_free`` checkpoints)."""
+
+    kind = "rocksample-steps"
+    per_rock = 8
+    size_free = True
+
+    @property
+    def global_width(self) -> int:
+        return 5 + self.max_depth + 2
+
+    def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ex, ey, p_exit, good = self.moments(belief)
+        return rock_step_features(ex * self.n, ey * self.n, p_exit, good, self.rx, self.ry, self.n, remaining,
+                                  self.max_depth)
+
+
+_FEATURES = {"marginals": MarginalFeatures, "rocksample": RockFeatures, "rocksample-steps": RockStepFeatures}
 
 
 def leaf_features_for(problem: Any, max_depth: int, kind: Optional[str] = None):
@@ -534,11 +590,14 @@ class LeafNet(nn.Module):
     targets' mean and sd (buffers).
     """
 
-    def __init__(self, kind: str, global_width: int, per_rock: int = 0, hidden: Sequence[int] = (64, 64)):
+    def __init__(self, kind: str, global_width: int, per_rock: int = 0, hidden: Sequence[int] = (64, 64),
+                 pool: str = "mean"):
         super().__init__()
         if kind not in ("mlp", "sets"):
             raise ValueError(f"LeafNet kind must be 'mlp' or 'sets', got {kind!r}")
-        self.kind, self.global_width, self.per_rock = kind, int(global_width), int(per_rock)
+        if pool not in POOLS:
+            raise ValueError(f"LeafNet pool must be one of {POOLS}, got {pool!r}")
+        self.kind, self.global_width, self.per_rock, self.pool = kind, int(global_width), int(per_rock), pool
         self.hidden = tuple(int(h) for h in hidden)
 
         def mlp(width: int, out: Optional[int]) -> nn.Sequential:
@@ -552,7 +611,7 @@ class LeafNet(nn.Module):
 
         if kind == "sets":
             self.phi = mlp(self.per_rock + self.global_width, None)
-            self.rho = mlp(self.hidden[-1] + self.global_width, 1)
+            self.rho = mlp(self.hidden[-1] * (2 if pool == "mean+sum" else 1) + self.global_width, 1)
         else:
             self.rho = mlp(self.global_width, 1)
         self.register_buffer("y_mean", torch.zeros(()))
@@ -561,7 +620,14 @@ class LeafNet(nn.Module):
     def forward(self, glob: torch.Tensor, rock: Optional[torch.Tensor] = None) -> torch.Tensor:
         if self.kind == "sets":
             g = glob.unsqueeze(1).expand(-1, rock.shape[1], -1)
-            pooled = self.phi(torch.cat([rock, g], 2)).mean(1)
+            z = self.phi(torch.cat([rock, g], 2))
+            if self.pool == "mean+sum":  # the sum sees how many rocks there are (a value adds over rocks)
+                # rows padded to more rocks (a batch of sizes) carry absent rocks with P(good) = -1
+                present = (rock[..., :1] >= 0).to(z.dtype)
+                total = (z * present).sum(1)
+                pooled = torch.cat([total / present.sum(1).clamp_min(1.0), total / STEP_SCALE], 1)
+            else:
+                pooled = z.mean(1)
             x = torch.cat([pooled, glob], 1)
         else:
             x = glob
@@ -569,12 +635,19 @@ class LeafNet(nn.Module):
 
     def architecture(self) -> dict:
         return {"class": "LeafNet", "kind": self.kind, "global_width": self.global_width, "per_rock": self.per_rock,
-                "hidden": list(self.hidden), "activation": "SiLU"}
+                "hidden": list(self.hidden), "activation": "SiLU", "pool": self.pool}
 
 
-def leaf_net_for(featuriser, hidden: Sequence[int] = (64, 64)) -> LeafNet:
-    if featuriser.kind == "rocksample":
-        return LeafNet("sets", featuriser.global_width, featuriser.per_rock, hidden)
+#: how LeafNet's set encoder pools over rocks
+POOLS = ("mean", "mean+sum")
+
+
+def leaf_net_for(featuriser, hidden: Sequence[int] = (64, 64), pool: Optional[str] = None) -> LeafNet:
+    """The network for a featuriser: the set encoder on RockSample's per-rock features (``pool`` default
+    ``mean``; ``mean+sum`` for the size-free features), else an MLP."""
+    if featuriser.kind in ("rocksample", "rocksample-steps"):
+        pool = pool or ("mean+sum" if featuriser.kind == "rocksample-steps" else "mean")
+        return LeafNet("sets", featuriser.global_width, featuriser.per_rock, hidden, pool)
     return LeafNet("mlp", featuriser.width, 0, hidden)
 
 
@@ -586,9 +659,15 @@ def model_identity(problem: Any) -> dict:
     signature_sha = h.hexdigest()
     for x in problem.model.lnC:
         h.update(x.to(torch.float64).contiguous().numpy().round(12).tobytes())
+    params = dict(getattr(problem, "params", {}) or {})
     return {"problem": problem.name, "signature": sig, "signature_sha256": signature_sha,
             "preferences_sha256": h.hexdigest(), "tables_sha256": model_fingerprint(problem.model),
-            "prior": repr(getattr(problem, "prior", None))}
+            "prior": repr(getattr(problem, "prior", None)),
+            "options": {k: params[k] for k in SIZE_FREE_OPTIONS if k in params}}
+
+
+#: a size-free checkpoint (one network for every RockSample size) must agree on these problem options
+SIZE_FREE_OPTIONS = ("preferences", "c", "heuristic", "heuristic_strength", "heuristic_rule", "model")
 
 
 #: the search settings a leaf value depends on: a search with others is refused
@@ -660,7 +739,7 @@ class AmortisedLeaf:
         t0 = time.perf_counter()
         dmax = self.config["max_depth"]
         r = (dmax - depth.long()).clamp(0, dmax)
-        with torch.no_grad():
+        with torch.inference_mode():  # no autograd record (issue 27: the leaf is on the search's hot path)
             y = self.net(*self.features(belief, r)).to(torch.float64)
         v = y * self.h[dmax - r]
         tm = self.timing
@@ -687,6 +766,16 @@ def check_leaf_identity(meta: dict, problem: Any, *, path: str) -> None:
     want, got = meta["identity"], model_identity(problem)
     if want["problem"] != got["problem"]:
         raise CheckpointError(f"checkpoint {path!r} was trained for problem {want['problem']!r}, not {got['problem']!r}")
+    if meta.get("size_free"):  # issue 27: features in steps; the sizes may differ, the options may not
+        wo, go = want.get("options", {}), got["options"]
+        diff = {k: (wo.get(k), go.get(k)) for k in SIZE_FREE_OPTIONS if wo.get(k) != go.get(k)}
+        if diff:
+            what = ", ".join(f"{k} trained {a!r} vs {b!r}" for k, (a, b) in diff.items())
+            raise CheckpointError(f"checkpoint {path!r} was trained with other problem options: {what}")
+        if want["prior"] != got["prior"]:
+            raise CheckpointError(f"checkpoint {path!r} was trained with the heuristic prior {want['prior']}, "
+                                  f"this problem has {got['prior']}")
+        return
     if want["signature_sha256"] != got["signature_sha256"]:
         raise CheckpointError(f"checkpoint {path!r} was trained for a model with factors "
                               f"{want['signature']['factors']} and {len(want['signature']['actions'])} actions; "
@@ -702,14 +791,24 @@ def check_leaf_identity(meta: dict, problem: Any, *, path: str) -> None:
 
 
 def save_leaf_checkpoint(path: Union[str, Path], net: LeafNet, featuriser, *, problem: Any, config: Any,
-                         layout_free: bool = False, extra: Optional[dict] = None) -> dict:
-    """Write a leaf-value checkpoint (``weights_only`` loadable) and ``PATH.json``; returns the metadata."""
+                         layout_free: bool = False, extra: Optional[dict] = None,
+                         resume: Optional[dict] = None) -> dict:
+    """Write a leaf-value checkpoint (``weights_only`` loadable) and ``PATH.json``; returns the metadata.
+    A featuriser with ``size_free`` (:class:`RockStepFeatures`) makes a checkpoint for every size of the
+    problem (``size_free``, which implies ``layout_free``). ``resume``: the training state (the last weights,
+    the optimizer's state, the epochs done), kept so that
+    training can resume (``train.amortised --resume``)."""
+    size_free = bool(getattr(featuriser, "size_free", False))
     meta = {"format": LEAF_FORMAT, "library_version": _version(), "architecture": net.architecture(),
-            "features": featuriser.to_dict(), "identity": model_identity(problem), "layout_free": bool(layout_free),
+            "features": featuriser.to_dict(), "identity": model_identity(problem),
+            "layout_free": bool(layout_free) or size_free, "size_free": size_free,
             "search": leaf_search_settings(config), **(extra or {})}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"state_dict": net.state_dict(), "meta_json": json.dumps(meta)}, path)
+    blob = {"state_dict": net.state_dict(), "meta_json": json.dumps(meta)}
+    if resume is not None:
+        blob["resume"] = resume
+    torch.save(blob, path)
     Path(str(path) + ".json").write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 
@@ -725,7 +824,7 @@ def load_leaf_checkpoint(path: Union[str, Path], problem: Any, *, config: Any = 
     check_leaf_identity(meta, problem, path=str(path))
     a = meta["architecture"]
     feats = leaf_features_for(problem, meta["features"]["max_depth"], meta["features"]["kind"])
-    net = LeafNet(a["kind"], a["global_width"], a["per_rock"], a["hidden"])
+    net = LeafNet(a["kind"], a["global_width"], a["per_rock"], a["hidden"], a.get("pool", "mean"))
     try:
         net.load_state_dict(state)
     except (RuntimeError, TypeError, KeyError) as e:

@@ -122,11 +122,15 @@ def fit(data: NodeData, *, target: str = "subtree", hidden: Sequence[int] = (128
 
 
 def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: float = 3e-3, batch_size: int = 128,
-             weight_decay: float = 1e-5, holdout: float = 0.2, seed: int = 0, progress: bool = False) -> dict:
+             weight_decay: float = 1e-5, holdout: float = 0.2, seed: int = 0, progress: bool = False,
+             writer=None, resume: Optional[dict] = None, resume_out: Optional[dict] = None) -> dict:
     """Fit a :class:`torchact.amortised.LeafNet` to ``data.y`` (``V / h(r)``), MSE on standardised targets,
     held-out split by ``data.group``; keeps the weights of the best held-out epoch. Returns the summary, with
     the held-out error in nats of ``V`` next to the spread of the held-out targets (their sd, and the RMSE of
-    predicting each ``r``'s training mean)."""
+    predicting each ``r``'s training mean). ``resume_out`` (a dict) receives what continuing needs (the last
+    epoch's weights, the optimizer's state, the epochs done, the best so far); ``resume``: such a record (training
+    goes on for ``epochs`` more; the split and the standardisation are the same, being seeded by ``seed``).
+    ``writer``: a TensorBoard ``SummaryWriter`` (``leaf/train_loss``, ``leaf/heldout_rmse_nats`` per epoch)."""
     g = torch.Generator().manual_seed(seed)
     groups = torch.unique(data.group)
     if groups.numel() < 2:
@@ -139,6 +143,11 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
     sd = float(tr.y.std()) if len(tr) > 1 else 0.0
     net.y_std.fill_(sd if sd > 1e-3 else 1.0)  # near-constant targets: do not blow the loss up by 1 / sd
     opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+    first = 0
+    if resume is not None:
+        net.load_state_dict(resume["last_state_dict"])
+        opt.load_state_dict(resume["optimizer"])
+        first = int(resume["epochs_done"])
 
     def pred(d):
         return net(d.glob, d.rock)
@@ -148,35 +157,47 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
             return pred(d).double() * h[dmax - d.remaining] - d.V
 
     best, best_state, best_epoch, curve = math.inf, None, -1, []
-    for epoch in range(epochs):
+    if resume is not None:
+        best, best_epoch, curve = float(resume["best_rmse"]), int(resume["best_epoch"]), list(resume["curve"])
+        best_state = resume["best_state_dict"]
+    for epoch in range(first, first + epochs):
         net.train()
         order = torch.randperm(len(tr), generator=g)
+        total = 0.0
         for i in range(0, len(tr), batch_size):
             b = tr.subset(order[i: i + batch_size])
             loss = (((pred(b) - b.y) / net.y_std) ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
+            total += float(loss.detach()) * len(b)
         net.eval()
         rmse = float(v_err(te).pow(2).mean().sqrt())
         curve.append(rmse)
+        if writer is not None:
+            writer.add_scalar("leaf/train_loss", total / len(tr), epoch)
+            writer.add_scalar("leaf/heldout_rmse_nats", rmse, epoch)
         if rmse < best:
             best, best_epoch = rmse, epoch
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         if progress and epoch % 50 == 0:
             print(f"epoch {epoch}: held-out RMSE {rmse:.4f} nats", file=sys.stderr)
+    if resume_out is not None:
+        resume_out.update(last_state_dict={k: v.clone() for k, v in net.state_dict().items()},
+                          optimizer=opt.state_dict(), epochs_done=first + epochs, best_rmse=best,
+                          best_epoch=best_epoch, curve=curve, best_state_dict=best_state)
     net.load_state_dict(best_state)
     net.eval()
     e = v_err(te)
     per_r = {int(r): float(tr.V[tr.remaining == r].mean()) for r in torch.unique(tr.remaining)}
     base = torch.tensor([per_r.get(int(r), float(tr.V.mean())) for r in te.remaining], dtype=torch.float64)
     return {"examples": len(data), "n_train": len(tr), "n_heldout": len(te), "groups": int(groups.numel()),
-            "heldout_groups": n_out, "heldout_rmse_nats": float(e.pow(2).mean().sqrt()),
+            "heldout_groups": n_out, "heldout_group_ids": sorted(int(x) for x in perm[:n_out]), "heldout_rmse_nats": float(e.pow(2).mean().sqrt()),
             "heldout_mae_nats": float(e.abs().mean()), "heldout_max_abs_nats": float(e.abs().max()),
             "heldout_target_sd_nats": float(te.V.std()) if len(te) > 1 else 0.0,
             "heldout_per_r_mean_rmse_nats": float((base - te.V).pow(2).mean().sqrt()),
             "train_rmse_nats": float(v_err(tr).pow(2).mean().sqrt()), "best_epoch": best_epoch,
-            "epochs": epochs, "curve_every_10": curve[::10]}
+            "epochs": first + epochs, "curve_every_10": curve[::10], "heldout_rmse_per_epoch": curve}
 
 
 def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
@@ -216,6 +237,13 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
                     help="held-out unit: episodes (layouts), or distinct beliefs")
     lf.add_argument("--random-layouts", action="store_true",
                     help="rocksample: episode i on random layout seed --seed + i (one network for all layouts)")
+    sp = p.add_argument_group("--target leaf --selfplay (issue 27: the search's own values, python -m train.selfplay)")
+    sp.add_argument("--selfplay", default=None, metavar="JSONL",
+                    help="train on self-play labels (size-free RockSample features) instead of generating data")
+    sp.add_argument("--kinds", default="root,node", help="which self-play rows: root, node or both (default both)")
+    sp.add_argument("--min-visits", type=float, default=0.0, help="self-play rows with at least this many visits")
+    sp.add_argument("--resume", default=None, metavar="CKPT",
+                    help="continue training from this checkpoint (its weights, optimizer and epoch count)")
     t.add_argument("--hidden", default="128,128", help="hidden widths, comma-separated (default 128,128)")
     t.add_argument("--embed", type=int, default=32, help="embedding width for sparse factors (default 32)")
     t.add_argument("--epochs", type=int, default=150)
@@ -358,6 +386,8 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
 
     from .data import LeafData, generate_leaves
 
+    if args.selfplay:
+        return _main_selfplay(parser, args, problem, hidden, show)
     if args.random_layouts and args.problem != "rocksample":
         parser.error("--random-layouts is for --problem rocksample")
     if args.per_decision < 1 or args.label_sims < 1:
@@ -397,6 +427,69 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
     _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=make_problem(0), config=config,
              layout_free=args.random_layouts, extra={"data": data_desc, "training": summary})
     print(json.dumps({"checkpoint": args.out, **data_desc, **summary}))
+    return 0
+
+
+def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
+    """``--target leaf --selfplay JSONL``: a size-free RockSample leaf network (``rocksample-steps`` features,
+    a set encoder with mean and sum pooling) on the search's own backed-up values; TensorBoard curves, the
+    held-out error per epoch, ``--resume``."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from torchact.amortised import (CheckpointError, RockStepFeatures, leaf_net_for, load_leaf_checkpoint,
+                                    save_leaf_checkpoint)
+    from torchact.sophisticated import horizon_weights
+
+    from .data import selfplay_leaves
+
+    if args.problem != "rocksample":
+        parser.error("--selfplay is for --problem rocksample (train.selfplay's labels)")
+    kinds = tuple(x for x in args.kinds.split(",") if x)
+    if not kinds or set(kinds) - {"root", "node"}:
+        parser.error(f"--kinds {args.kinds!r}: give root, node or root,node")
+    config = search_config(problem, args, search="sophisticated")
+    try:
+        data = selfplay_leaves(args.selfplay, max_depth=config.max_depth, delta=config.delta, kinds=kinds,
+                               min_visits=args.min_visits)
+    except FileNotFoundError:
+        parser.error(f"--selfplay {args.selfplay!r} does not exist")
+    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        parser.error(f"--selfplay {args.selfplay!r}: {e}")
+    feats = RockStepFeatures.for_problem(problem, config.max_depth)
+    resume = None
+    if args.resume:
+        try:
+            old = load_leaf_checkpoint(args.resume, problem, config=config)
+        except CheckpointError as e:
+            parser.error(str(e))
+        blob = torch.load(args.resume, map_location="cpu", weights_only=True)
+        if "resume" not in blob:
+            parser.error(f"--resume {args.resume!r}: the checkpoint holds no training state (not resumable)")
+        resume = blob["resume"]
+        a = old.meta["architecture"]
+        hidden = tuple(a["hidden"])
+        net = old.net
+        net.load_state_dict(resume["last_state_dict"])
+    else:
+        torch.manual_seed(args.train_seed)
+        net = leaf_net_for(feats, hidden)
+    logdir = args.logdir or f"runs/amortised/selfplay__{args.train_seed}__{int(time.time())}"
+    writer = SummaryWriter(logdir)
+    state: dict = {}
+    t1 = time.perf_counter()
+    summary = fit_leaf(data, net, h=torch.from_numpy(horizon_weights(config.delta, config.max_depth)),
+                       dmax=config.max_depth, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
+                       weight_decay=args.weight_decay, holdout=args.holdout, seed=args.train_seed, progress=show,
+                       writer=writer, resume=resume, resume_out=state)
+    writer.close()
+    summary.update(train_seconds=time.perf_counter() - t1, logdir=logdir, resumed_from=args.resume)
+    seeds = sorted({int(x) for x in data.group.tolist()})
+    data_desc = {"selfplay": args.selfplay, "kinds": list(kinds), "min_visits": args.min_visits,
+                 "episodes": len(seeds), "layout_seeds": [seeds[0], seeds[-1]], "labels": "selfplay"}
+    _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=problem, config=config,
+             layout_free=True, extra={"data": data_desc, "training": summary}, resume=state)
+    print(json.dumps({"checkpoint": args.out, **data_desc,
+                      **{k: v for k, v in summary.items() if k not in ("heldout_rmse_per_epoch", "curve_every_10")}}))
     return 0
 
 

@@ -322,3 +322,54 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
         key = data.glob if data.rock is None else torch.cat([data.glob, data.rock.flatten(1)], 1)
         _, data.group = torch.unique(key.round(decimals=5), dim=0, return_inverse=True)
     return data
+
+
+def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node"), min_visits: float = 0.0
+                    ) -> LeafData:
+    """The labels of ``python -m train.selfplay`` (JSONL) as :class:`LeafData` on the size-free RockSample
+    features (:func:`torchact.amortised.rock_step_features`); the held-out unit is the episode (its seed).
+    Rows of another horizon than ``max_depth`` are refused (the label is the value of the remaining steps at
+    the search's delta and horizon)."""
+    import json
+
+    from torchact.amortised import rock_step_features
+    from torchact.sophisticated import horizon_weights
+
+    rows = []
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                r = json.loads(line)
+                if r["kind"] in kinds and r["visits"] >= min_visits:
+                    rows.append(r)
+    if not rows:
+        raise ValueError(f"{path}: no self-play rows of kinds {kinds} with at least {min_visits} visits")
+    bad = {r["dmax"] for r in rows} - {max_depth}
+    if bad:
+        raise ValueError(f"{path}: rows with d_max {sorted(bad)}, the search has {max_depth} (another delta or epsilon)")
+    h = torch.from_numpy(horizon_weights(delta, max_depth))
+    parts = []
+    by_size: dict = {}
+    for r in rows:
+        by_size.setdefault((r["n"], r["k"]), []).append(r)
+    for (n, k), rs in by_size.items():  # one batch per size (the per-rock tensors have k rows)
+        t = lambda key: torch.tensor([r[key] for r in rs], dtype=torch.float64)  # noqa: E731
+        rocks = torch.tensor([r["rocks"] for r in rs], dtype=torch.float32)      # [M, k, 2]
+        remaining = torch.tensor([r["r"] for r in rs], dtype=torch.long)
+        glob, rock = [], []
+        for j in range(len(rs)):  # the rocks differ per layout: per row (training time only)
+            g, q = rock_step_features(t("ex")[j:j + 1], t("ey")[j:j + 1], t("pexit")[j:j + 1],
+                                      torch.tensor([rs[j]["good"]]), rocks[j, :, 0], rocks[j, :, 1], n,
+                                      remaining[j:j + 1], max_depth)
+            glob.append(g)
+            rock.append(q)
+        V = t("V")
+        parts.append(LeafData(torch.cat(glob), torch.cat(rock), remaining, V, (V / h[max_depth - remaining]).to(torch.float32),
+                              torch.tensor([r["seed"] for r in rs], dtype=torch.int64)))
+    kmax = max(p.rock.shape[1] for p in parts)
+    for p in parts:  # several sizes: pad to the most rocks with absent rocks (P(good) = -1; LeafNet skips them)
+        if p.rock.shape[1] < kmax:
+            pad = torch.zeros(p.rock.shape[0], kmax - p.rock.shape[1], p.rock.shape[2])
+            pad[..., 0] = -1.0
+            p.rock = torch.cat([p.rock, pad], 1)
+    return LeafData.concat(parts)

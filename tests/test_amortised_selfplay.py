@@ -1,0 +1,156 @@
+"""Issue 27: self-play leaf labels, the size-free RockSample features and network, resumable training."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+import problems
+from torchact.amortised import (CheckpointError, LeafNet, RockStepFeatures, leaf_net_for, load_leaf_checkpoint,
+                                rock_step_features, save_leaf_checkpoint)
+from torchact.config import SearchOptions
+from torchact.search import search
+from train.amortised import main as train_main
+from train.data import selfplay_leaves
+from train.selfplay import belief_rows, label_noise, main as selfplay_main, parse_sizes
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _rs(n=7, k=8, seed=3, **kw):
+    return problems.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random",
+                         layout_seed=seed, **kw)
+
+
+def _cfg(problem, sims=40):
+    return SearchOptions(search="sophisticated", simulations=sims).resolve({**problem.defaults, "seconds": None})
+
+
+@pytest.fixture(scope="module")
+def sp_file(tmp_path_factory):
+    """Three short self-play episodes (two sizes), every decision twinned."""
+    path = tmp_path_factory.mktemp("sp") / "sp.jsonl"
+    argv = ["--out", str(path), "--episodes", "3", "--sizes", "5x3,6x4", "--sims", "60", "--seed", "70",
+            "--max-steps", "4", "--twin-every", "1", "--per-decision", "3", "--min-visits", "2", "--quiet"]
+    assert selfplay_main(argv) == 0
+    return path, argv
+
+
+def test_step_features_match_the_belief_featuriser():
+    """RockStepFeatures on a tree's beliefs = rock_step_features on train.selfplay's raw rows of them."""
+    p = _rs()
+    cfg = _cfg(p)
+    t = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(0),
+               prior=p.prior).tree
+    ids = torch.arange(t.num_nodes)
+    b = t.read_beliefs(ids)
+    r = (cfg.max_depth - t.depth[ids].long()).clamp_min(0)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    g1, q1 = feats(b, r)
+    raw = belief_rows(b, p.model.sizes, 7, 8)
+    rocks = torch.tensor(p.params["layout_cells"]["rocks"], dtype=torch.float32)
+    g2, q2 = rock_step_features(raw["ex"], raw["ey"], raw["pexit"], raw["good"], rocks[:, 0], rocks[:, 1], 7, r,
+                                cfg.max_depth)
+    assert torch.allclose(g1, g2, atol=1e-5) and torch.allclose(q1, q2, atol=1e-5)
+    # the start (0, n // 2): the steps to the exit are n, a rock's distance is |x| + |y - 3|
+    assert g1[0, 1].item() == pytest.approx(7 / 10) and g1[0, 0].item() == 0.0
+    d0 = (rocks[:, 0] - 0).abs() + (rocks[:, 1] - 3).abs()
+    assert torch.allclose(q1[0, :, 3], d0 / 10) and torch.allclose(q1[0, :, 0], torch.full((8,), 0.5))
+
+
+def test_set_net_ignores_padded_rocks():
+    """mean+sum pooling: a row padded with absent rocks (P(good) = -1) gives the same value."""
+    torch.manual_seed(0)
+    net = LeafNet("sets", 12, 8, (16, 16), "mean+sum")
+    glob, rock = torch.randn(5, 12), torch.rand(5, 3, 8)
+    pad = torch.zeros(5, 2, 8)
+    pad[..., 0] = -1
+    assert torch.allclose(net(glob, rock), net(glob, torch.cat([rock, pad], 1)), atol=1e-6)
+    assert not torch.allclose(net(glob, rock), net(glob, rock[:, :2]))  # the sum sees the number of rocks
+
+
+def test_selfplay_rows_are_the_search_values_and_resume(sp_file):
+    path, argv = sp_file
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    assert {r["seed"] for r in rows} == {70, 71, 72}
+    assert {(r["n"], r["k"]) for r in rows} == {(5, 3), (6, 4)}
+    roots = [r for r in rows if r["kind"] == "root"]
+    assert all(r["twin"] is not None and r["r"] == r["dmax"] for r in roots)
+    assert all(r["twin"] is None and r["r"] < r["dmax"] and r["visits"] >= 2 for r in rows if r["kind"] == "node")
+    # the first root label is the backed-up root V of the episode's first search, replayed
+    first = min((r for r in roots if r["seed"] == 70), key=lambda r: r["t"])
+    p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=70)
+    from torchact.agent import first_belief
+    import dataclasses
+    _, b = first_belief(p.env, p.model, 70)
+    cfg = dataclasses.replace(_cfg(p, 60), reuse=False)
+    res = search(p.model, b, config=cfg, generator=torch.Generator().manual_seed(70), prior=p.prior)
+    assert first["V"] == pytest.approx(float(res.stats["root_G"]), abs=1e-9)
+    n_before = len(rows)
+    assert selfplay_main(argv) == 0  # resumable: the episodes already there are skipped
+    assert len(path.read_text().splitlines()) == n_before
+
+
+def test_label_noise_closed_form():
+    rows = [{"n": 7, "k": 8, "kind": "root", "V": v, "twin": w} for v, w in ((10.0, 9.0), (20.0, 21.0), (5.0, 5.0))]
+    rows.append({"n": 7, "k": 8, "kind": "root", "V": 0.0, "twin": None})
+    out = label_noise(rows)["7x8"]
+    d = torch.tensor([1.0, -1.0, 0.0])
+    assert out["pairs"] == 3 and out["noise_sd_nats"] == pytest.approx(float(d.std()) / math.sqrt(2))
+    assert out["root_V_sd_nats"] == pytest.approx(float(torch.tensor([10.0, 20.0, 5.0, 0.0]).std()))
+
+
+def test_selfplay_leaves_pads_sizes(sp_file):
+    path, _ = sp_file
+    d = selfplay_leaves(path, max_depth=18, delta=0.95)
+    assert d.rock.shape[1:] == (4, 8)
+    small = (d.glob[:, 4] - 0.3).abs() < 1e-6  # k / 10 of RS(5,3)
+    assert bool(small.any()) and bool((d.rock[small][:, 3, 0] == -1).all())
+    with pytest.raises(ValueError, match="d_max"):
+        selfplay_leaves(path, max_depth=10, delta=0.95)
+
+
+def test_train_resume_and_size_free_checkpoint(sp_file, tmp_path):
+    path, _ = sp_file
+    out = tmp_path / "sp.pt"
+    base = ["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+            "--selfplay", str(path), "--hidden", "16,16", "--lr", "1e-3", "--batch-size", "32", "--threads", "1",
+            "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb")]
+    assert train_main(base + ["--epochs", "3", "--out", str(out)]) == 0
+    meta = json.loads((tmp_path / "sp.pt.json").read_text())
+    assert meta["size_free"] and meta["training"]["epochs"] == 3
+    assert len(meta["training"]["heldout_rmse_per_epoch"]) == 3
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    out2 = tmp_path / "sp2.pt"
+    assert train_main(base + ["--epochs", "2", "--out", str(out2), "--resume", str(out)]) == 0
+    meta2 = json.loads((tmp_path / "sp2.pt.json").read_text())
+    assert meta2["training"]["epochs"] == 5
+    assert meta2["training"]["heldout_rmse_per_epoch"][:3] == meta["training"]["heldout_rmse_per_epoch"]
+    # one checkpoint for every size; not for other preferences or another delta
+    big = problems.make("rocksample", n=11, k=11, heuristic=True, preferences="task")
+    leaf = load_leaf_checkpoint(out2, big, config=_cfg(big))
+    b = big.model.initial_belief()
+    v = leaf.leaf_value(big.model, b, torch.tensor([1]))
+    assert v.shape == (1,) and math.isfinite(float(v))
+    with pytest.raises(CheckpointError, match="preferences"):
+        load_leaf_checkpoint(out2, problems.make("rocksample", heuristic=True, preferences="paper"))
+    with pytest.raises(CheckpointError, match="c trained"):
+        load_leaf_checkpoint(out2, problems.make("rocksample", heuristic=True, preferences="task", c=2.0))
+    import dataclasses
+    with pytest.raises(CheckpointError, match="delta"):
+        load_leaf_checkpoint(out2, big, config=dataclasses.replace(_cfg(big), delta=0.9))
+
+
+def test_selfplay_bad_input():
+    with pytest.raises(ValueError, match="NxK"):
+        parse_sizes("7by8")
+    with pytest.raises(SystemExit):
+        selfplay_main(["--out", "/tmp/x.jsonl", "--sims", "0"])

@@ -1,0 +1,247 @@
+"""Self-play leaf-value labels for RockSample (issue 27): the search's own backed-up values.
+
+``python -m train.selfplay --out runs/sp27.jsonl --episodes 200 --sizes 7x8,11x11 --sims 1000 --seed 5000``;
+``python -m train.selfplay report --data runs/sp27.jsonl --checkpoint CKPT``: the label noise and the held-out error.
+
+The agent is the task rows' sophisticated search (``--preferences task``: factorised model, K = 64, the rollout
+leaf stepped by the compiled walk, the heuristic prior) with ``reuse`` off, so that every decision's tree is a
+fresh search of ``--sims`` simulations from the agent's belief. Episode ``i`` plays RockSample at size
+``sizes[i % len(sizes)]`` on the random layout ``--seed + i`` (environment seed the same), with ``--explore``
+random root actions (among the expanded ones) for coverage. After every decision it writes, one JSONL line each:
+
+* the root's backed-up ``V`` (``kind = "root"``, ``r = d_max`` steps to go), and
+* up to ``--per-decision`` non-terminal inner nodes with at least ``--min-visits`` visits (``kind = "node"``,
+  ``r = d_max - depth``; drawn uniformly), their ``V`` after the search (undiscounted at their depth);
+
+and on every ``--twin-every``-th decision a second, independent search (another generator) from the same root
+belief, whose root ``V`` is the row's ``twin``: ``V - twin`` over those rows measures the label noise.
+
+A row carries what :func:`torchact.amortised.rock_step_features` needs (the rover's expected cell, ``P(exit)``,
+``P(good)`` per rock, the rocks' cells, ``n``, ``k``, ``r``), so features are computed at training time. The
+file is appended episode by episode and a rerun skips the episodes it already holds (resumable).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import torch
+
+import problems as problem_registry
+from torchact.agent import run_episode
+from torchact.config import SearchOptions
+from torchact.planners import make_planner
+from torchact.search import search
+
+__all__ = ["main", "belief_rows", "parse_sizes"]
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"7x8,11x11"`` -> ``[(7, 8), (11, 11)]``."""
+    out = []
+    for part in text.split(","):
+        try:
+            n, k = (int(x) for x in part.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--sizes: {part!r} is not NxK (e.g. 7x8)") from None
+        if n < 2 or k < 1:
+            raise ValueError(f"--sizes: {part!r} needs n >= 2 and k >= 1")
+        out.append((n, k))
+    return out
+
+
+def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
+    """The raw RockSample quantities of a factorised belief batch: ``ex, ey`` (expected column / row over the
+    grid cells, 0 weight on the exit), ``pexit``, ``good [M, k]``."""
+    dense = belief.dense(sizes)
+    pos = dense[0].to(torch.float64)                          # [M, n*n + 1]
+    cells = torch.arange(n * n)
+    ex = pos[:, : n * n] @ (cells % n).to(torch.float64)
+    ey = pos[:, : n * n] @ (cells // n).to(torch.float64)
+    good = torch.stack([dense[1 + i][:, 1].to(torch.float64) for i in range(k)], 1)
+    return {"ex": ex, "ey": ey, "pexit": pos[:, n * n], "good": good}
+
+
+def _config(problem, sims: int):
+    cfg = SearchOptions(search="sophisticated", simulations=sims).resolve({**problem.defaults, "seconds": None})
+    return dataclasses.replace(cfg, reuse=False)
+
+
+def label_noise(rows: Sequence[dict]) -> dict:
+    """The label noise of the root rows that have a twin (the same belief searched twice, independently):
+    per size, ``noise_sd = sd(V - twin) / sqrt(2)`` (one label's noise), the mean gap, and the spread of
+    the root labels themselves (their sd over the decisions, and within each ``r``)."""
+    out = {}
+    for (n, k) in sorted({(r["n"], r["k"]) for r in rows}):
+        rs = [r for r in rows if (r["n"], r["k"]) == (n, k) and r["kind"] == "root"]
+        tw = [r for r in rs if r.get("twin") is not None]
+        if len(tw) < 2:
+            continue
+        d = torch.tensor([r["V"] - r["twin"] for r in tw], dtype=torch.float64)
+        V = torch.tensor([r["V"] for r in rs], dtype=torch.float64)
+        out[f"{n}x{k}"] = {"pairs": len(tw), "noise_sd_nats": float(d.std() / 2 ** 0.5),
+                           "noise_rms_nats": float(d.pow(2).mean().sqrt() / 2 ** 0.5),
+                           "mean_gap_nats": float(d.mean()), "max_abs_gap_nats": float(d.abs().max()),
+                           "root_labels": len(rs), "root_V_sd_nats": float(V.std())}
+    return out
+
+
+def report(argv: Sequence[str]) -> int:
+    """``python -m train.selfplay report --data JSONL [--checkpoint CKPT] [--out JSON]``: the label noise and,
+    with a checkpoint, its error on the episodes it held out, per kind of row and per size, beside the
+    targets' sd and the RMSE of predicting each ``r``'s mean over the other episodes."""
+    from torchact.amortised import load_leaf_checkpoint
+    from torchact.sophisticated import horizon_weights
+
+    from .data import selfplay_leaves
+
+    p = argparse.ArgumentParser(prog="python -m train.selfplay report")
+    p.add_argument("--data", required=True)
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    with open(args.data) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    rec: dict = {"data": args.data, "rows": len(rows), "episodes": len({r["seed"] for r in rows}),
+                 "label_noise": label_noise(rows)}
+    if args.checkpoint:
+        first = rows[0]
+        problem = problem_registry.make("rocksample", n=first["n"], k=first["k"], heuristic=True, preferences="task",
+                                        layout="random", layout_seed=first["seed"])
+        cfg = _config(problem, first["sims"])
+        leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
+        held = set(leaf.meta["training"]["heldout_group_ids"])
+        h = torch.from_numpy(horizon_weights(cfg.delta, cfg.max_depth))
+        errors = {}
+        for size in sorted({(r["n"], r["k"]) for r in rows}):
+            for kind in ("root", "node"):
+                sub = [r for r in rows if (r["n"], r["k"]) == size and r["kind"] == kind]
+                if not sub:
+                    continue
+                tmp = Path(args.data + f".{size[0]}x{size[1]}.{kind}.tmp")
+                tmp.write_text("".join(json.dumps(r) + "\n" for r in sub))
+                try:
+                    d = selfplay_leaves(tmp, max_depth=cfg.max_depth, delta=cfg.delta, kinds=(kind,))
+                finally:
+                    tmp.unlink()
+                te = torch.isin(d.group, torch.tensor(sorted(held)))
+                if not bool(te.any()):
+                    continue
+                with torch.inference_mode():
+                    pred = leaf.net(d.glob, d.rock).double() * h[cfg.max_depth - d.remaining]
+                err = (pred - d.V)[te]
+                tr = ~te
+                means = {int(r): float(d.V[tr & (d.remaining == r)].mean()) for r in torch.unique(d.remaining[tr])}
+                base = torch.tensor([means.get(int(r), float(d.V[tr].mean())) for r in d.remaining[te]],
+                                    dtype=torch.float64)
+                errors[f"{size[0]}x{size[1]}/{kind}"] = {
+                    "heldout_rows": int(te.sum()), "rmse_nats": float(err.pow(2).mean().sqrt()),
+                    "mae_nats": float(err.abs().mean()), "target_sd_nats": float(d.V[te].std()),
+                    "per_r_mean_rmse_nats": float((base - d.V[te]).pow(2).mean().sqrt())}
+        rec.update(checkpoint=args.checkpoint, heldout_seeds=sorted(held), errors=errors)
+    text = json.dumps(rec, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["report"]:
+        return report(argv[1:])
+    p = argparse.ArgumentParser(prog="python -m train.selfplay", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="JSONL of labels (appended; episodes already there are skipped)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=5000, help="episode i: layout and environment seed --seed + i")
+    p.add_argument("--sizes", default="7x8", help="RockSample sizes NxK, comma-separated, cycled per episode")
+    p.add_argument("--sims", type=int, default=1000, help="simulations per search (default 1000)")
+    p.add_argument("--per-decision", type=int, default=6, help="inner nodes labelled per decision (default 6)")
+    p.add_argument("--min-visits", type=int, default=20, help="an inner node's visits to be labelled (default 20)")
+    p.add_argument("--twin-every", type=int, default=3, help="a second search every this many decisions (0: none)")
+    p.add_argument("--explore", type=float, default=0.1)
+    p.add_argument("--max-steps", type=int, default=60)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        sizes = parse_sizes(args.sizes)
+    except ValueError as e:
+        p.error(str(e))
+    for name in ("episodes", "sims", "per_decision", "min_visits", "max_steps"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if args.twin_every < 0 or not 0 <= args.explore <= 1:
+        p.error("--twin-every must be >= 0 and --explore in [0, 1]")
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = set()
+    if out.is_file():
+        with out.open() as f:
+            done = {json.loads(line)["seed"] for line in f if line.strip()}
+    t_start = time.perf_counter()
+    with out.open("a") as fh:
+        for i in range(args.episodes):
+            seed = args.seed + i
+            if seed in done:
+                continue
+            n, k = sizes[i % len(sizes)]
+            problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task",
+                                            layout="random", layout_seed=seed)
+            rocks = [list(map(int, r)) for r in problem.params["layout_cells"]["rocks"]]
+            cfg = _config(problem, args.sims)
+            dmax = cfg.max_depth
+            planner = make_planner("act", problem, cfg, None)
+            gen = torch.Generator().manual_seed(seed * 7919 + 1)
+            rows: list[dict] = []
+            step = [0]
+
+            class Agent:  # the search's own action, or with probability explore a random expanded one
+                def plan(self, belief, *, generator, **kw):
+                    res = planner.plan(belief, generator=generator, **kw)
+                    t = res.tree
+                    m = t.num_nodes
+                    ok = (~t.terminal[:m]) & (t.visits[:m] >= args.min_visits) & (t.depth[:m] > 0)
+                    cand = ok.nonzero().flatten()
+                    pick = cand[torch.randperm(cand.numel(), generator=gen)[: args.per_decision]]
+                    ids = torch.cat([torch.zeros(1, dtype=torch.long), pick])
+                    raw = belief_rows(t.read_beliefs(ids), problem.model.sizes, n, k)
+                    twin = None
+                    if args.twin_every and step[0] % args.twin_every == 0:
+                        g2 = torch.Generator().manual_seed(seed * 7919 + 2 + step[0])
+                        twin = float(search(problem.model, belief, config=cfg, generator=g2,
+                                            prior=problem.prior).stats["root_G"])
+                    for j, node in enumerate(ids.tolist()):
+                        rows.append({"seed": seed, "n": n, "k": k, "t": step[0], "kind": "node" if j else "root",
+                                     "r": dmax - int(t.depth[node]), "V": float(t.V[node]),
+                                     "visits": float(t.visits[node]) if j else float(res.stats["simulations"]),
+                                     "ex": float(raw["ex"][j]), "ey": float(raw["ey"][j]),
+                                     "pexit": float(raw["pexit"][j]), "good": [round(float(x), 6) for x in raw["good"][j]],
+                                     "twin": twin if j == 0 else None})
+                    step[0] += 1
+                    if args.explore > 0 and float(torch.rand((), generator=gen)) < args.explore:
+                        allowed = (res.policy > 0).nonzero().flatten()
+                        res.action = int(allowed[torch.randint(allowed.numel(), (), generator=gen)])
+                    return res
+
+            rec = run_episode(problem.env, problem.model, Agent(), seed=seed, max_steps=args.max_steps)
+            for r in rows:
+                r.update(rocks=rocks, dmax=dmax, sims=args.sims, episode_return=rec.to_dict()["discounted_return"])
+                fh.write(json.dumps(r) + "\n")
+            fh.flush()
+            if not args.quiet:
+                print(f"episode {i} seed {seed} RS({n},{k}): {len(rows)} labels, {step[0]} decisions, "
+                      f"ADR {rows[-1]['episode_return']:.2f}, {time.perf_counter() - t_start:.0f} s", file=sys.stderr,
+                      flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
