@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -140,11 +141,11 @@ def leaf_rows(records: Sequence[dict]) -> list[dict]:
                    "steps_mean": steps / len(recs),
                    "simulations_per_decision": sum(r["simulations"] for r in recs) / steps,
                    "seconds_per_decision": sum(r["seconds"] for r in recs) / steps}
+            sims = sum(r["simulations"] for r in recs)
+            row["search_us_per_simulation"] = 1e6 * sum(r["seconds"] for r in recs) / max(sims, 1)
             if arm == "amortised":
-                sims = sum(r["simulations"] for r in recs)
                 row["net_us_per_simulation"] = 1e6 * sum(r["leaf_seconds"] for r in recs) / sims
                 row["efe_us_per_simulation"] = 1e6 * sum(r["g1_seconds"] for r in recs) / sims
-                row["search_us_per_simulation"] = 1e6 * sum(r["seconds"] for r in recs) / sims
                 ex = {r["episode"]: r for r in by["exact"]}
                 pairs = [(ex[r["episode"]]["discounted_return"], r["discounted_return"]) for r in recs
                          if r["episode"] in ex]
@@ -207,7 +208,8 @@ def leaf_main(argv: Sequence[str]) -> int:
     p.add_argument("--problem", default="rocksample")
     p.add_argument("--checkpoint", required=True, help="leaf checkpoint (python -m train.amortised --target leaf)")
     p.add_argument("--seconds", default=None, help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
-    p.add_argument("--sims", default=None, help="or: simulations per decision, comma-separated")
+    # dest budget_sims: search_options reads every search flag's dest ("sims"), which took this list as a budget
+    p.add_argument("--sims", dest="budget_sims", default=None, help="or: simulations per decision, comma-separated")
     p.add_argument("--exact-only", default="", help="budgets (of --seconds/--sims) run for the exact leaf only")
     p.add_argument("--amortised-only", default="", help="budgets run for the learned leaf only")
     p.add_argument("--episodes", type=int, default=30)
@@ -227,10 +229,10 @@ def leaf_main(argv: Sequence[str]) -> int:
     check_output_flags({"--out": args.out, "--png": args.png}, overwrite=args.overwrite, error=p.error)
     torch.set_num_threads(args.threads)
     popts = problem_options(args)
-    if (args.seconds is None) == (args.sims is None):
+    if (args.seconds is None) == (args.budget_sims is None):
         p.error("give one of --seconds or --sims")
     kind = "seconds" if args.seconds else "simulations"
-    budgets = [float(x) if kind == "seconds" else int(x) for x in (args.seconds or args.sims).split(",") if x]
+    budgets = [float(x) if kind == "seconds" else int(x) for x in (args.seconds or args.budget_sims).split(",") if x]
     exact_only = {float(x) if kind == "seconds" else int(x) for x in args.exact_only.split(",") if x}
     amortised_only = {float(x) if kind == "seconds" else int(x) for x in args.amortised_only.split(",") if x}
 
@@ -274,7 +276,8 @@ def leaf_main(argv: Sequence[str]) -> int:
                     rec = run_episode(problem.env, problem.model, planner, seed=args.seed + i, max_steps=max_steps).to_dict()
                     row = {"budget": b, "budget_kind": kind, "arm": arm, "episode": i, "seed": args.seed + i,
                            "layout_seed": args.first_layout + i if args.random_layouts else None,
-                           **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")}}
+                           **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")},
+                           "leaf_rule": "learned" if arm == "amortised" else cfg.leaf, "loadavg": os.getloadavg()[0]}
                     if arm == "amortised":
                         row.update({k: ev.timing[k] for k in ("leaf_seconds", "leaf_calls", "leaf_rows", "g1_seconds")})
                     fh.write(json.dumps(row) + "\n")

@@ -154,3 +154,39 @@ def test_selfplay_bad_input():
         parse_sizes("7by8")
     with pytest.raises(SystemExit):
         selfplay_main(["--out", "/tmp/x.jsonl", "--sims", "0"])
+
+
+def test_residual_leaf_is_the_rollout_plus_the_net(sp_file, tmp_path):
+    """form residual-rollout: V = rollout_values (the search's rollout settings) + h(r) * net; the rollout
+    base of train.data.rollout_base on self-play rows equals the leaf's own on the same beliefs."""
+    import dataclasses
+
+    from torchact.evaluators import ExactEFE
+    from torchact.leaf import rollout_values
+    from train.data import rollout_base, selfplay_beliefs
+
+    path, _ = sp_file
+    out = tmp_path / "res.pt"
+    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+                       "--selfplay", str(path), "--residual", "--hidden", "8,8", "--epochs", "2", "--threads", "1",
+                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb"), "--out", str(out)]) == 0
+    meta = json.loads((tmp_path / "res.pt.json").read_text())
+    assert meta["form"] == "residual-rollout" and "heldout_rollout_rmse_nats" in meta["training"]
+    rows = [json.loads(x) for x in path.read_text().splitlines() if json.loads(x)["seed"] == 70]
+    p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=70)
+    cfg = _cfg(p)
+    leaf = load_leaf_checkpoint(out, p, config=cfg)
+    b = selfplay_beliefs(p, rows)
+    depth = torch.tensor([cfg.max_depth - r["r"] for r in rows])
+    net_part = leaf.net(*leaf.features(b, cfg.max_depth - depth)).double().detach() * leaf.h[depth]
+    leaf.generator.manual_seed(70)
+    v = leaf.leaf_value(p.model, b, depth)
+    ref, _ = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=cfg.max_depth, delta=cfg.delta,
+                            rollout_depth=cfg.rollout_depth, rollout=cfg.rollout,
+                            generator=torch.Generator().manual_seed(70), threshold=cfg.outcome_threshold)
+    assert torch.allclose(v, ref + net_part, atol=1e-9)
+    assert torch.allclose(rollout_base(rows, cfg, seed=0), ref, atol=1e-9)
+    # the rover's cell and the rock marginals rebuild the tree's belief: the first row is the start
+    assert b.val[0][0].argmax().item() == p.params["layout_cells"]["start"][1] * 5 + p.params["layout_cells"]["start"][0]
+    with pytest.raises(CheckpointError, match="rollout"):
+        load_leaf_checkpoint(out, p, config=dataclasses.replace(cfg, rollout="sampled"))

@@ -667,7 +667,8 @@ def model_identity(problem: Any) -> dict:
 
 
 #: a size-free checkpoint (one network for every RockSample size) must agree on these problem options
-SIZE_FREE_OPTIONS = ("preferences", "c", "heuristic", "heuristic_strength", "heuristic_rule", "model")
+SIZE_FREE_OPTIONS = ("preferences", "c", "heuristic", "heuristic_strength", "heuristic_rule", "model", "rollout_policy",
+                     "rollout_checks")
 
 
 #: the search settings a leaf value depends on: a search with others is refused
@@ -689,12 +690,16 @@ class AmortisedLeaf:
 
     name = "amortised-leaf"
 
-    def __init__(self, net: LeafNet, featuriser, meta: dict):
+    def __init__(self, net: LeafNet, featuriser, meta: dict, prior: Any = None):
         self.net = net.eval()
         self.features = featuriser
         self.meta = meta
         self.config: Optional[dict] = None
         self.h: Optional[torch.Tensor] = None
+        # the residual form (issue 27): V = the rollout leaf's value + h(r) * net, the rollout as the search's
+        self.residual = meta.get("form") == "residual-rollout"
+        self.prior, self.search_config = prior, None
+        self.generator = torch.Generator().manual_seed(0)  # the rollout's tie-breaks (seeded at check_search)
         self.reset_timing()
 
     def reset_timing(self) -> None:
@@ -727,7 +732,15 @@ class AmortisedLeaf:
             raise CheckpointError(f"checkpoint {self.path!r} was trained for another search: {what}; a leaf value "
                                   f"is the value of the remaining steps at that delta and horizon (train one for "
                                   f"these settings, or run with the trained ones)")
-        self.config = got
+        if self.residual:
+            want_r = (self.meta.get("training_search") or {}).get("rollout"), \
+                (self.meta.get("training_search") or {}).get("rollout_depth")
+            got_r = (getattr(config, "rollout", None), getattr(config, "rollout_depth", None))
+            if want_r != got_r:
+                raise CheckpointError(f"checkpoint {self.path!r} corrects the rollout leaf (rollout, rollout_depth) "
+                                      f"= {want_r}; the search's is {got_r}")
+        self.config, self.search_config = got, config
+        self.generator.manual_seed(0)
         from .sophisticated import horizon_weights
         self.h = torch.from_numpy(horizon_weights(got["delta"], got["max_depth"]))
 
@@ -742,6 +755,14 @@ class AmortisedLeaf:
         with torch.inference_mode():  # no autograd record (issue 27: the leaf is on the search's hot path)
             y = self.net(*self.features(belief, r)).to(torch.float64)
         v = y * self.h[dmax - r]
+        if self.residual:  # the rollout leaf's value (torchact.leaf, the compiled walk where the model has one)
+            from .evaluators import ExactEFE
+            from .leaf import rollout_values
+            c = self.search_config
+            base, _ = rollout_values(model, ExactEFE(), self.prior, belief, depth, dmax=dmax, delta=c.delta,
+                                     rollout_depth=c.rollout_depth, rollout=c.rollout, generator=self.generator,
+                                     threshold=c.outcome_threshold)
+            v = v + base
         tm = self.timing
         tm["leaf_calls"] += 1
         tm["leaf_rows"] += int(depth.numel())
@@ -753,8 +774,9 @@ class AmortisedLeaf:
         never saw), after checking the problem's identity; the config binding is kept."""
         check_leaf_identity(self.meta, problem, path=self.path)
         out = AmortisedLeaf(self.net, leaf_features_for(problem, self.meta["search"]["max_depth"],
-                                                        self.meta["features"]["kind"]), self.meta)
-        out.config, out.h, out.timing = self.config, self.h, self.timing
+                                                        self.meta["features"]["kind"]), self.meta,
+                            getattr(problem, "prior", None))
+        out.config, out.h, out.timing, out.search_config = self.config, self.h, self.timing, self.search_config
         return out
 
     def __repr__(self) -> str:
@@ -829,7 +851,7 @@ def load_leaf_checkpoint(path: Union[str, Path], problem: Any, *, config: Any = 
         net.load_state_dict(state)
     except (RuntimeError, TypeError, KeyError) as e:
         raise CheckpointError(f"{str(path)!r}: weights do not match the architecture in its metadata: {e}") from None
-    ev = AmortisedLeaf(net, feats, meta)
+    ev = AmortisedLeaf(net, feats, meta, getattr(problem, "prior", None))
     if config is not None:
         ev.check_search(config)
     return ev

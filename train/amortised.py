@@ -154,7 +154,7 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
 
     def v_err(d) -> torch.Tensor:
         with torch.no_grad():
-            return pred(d).double() * h[dmax - d.remaining] - d.V
+            return pred(d).double() * h[dmax - d.remaining] + (0 if d.base is None else d.base) - d.V
 
     best, best_state, best_epoch, curve = math.inf, None, -1, []
     if resume is not None:
@@ -191,7 +191,10 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
     e = v_err(te)
     per_r = {int(r): float(tr.V[tr.remaining == r].mean()) for r in torch.unique(tr.remaining)}
     base = torch.tensor([per_r.get(int(r), float(tr.V.mean())) for r in te.remaining], dtype=torch.float64)
-    return {"examples": len(data), "n_train": len(tr), "n_heldout": len(te), "groups": int(groups.numel()),
+    extra = {}
+    if te.base is not None:  # the residual form: how well the rollout leaf alone predicts the labels
+        extra["heldout_rollout_rmse_nats"] = float((te.base - te.V).pow(2).mean().sqrt())
+    return {**extra,"examples": len(data), "n_train": len(tr), "n_heldout": len(te), "groups": int(groups.numel()),
             "heldout_groups": n_out, "heldout_group_ids": sorted(int(x) for x in perm[:n_out]), "heldout_rmse_nats": float(e.pow(2).mean().sqrt()),
             "heldout_mae_nats": float(e.abs().mean()), "heldout_max_abs_nats": float(e.abs().max()),
             "heldout_target_sd_nats": float(te.V.std()) if len(te) > 1 else 0.0,
@@ -242,6 +245,8 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
                     help="train on self-play labels (size-free RockSample features) instead of generating data")
     sp.add_argument("--kinds", default="root,node", help="which self-play rows: root, node or both (default both)")
     sp.add_argument("--min-visits", type=float, default=0.0, help="self-play rows with at least this many visits")
+    sp.add_argument("--residual", action="store_true",
+                    help="learn the correction to the rollout leaf (V = rollout + learned), not V itself")
     sp.add_argument("--resume", default=None, metavar="CKPT",
                     help="continue training from this checkpoint (its weights, optimizer and epoch count)")
     t.add_argument("--hidden", default="128,128", help="hidden widths, comma-separated (default 128,128)")
@@ -450,7 +455,7 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     config = search_config(problem, args, search="sophisticated")
     try:
         data = selfplay_leaves(args.selfplay, max_depth=config.max_depth, delta=config.delta, kinds=kinds,
-                               min_visits=args.min_visits)
+                               min_visits=args.min_visits, residual_config=config if args.residual else None)
     except FileNotFoundError:
         parser.error(f"--selfplay {args.selfplay!r} does not exist")
     except (ValueError, KeyError, json.JSONDecodeError) as e:
@@ -484,10 +489,13 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     writer.close()
     summary.update(train_seconds=time.perf_counter() - t1, logdir=logdir, resumed_from=args.resume)
     seeds = sorted({int(x) for x in data.group.tolist()})
-    data_desc = {"selfplay": args.selfplay, "kinds": list(kinds), "min_visits": args.min_visits,
+    data_desc = {"selfplay": args.selfplay, "kinds": list(kinds), "min_visits": args.min_visits, "residual": args.residual,
                  "episodes": len(seeds), "layout_seeds": [seeds[0], seeds[-1]], "labels": "selfplay"}
     _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=problem, config=config,
-             layout_free=True, extra={"data": data_desc, "training": summary}, resume=state)
+             layout_free=True, extra={"data": data_desc, "training": summary,
+                                      "form": "residual-rollout" if args.residual else "value",
+                                      "training_search": {"rollout": config.rollout,
+                                                          "rollout_depth": config.rollout_depth}}, resume=state)
     print(json.dumps({"checkpoint": args.out, **data_desc,
                       **{k: v for k, v in summary.items() if k not in ("heldout_rmse_per_epoch", "curve_every_10")}}))
     return 0

@@ -203,16 +203,18 @@ class LeafData:
     V: torch.Tensor
     y: torch.Tensor
     group: torch.Tensor
+    #: the residual form (issue 27): the rollout leaf's value of each row, ``y = (V - base) / h(r)``
+    base: Optional[torch.Tensor] = None
 
     def __len__(self) -> int:
         return int(self.V.numel())
 
     def subset(self, rows: torch.Tensor) -> "LeafData":
         return LeafData(self.glob[rows], None if self.rock is None else self.rock[rows], self.remaining[rows],
-                        self.V[rows], self.y[rows], self.group[rows])
+                        self.V[rows], self.y[rows], self.group[rows], None if self.base is None else self.base[rows])
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("glob", "rock", "remaining", "V", "y", "group")}
+        return {k: getattr(self, k) for k in ("glob", "rock", "remaining", "V", "y", "group", "base")}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LeafData":
@@ -223,9 +225,10 @@ class LeafData:
         if not parts:
             raise ValueError("no leaf examples were collected (every leaf was terminal?)")
         rock = None if parts[0].rock is None else torch.cat([p.rock for p in parts])
+        base = None if parts[0].base is None else torch.cat([p.base for p in parts])
         return LeafData(torch.cat([p.glob for p in parts]), rock, torch.cat([p.remaining for p in parts]),
                         torch.cat([p.V for p in parts]), torch.cat([p.y for p in parts]),
-                        torch.cat([p.group for p in parts]))
+                        torch.cat([p.group for p in parts]), base)
 
 
 def label_value(problem, belief, remaining: int, config: SearchConfig, *, exhaustive: bool,
@@ -324,12 +327,52 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
     return data
 
 
-def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node"), min_visits: float = 0.0
-                    ) -> LeafData:
+def selfplay_beliefs(problem, rows: list) -> Belief:
+    """The factorised RockSample beliefs of self-play rows (the rover's cell is known, as moves are
+    deterministic: ``ex, ey`` or the exit; each rock's ``P(good)``), to run the rollout leaf on them."""
+    n = problem.params["layout_cells"]["n"]
+    S = problem.model.sizes[0]
+    pos = torch.zeros(len(rows), S, dtype=torch.float64)
+    for j, r in enumerate(rows):
+        if r["pexit"] > 0.5:
+            pos[j, S - 1] = 1.0
+        else:
+            pos[j, int(round(r["ey"])) * n + int(round(r["ex"]))] = 1.0
+    good = torch.tensor([r["good"] for r in rows], dtype=torch.float64)
+    return Belief([pos] + [torch.stack([1 - good[:, i], good[:, i]], 1) for i in range(good.shape[1])],
+                  [None] * (1 + good.shape[1]))
+
+
+def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
+    """The rollout leaf's value (the task rows' default leaf, :func:`torchact.leaf.rollout_values`) of each
+    self-play row, on its episode's layout: the base of the residual target."""
+    import problems as problem_registry
+    from torchact.evaluators import ExactEFE
+    from torchact.leaf import rollout_values
+
+    out = torch.zeros(len(rows), dtype=torch.float64)
+    by_seed: dict = {}
+    for j, r in enumerate(rows):
+        by_seed.setdefault((r["seed"], r["n"], r["k"]), []).append(j)
+    for (s, n, k), js in by_seed.items():
+        problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random",
+                                        layout_seed=s)
+        b = selfplay_beliefs(problem, [rows[j] for j in js])
+        depth = torch.tensor([config.max_depth - rows[j]["r"] for j in js], dtype=torch.long)
+        v, _ = rollout_values(problem.model, ExactEFE(), problem.prior, b, depth, dmax=config.max_depth,
+                              delta=config.delta, rollout_depth=config.rollout_depth, rollout=config.rollout,
+                              generator=torch.Generator().manual_seed(seed + s), threshold=config.outcome_threshold)
+        out[torch.tensor(js)] = v
+    return out
+
+
+def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node"), min_visits: float = 0.0,
+                    residual_config=None) -> LeafData:
     """The labels of ``python -m train.selfplay`` (JSONL) as :class:`LeafData` on the size-free RockSample
     features (:func:`torchact.amortised.rock_step_features`); the held-out unit is the episode (its seed).
     Rows of another horizon than ``max_depth`` are refused (the label is the value of the remaining steps at
-    the search's delta and horizon)."""
+    the search's delta and horizon). ``residual_config`` (a search config): the residual form, ``base`` = the
+    rollout leaf's value of each row at that config (:func:`rollout_base`) and ``y = (V - base) / h(r)``."""
     import json
 
     from torchact.amortised import rock_step_features
@@ -364,8 +407,10 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
             glob.append(g)
             rock.append(q)
         V = t("V")
-        parts.append(LeafData(torch.cat(glob), torch.cat(rock), remaining, V, (V / h[max_depth - remaining]).to(torch.float32),
-                              torch.tensor([r["seed"] for r in rs], dtype=torch.int64)))
+        base = None if residual_config is None else rollout_base(rs, residual_config)
+        parts.append(LeafData(torch.cat(glob), torch.cat(rock), remaining, V,
+                              ((V - (0 if base is None else base)) / h[max_depth - remaining]).to(torch.float32),
+                              torch.tensor([r["seed"] for r in rs], dtype=torch.int64), base))
     kmax = max(p.rock.shape[1] for p in parts)
     for p in parts:  # several sizes: pad to the most rocks with absent rocks (P(good) = -1; LeafNet skips them)
         if p.rock.shape[1] < kmax:
