@@ -533,7 +533,7 @@ def rock_step_features(ex: torch.Tensor, ey: torch.Tensor, p_exit: torch.Tensor,
     Manhattan distance from the rover's expected cell (in cells), ``S`` = :data:`STEP_SCALE` and
     ``q`` = :data:`PROXIMITY`; globally ``[P(exit), (n - E x) / S, q^(n - E x), n / S, k / S | remaining]``
     (the steps to the exit on the east edge; ``n`` and ``k`` because the preferences' constants depend on
-    ``k``). ``ex, ey`` are in cells, ``good [M, k]``, ``rx, ry [k]``; float32 ``glob [M, 5 + d_max + 2]``,
+    ``k``). ``ex, ey`` are in cells, ``good [M, k]``, ``rx, ry [k]`` (or ``[M, k]``: a layout per row); float32 ``glob [M, 5 + d_max + 2]``,
     ``rock [M, k, 8]``. The one definition: the featuriser (:class:`RockStepFeatures`) and the training
     rows (``train.selfplay``) both call it."""
     ex, ey, p_exit, good = (x.to(torch.float32) for x in (ex, ey, p_exit, good))

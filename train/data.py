@@ -399,16 +399,12 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
         t = lambda key: torch.tensor([r[key] for r in rs], dtype=torch.float64)  # noqa: E731
         rocks = torch.tensor([r["rocks"] for r in rs], dtype=torch.float32)      # [M, k, 2]
         remaining = torch.tensor([r["r"] for r in rs], dtype=torch.long)
-        glob, rock = [], []
-        for j in range(len(rs)):  # the rocks differ per layout: per row (training time only)
-            g, q = rock_step_features(t("ex")[j:j + 1], t("ey")[j:j + 1], t("pexit")[j:j + 1],
-                                      torch.tensor([rs[j]["good"]]), rocks[j, :, 0], rocks[j, :, 1], n,
-                                      remaining[j:j + 1], max_depth)
-            glob.append(g)
-            rock.append(q)
+        # the rocks differ per layout: per-row rock cells [M, k] broadcast like one layout's [k]
+        glob, rock = rock_step_features(t("ex"), t("ey"), t("pexit"), torch.tensor([r["good"] for r in rs]),
+                                        rocks[:, :, 0], rocks[:, :, 1], n, remaining, max_depth)
         V = t("V")
         base = None if residual_config is None else rollout_base(rs, residual_config)
-        parts.append(LeafData(torch.cat(glob), torch.cat(rock), remaining, V,
+        parts.append(LeafData(glob, rock, remaining, V,
                               ((V - (0 if base is None else base)) / h[max_depth - remaining]).to(torch.float32),
                               torch.tensor([r["seed"] for r in rs], dtype=torch.int64), base))
     kmax = max(p.rock.shape[1] for p in parts)

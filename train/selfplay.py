@@ -126,7 +126,8 @@ def report(argv: Sequence[str]) -> int:
                 tmp = Path(args.data + f".{size[0]}x{size[1]}.{kind}.tmp")
                 tmp.write_text("".join(json.dumps(r) + "\n" for r in sub))
                 try:
-                    d = selfplay_leaves(tmp, max_depth=cfg.max_depth, delta=cfg.delta, kinds=(kind,))
+                    d = selfplay_leaves(tmp, max_depth=cfg.max_depth, delta=cfg.delta, kinds=(kind,),
+                                        residual_config=cfg if leaf.residual else None)
                 finally:
                     tmp.unlink()
                 te = torch.isin(d.group, torch.tensor(sorted(held)))
@@ -134,6 +135,8 @@ def report(argv: Sequence[str]) -> int:
                     continue
                 with torch.inference_mode():
                     pred = leaf.net(d.glob, d.rock).double() * h[cfg.max_depth - d.remaining]
+                if d.base is not None:  # the residual form: the rollout leaf's value + the correction
+                    pred = pred + d.base
                 err = (pred - d.V)[te]
                 tr = ~te
                 means = {int(r): float(d.V[tr & (d.remaining == r)].mean()) for r in torch.unique(d.remaining[tr])}
@@ -142,6 +145,8 @@ def report(argv: Sequence[str]) -> int:
                 errors[f"{size[0]}x{size[1]}/{kind}"] = {
                     "heldout_rows": int(te.sum()), "rmse_nats": float(err.pow(2).mean().sqrt()),
                     "mae_nats": float(err.abs().mean()), "target_sd_nats": float(d.V[te].std()),
+                    **({} if d.base is None else
+                       {"rollout_rmse_nats": float((d.base - d.V)[te].pow(2).mean().sqrt())}),
                     "per_r_mean_rmse_nats": float((base - d.V[te]).pow(2).mean().sqrt())}
         rec.update(checkpoint=args.checkpoint, heldout_seeds=sorted(held), errors=errors)
     text = json.dumps(rec, indent=1)
