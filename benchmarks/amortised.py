@@ -207,7 +207,8 @@ def leaf_main(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.amortised leaf", description=leaf_main.__doc__.splitlines()[0])
     p.add_argument("--problem", default="rocksample")
     p.add_argument("--checkpoint", required=True, help="leaf checkpoint (python -m train.amortised --target leaf)")
-    p.add_argument("--seconds", default=None, help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
+    p.add_argument("--seconds", dest="budget_seconds", default=None,
+                   help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
     # dest budget_sims: search_options reads every search flag's dest ("sims"), which took this list as a budget
     p.add_argument("--sims", dest="budget_sims", default=None, help="or: simulations per decision, comma-separated")
     p.add_argument("--exact-only", default="", help="budgets (of --seconds/--sims) run for the exact leaf only")
@@ -229,10 +230,10 @@ def leaf_main(argv: Sequence[str]) -> int:
     check_output_flags({"--out": args.out, "--png": args.png}, overwrite=args.overwrite, error=p.error)
     torch.set_num_threads(args.threads)
     popts = problem_options(args)
-    if (args.seconds is None) == (args.budget_sims is None):
+    if (args.budget_seconds is None) == (args.budget_sims is None):
         p.error("give one of --seconds or --sims")
-    kind = "seconds" if args.seconds else "simulations"
-    budgets = [float(x) if kind == "seconds" else int(x) for x in (args.seconds or args.budget_sims).split(",") if x]
+    kind = "seconds" if args.budget_seconds else "simulations"
+    budgets = [float(x) if kind == "seconds" else int(x) for x in (args.budget_seconds or args.budget_sims).split(",") if x]
     exact_only = {float(x) if kind == "seconds" else int(x) for x in args.exact_only.split(",") if x}
     amortised_only = {float(x) if kind == "seconds" else int(x) for x in args.amortised_only.split(",") if x}
 

@@ -186,3 +186,22 @@ def test_rocksample_random_layouts_network_serves_unseen_layouts_and_refuses_oth
     assert train_main(args + ["--layout-seed", "5", "--out", str(one)]) == 0
     with pytest.raises(CheckpointError, match="tables differ"):
         load_leaf_checkpoint(one, unseen)
+
+
+def test_leaf_benchmark_budget_flags_reach_the_search(tm_ckpt, tmp_path):
+    """--sims / --seconds are the benchmark's budget lists, not the search flags' dests (issue 27: both were
+    read as the search's own simulations / seconds, and the benchmark failed)."""
+    import json as _json
+
+    from benchmarks.amortised import main as bench_main
+
+    path, _ = tm_ckpt
+    out = tmp_path / "b.jsonl"
+    common = ["leaf", "--problem", "tmaze", "--checkpoint", str(path), "--epsilon", "0.6561", "--greedy",
+              "--episodes", "1", "--quiet", "--jsonl", str(out)]
+    assert bench_main(common + ["--sims", "4"]) == 0
+    rows = [_json.loads(x) for x in out.read_text().splitlines()]
+    assert {r["arm"] for r in rows} == {"exact", "amortised"}
+    assert all(r["budget"] == 4 and r["simulations"] == 4 * r["steps"] for r in rows)
+    assert bench_main(common + ["--seconds", "0.05"]) == 0
+    assert {_json.loads(x)["budget_kind"] for x in out.read_text().splitlines()} == {"simulations", "seconds"}
