@@ -200,10 +200,11 @@ def _figures(results: list, rev, threads: int) -> list:
                         "reached": r >= target})
     for r15 in (r for r in results if r["problem"].startswith("rs1515")):
         for r11 in (r for r in results if r["problem"] in ("rs1111f", "rs1111u", "rs1111p")
-                    and r["search"] == r15["search"] and r["simulations"] == r15["simulations"]):
+                    and r["search"] == r15["search"] and r["simulations"] == r15["simulations"]
+                    and r.get("batch") == r15.get("batch")):                  # the same K: like against like
             v = r15["seconds"] / r11["seconds"]
-            out.append({"figure": f"{r15['problem']} / {r11['problem']} {r15['search']} seconds per decision at "
-                        f"{r15['simulations']} simulations", "value": v, "target": RS15_OVER_RS11,
+            out.append({"figure": f"{r15['problem']} / {r11['problem']} {r15['search']} K={r15.get('batch')} seconds "
+                        f"per decision at {r15['simulations']} simulations", "value": v, "target": RS15_OVER_RS11,
                         "reached": v <= RS15_OVER_RS11})
     if out:
         print(f"figures (1 thread{'' if threads == 1 else f'; {threads} threads'}, load average {load:.1f}):")
