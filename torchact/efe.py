@@ -120,9 +120,15 @@ def _gather(cond: Cond, u: torch.Tensor, jidx: torch.Tensor, flat: Optional[torc
     if flat is None:
         flat = _flat_rows(u, jidx, Up, P)
     B, J = jidx.shape
-    fl = flat.numpy()  # np.take: ~4x index_select's speed on a node batch's few thousand rows (issue 23)
-    return (torch.from_numpy(np.take(tab.index.numpy().reshape(-1, R), fl, axis=0)).view(B, J, R),
-            torch.from_numpy(np.take(tab.prob.numpy().reshape(-1, R), fl, axis=0)).view(B, J, R))
+    ci, cp = _take_rows(tab.index, tab.prob, flat.numpy())
+    return torch.from_numpy(ci).view(B, J, R), torch.from_numpy(cp).view(B, J, R)
+
+
+def _take_rows(index: torch.Tensor, prob: torch.Tensor, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``flat`` of an ELL table's ``index`` / ``prob`` seen as ``[U' * P, R]`` (numpy ``[len(flat), R]``;
+    np.take: ~4x index_select's speed on a node batch's few thousand rows, issue 23)."""
+    R = index.shape[-1]
+    return (np.take(index.numpy().reshape(-1, R), flat, axis=0), np.take(prob.numpy().reshape(-1, R), flat, axis=0))
 
 
 def _flat_rows(u: torch.Tensor, jidx: torch.Tensor, Up: int, P: int) -> torch.Tensor:
@@ -238,8 +244,8 @@ def propagate(model: GenerativeModel, belief: Belief, u: torch.Tensor) -> Belief
             rows = (np.arange(G)[:, None] * Up + uu[None, :]).reshape(-1)              # [G*B]
             P, R = index.shape[1], index.shape[2]
             flat = (rows[:, None] * P + jidx).reshape(-1)
-        ci = np.take(index.numpy().reshape(-1, R), flat, axis=0).reshape(*jidx.shape, R)   # [B, J, R]
-        cp = np.take(prob.numpy().reshape(-1, R), flat, axis=0).reshape(*jidx.shape, R)
+        ci, cp = _take_rows(index, prob, flat)
+        ci, cp = ci.reshape(*jidx.shape, R), cp.reshape(*jidx.shape, R)                   # [B, J, R]
         w = (jval[:, :, None] * cp).reshape(cp.shape[0], -1)                            # [G*B, J*R]
         ci = ci.reshape(ci.shape[0], -1)
         f = f0
@@ -396,8 +402,8 @@ def _terms(model: GenerativeModel, parent: Belief, u: torch.Tensor, child: Belie
             un = u.numpy()
         flat = (jidx if Up == 1 else un[:, None] * P + jidx).reshape(-1)            # rows of A_m and of H_m
         B, J = jval.shape
-        oi = np.take(tab.index.numpy().reshape(-1, R), flat, axis=0).reshape(B, J * R)
-        op = np.take(tab.prob.numpy().reshape(-1, R), flat, axis=0).reshape(B, J, R)
+        oi, op = _take_rows(tab.index, tab.prob, flat)
+        oi, op = oi.reshape(B, J * R), op.reshape(B, J, R)
         o = _scatter_rows(oi, (jval[:, :, None] * op).reshape(B, J * R), tab.child_size)  # o_m = A_m x [B, O_m]
         risk = _risk(o, model.lnC[m])                                                    # eq. (8), risk
         if model.unambiguous[m]:  # H_m = 0 (a deterministic A_m): x . H adds exactly 0
