@@ -11,23 +11,21 @@ generator, read in the order the numpy walk draws them: step by step, row by row
 seeded search takes the same decisions; the values agree to 1e-12 (``tests/test_rocksample_kernel.py``;
 ``log`` may differ from numpy's in the last bit).
 
-Built at first use with the system C compiler (``$CC``, else ``cc``; ``-O2 -ffp-contract=off``, no
-fast-math) into ``$TORCHACT_CACHE`` (else ``~/.cache/torchact``, else the temp dir), keyed by a hash of the
-source and flags, written atomically (parallel workers may build it at once), and loaded with
-:mod:`ctypes`: no torch headers and no build step at install, so it builds in well under a second where
+Built at first use with the system C compiler by :mod:`torchact.ckernel` (``$CC``, else ``cc``; ``-O2
+-ffp-contract=off``, no fast-math) into ``$TORCHACT_CACHE`` (else ``~/.cache/torchact``, else the temp dir),
+keyed by a hash of the source and flags, written atomically (parallel workers may build it at once), and
+loaded with :mod:`ctypes`: no torch headers and no build step at install, so it builds in well under a second where
 ``torch.utils.cpp_extension`` compiles the torch headers for tens of seconds (docs/performance.md §11).
 Without a compiler, :func:`load` returns ``None`` and says why in :data:`REASON`; the numpy walk is used.
 """
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
 from typing import Optional
 
 import numpy as np
+
+from torchact.ckernel import load_once, pointer as _p
 
 __all__ = ["SOURCE", "load", "REASON", "rollout"]
 
@@ -184,8 +182,6 @@ int64_t rs_rollout(int64_t n, int64_t k, int64_t U, int64_t cells, int64_t side,
 }
 """
 
-FLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-std=c99")
-
 #: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
 REASON = ""
 _LIB: Optional[ctypes.CDLL] = None
@@ -196,61 +192,18 @@ _dbl = ctypes.c_double
 _ptr = ctypes.c_void_p
 
 
-def _cache_dirs() -> list[str]:
-    env = os.environ.get("TORCHACT_CACHE")
-    dirs = [env] if env else []
-    dirs.append(os.path.join(os.path.expanduser("~"), ".cache", "torchact"))
-    dirs.append(os.path.join(tempfile.gettempdir(), "torchact-cache"))
-    return dirs
-
-
-def _build(cc: str, path: str) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, src = tempfile.mkstemp(suffix=".c", dir=os.path.dirname(path))
-    tmp = src[:-2] + ".so"
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(SOURCE)
-        r = subprocess.run([cc, *FLAGS, "-o", tmp, src, "-lm"], capture_output=True, text=True, timeout=120)
-        if r.returncode:
-            raise OSError(f"{cc} failed: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
-        os.replace(tmp, path)                          # atomic: a parallel build of the same key is harmless
-    finally:
-        for f in (src, tmp):
-            if os.path.exists(f):
-                os.remove(f)
+def _setup(lib: ctypes.CDLL) -> None:
+    f = lib.rs_rollout
+    f.restype = _i64
+    f.argtypes = [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _i64, _dbl,
+                  _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _dbl, _i64, _ptr, _ptr,
+                  _ptr]
 
 
 def load() -> Optional[ctypes.CDLL]:
-    """The compiled rollout (built on first use, then cached), or ``None`` with :data:`REASON` set."""
-    global _LIB, _TRIED, REASON
-    if _TRIED:
-        return _LIB
-    _TRIED = True
-    cc = os.environ.get("CC", "cc")
-    key = hashlib.sha1((SOURCE + " ".join(FLAGS) + cc).encode()).hexdigest()[:16]
-    errors = []
-    for d in _cache_dirs():
-        path = os.path.join(d, f"rs_rollout_{key}.so")
-        try:
-            if not os.path.exists(path):
-                _build(cc, path)
-            lib = ctypes.CDLL(path)
-            f = lib.rs_rollout
-            f.restype = _i64
-            f.argtypes = [_i64, _i64, _i64, _i64, _i64, _ptr, _ptr, _ptr, _i64, _ptr, _ptr, _i64, _dbl,
-                          _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _ptr, _dbl, _i64, _ptr, _ptr,
-                          _ptr]
-            _LIB, REASON = lib, ""
-            return _LIB
-        except (OSError, subprocess.SubprocessError, AttributeError) as e:
-            errors.append(f"{d}: {e}")
-    REASON = "the compiled RockSample rollout is not available (" + "; ".join(errors) + "); using numpy"
-    return None
-
-
-def _p(a: np.ndarray) -> int:
-    return a.ctypes.data
+    """The compiled rollout (built on first use, then cached: :func:`torchact.ckernel.load_once`), or
+    ``None`` with :data:`REASON` set."""
+    return load_once(globals(), "rs_rollout", SOURCE, _setup, "the compiled RockSample rollout")
 
 
 def rollout(lib: ctypes.CDLL, tables: dict, *, k: int, U: int, cells: int, side: int, pos: np.ndarray,

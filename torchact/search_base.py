@@ -130,12 +130,21 @@ def _outcomes_per_state(cond, U: int) -> np.ndarray:
     return got
 
 
-def check_outcome_space(model: GenerativeModel, predicted: Belief, budget: Optional[int]) -> None:
+def check_outcome_space(model: GenerativeModel, predicted: Belief, budget: Optional[int],
+                        memo: Optional[dict] = None) -> None:
     """A one-line ``ValueError`` naming the sizes and the way out when the outcomes of the ``predicted.batch``
-    edges about to be expanded (:func:`outcome_space`) would pass ``budget`` bytes (None: no check)."""
+    edges about to be expanded (:func:`outcome_space`) would pass ``budget`` bytes (None: no check).
+    ``memo``: a dict kept by the caller for one model, holding :func:`outcome_space` per belief widths (it
+    reads the sizes alone), so that a search computes it once per widths."""
     if budget is None:
         return
-    sp = outcome_space(model, predicted)
+    if memo is None:
+        sp = outcome_space(model, predicted)
+    else:
+        key = tuple(v.shape[1] for v in predicted.val)
+        sp = memo.get(key)
+        if sp is None:
+            sp = memo[key] = outcome_space(model, predicted)
     total = sp["bytes"] * predicted.batch
     if total > budget:
         gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731

@@ -67,10 +67,11 @@ import numpy as np
 import torch
 
 from .action_selection import choose, ln_action_prior, selection_logits
-from .efe import is_terminal, observed_modalities, outcome_branches, propagate
+from .efe import OutcomeBranches, is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
+from .node_kernel import for_model as node_kernel_for
 from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
                           checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
                           walker_ranks)
@@ -111,8 +112,18 @@ REUSE_TOL = 1e-9
 
 
 def _dense_rows(model: GenerativeModel, belief: Belief) -> np.ndarray:
-    """``[n, sum S_f]`` the beliefs' dense marginals side by side, rounded for comparison."""
-    return np.round(torch.cat(belief.dense(model.sizes), 1).numpy(), MERGE_DECIMALS)
+    """``[n, sum S_f]`` the beliefs' dense marginals side by side, rounded for comparison (numpy on views: a
+    sparse factor's entries summed into its states in order, as :meth:`Belief.dense`'s scatter)."""
+    cols = []
+    for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
+        vn = v.numpy()
+        if i is None:
+            cols.append(vn)
+            continue
+        d = np.zeros((vn.shape[0], model.sizes[f]), dtype=vn.dtype)
+        np.add.at(d, (np.arange(vn.shape[0])[:, None], i.numpy()), vn)
+        cols.append(d)
+    return np.round(np.concatenate(cols, 1), MERGE_DECIMALS)
 
 
 def _first_of_equal(keys: np.ndarray) -> np.ndarray:
@@ -148,6 +159,9 @@ class _Search:
         self.leaf_fn = getattr(evaluator, "leaf_value", None)
         self.lower_fn = getattr(evaluator, "leaf_lower", None)
         self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
+        # the fused node kernel (torchact.node_kernel) for a gated model's expansions under the exact EFE
+        self.kernel = node_kernel_for(model) if type(evaluator) is ExactEFE else None
+        self.space_memo: dict = {}  # check_outcome_space's bound per belief widths (it reads sizes alone)
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
         self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
         # a belief met again deeper shares the expanded node's edges (a DAG, backup_dag): only where the leaf
@@ -231,17 +245,17 @@ class _Search:
         if self.leaf_fn is not None:                                        # a learned or rollout value
             V0 = checked_values(self.evaluator, self.leaf_fn(self.model, belief, depth), n)
         elif self.config.leaf == "horizon":
-            V0 = self.floor * torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
+            V0 = torch.from_numpy(self.floor * self.h[np.minimum(depth.numpy(), self.dmax)])
         elif self.config.leaf == "rollout":                                 # torchact.leaf, one batched call
             cfg = self.config
             V0, n_eval = rollout_values(self.model, self.evaluator, self.prior, belief, depth, dmax=self.dmax,
                                         delta=cfg.delta, rollout_depth=cfg.rollout_depth, rollout=cfg.rollout,
                                         generator=self.generator, threshold=cfg.outcome_threshold)
             self.evaluations += n_eval
-        L0 = torch.zeros(n, dtype=torch.float64)
         if self.lower_fn is not None and self.config.anytime == "bounds":
             L0 = checked_values(self.evaluator, self.lower_fn(self.model, belief, depth), n)
-        return V0, torch.minimum(L0, V0)
+            return V0, torch.minimum(L0, V0)
+        return V0, torch.from_numpy(np.minimum(0.0, V0.numpy()))
 
     def expand(self, parents_np: np.ndarray, acts_np: np.ndarray) -> np.ndarray:
         """Create the edges ``(parent, action)``: ``G1`` in one evaluator call, all their outcome children in
@@ -251,47 +265,56 @@ class _Search:
         M = parents_np.size
         parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
         pb = t.read_beliefs(parents)
-        x = propagate(model, pb, acts)                                       # x' = B(a) b
         cdepth = t.depth[parents] + 1
+        fused = self.kernel.expand(pb, acts_np, cfg.outcome_threshold) if self.kernel is not None else None
+        if fused is not None:  # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5)
+            g1, x, branches = fused
+            ob = OutcomeBranches(*branches)
+        else:
+            x = propagate(model, pb, acts)                                   # x' = B(a) b
         if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
             g1 = self.root_g1[acts]
         else:
-            g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
+            if fused is None:
+                g1 = self.evaluator(model, pb, acts, x, cdepth)              # eq. (8)-(9)
+            g1 = checked_values(self.evaluator, g1, M)
             self.evaluations += M
-        check_outcome_space(model, x, t.memory_limit)                        # before enumerating
-        ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
+        check_outcome_space(model, x, t.memory_limit, self.space_memo)       # before enumerating
+        if fused is None:
+            ob = outcome_branches(model, x, acts, cfg.outcome_threshold)     # P(o | b, a) and eq. (5)
         row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M, post)  # TreeFull (nothing written): the memory budget
-        eids = torch.arange(e0, e0 + M)
-        nids = torch.arange(n0, n0 + R)
+        eids = np.arange(e0, e0 + M)
         es, ns = slice(e0, e0 + M), slice(n0, n0 + R)  # new edges and nodes are contiguous: slice writes
         t.num_edges, t.num_nodes = e0 + M, n0 + R
-        t.e_node[es], t.e_action[es], t.G1[es] = parents, acts, g1
-        t.n_child[es] = count
-        t.child_start[es] = n0 + torch.cumsum(count, 0) - count
-        t.dropped[es] = ob.dropped
-        t.e_visits[es] = 1.0
-        t.edge.numpy()[parents_np, acts_np] = eids.numpy()
+        # the tree's fields written through numpy views (issue 23: each torch index write cost microseconds)
+        g1n, cnt, row_n, prob_n = g1.numpy(), count.numpy(), row.numpy(), prob.numpy()
+        t.e_node.numpy()[es], t.e_action.numpy()[es], t.G1.numpy()[es] = parents_np, acts_np, g1n
+        t.n_child.numpy()[es] = cnt
+        offs = np.cumsum(cnt) - cnt
+        t.child_start.numpy()[es] = n0 + offs
+        t.dropped.numpy()[es] = ob.dropped.numpy()
+        t.e_visits.numpy()[es] = 1.0
+        t.edge.numpy()[parents_np, acts_np] = eids
         np.add.at(t.n_edges.numpy(), parents_np, 1)
         # the outcome children
-        depth = cdepth[row]
-        t.parent_edge[ns], t.depth[ns], t.prob[ns] = eids[row], depth, prob
+        depth = cdepth.numpy()[row_n]
+        t.parent_edge.numpy()[ns], t.depth.numpy()[ns], t.prob.numpy()[ns] = eids[row_n], depth, prob_n
         if self.n_obs:
-            t.outcome[ns] = outcome
+            t.outcome.numpy()[ns] = outcome.numpy()
         t.write_beliefs(ns, post)
         if self.prior is not None:
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
-        V0, L0, leaf = self.child_values(nids, post, depth)
+        V0, L0, leaf = self.child_values(n0, R, post, depth)
         # the new edges' values from their children's leaf values (backup_all / backup revise them)
-        offs = (t.child_start[es] - n0).numpy()
-        t.Q[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * V0).numpy(), offs))
-        t.QL[es] = g1 + cfg.delta * torch.from_numpy(np.add.reduceat((prob * L0).numpy(), offs))
-        t.e_solved[es] = torch.from_numpy(np.logical_and.reduceat((~leaf).numpy(), offs))
-        return eids.numpy()
+        t.Q.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * V0, offs)
+        t.QL.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * L0, offs)
+        t.e_solved.numpy()[es] = np.logical_and.reduceat(~leaf, offs)
+        return eids
 
     def merged(self, ob, M: int) -> tuple:
         """``(row, prob, outcome, posterior, count)`` of :func:`outcome_branches`' children, those of one edge
@@ -307,34 +330,36 @@ class _Search:
                 count = torch.bincount(row, minlength=M)
         return row, prob, outcome, post, count
 
-    def child_values(self, nids: torch.Tensor, post: Belief, depth: torch.Tensor) -> tuple:
-        """The new children's values ``V0`` and lower bounds ``L0`` (stored, with ``terminal`` / ``solved`` and
-        the absorbing ``rate``) and which are leaves to expand: 0 at the horizon; on absorbing beliefs
-        ``min_a G1(b, a) * sum_{j < d_max - d} delta^j`` (``"continue"``: the same outcomes again to the
-        horizon) or 0 (``"terminal"``); else :meth:`leaf_values`."""
+    def child_values(self, n0: int, R: int, post: Belief, depth: np.ndarray) -> tuple:
+        """The new children's (nodes ``n0 .. n0 + R - 1``, at ``depth``) values ``V0`` and lower bounds ``L0``
+        (stored, with ``terminal`` / ``solved`` and the absorbing ``rate``; numpy ``[R]``) and which are leaves
+        to expand: 0 at the horizon; on absorbing beliefs ``min_a G1(b, a) * sum_{j < d_max - d} delta^j``
+        (``"continue"``: the same outcomes again to the horizon) or 0 (``"terminal"``); else :meth:`leaf_values`."""
         t, model = self.tree, self.model
-        R = nids.numel()
+        ns = slice(n0, n0 + R)
         at_horizon = depth >= self.dmax
-        absorbed = is_terminal(model, post) & ~at_horizon
-        V0 = torch.zeros(R, dtype=torch.float64)
-        L0 = torch.zeros(R, dtype=torch.float64)
-        h = torch.from_numpy(self.h)[depth.clamp_max(self.dmax)]
-        if self.config.absorbing == "continue" and bool(absorbed.any()):
-            a = absorbed.nonzero().flatten()
-            g = _all_actions_g1(model, self.evaluator, post.select(a), depth[a])
+        absorbed = is_terminal(model, post).numpy() & ~at_horizon
+        V0 = np.zeros(R, dtype=np.float64)
+        L0 = np.zeros(R, dtype=np.float64)
+        rate = t.rate.numpy()
+        if self.config.absorbing == "continue" and absorbed.any():
+            a = np.flatnonzero(absorbed)
+            g = _all_actions_g1(model, self.evaluator, post.select(torch.from_numpy(a)), torch.from_numpy(depth[a]))
             self.evaluations += g.numel()
-            g = torch.where(t.ln_heuristic[nids[a]] > -math.inf, g, torch.full_like(g, math.inf))
-            t.rate[nids[a]] = g.min(1).values
-            V0[a] = L0[a] = g.min(1).values * h[a]
-        elif bool(absorbed.any()):
-            t.rate[nids[absorbed]] = 0.0
+            g = np.where(t.ln_heuristic.numpy()[n0 + a] > -math.inf, g.numpy(), math.inf)
+            rate[n0 + a] = g.min(1)
+            V0[a] = L0[a] = g.min(1) * self.h[np.minimum(depth[a], self.dmax)]
+        elif absorbed.any():
+            rate[n0 + np.flatnonzero(absorbed)] = 0.0
         leaf = ~(at_horizon | absorbed)
-        if bool(leaf.any()):
-            li = leaf.nonzero().flatten()
-            V0[li], L0[li] = self.leaf_values(post.select(li), depth[li])
-        t.terminal[nids] = ~leaf
-        t.solved[nids] = ~leaf
-        t.V0[nids], t.V[nids], t.L0[nids], t.L[nids] = V0, V0, L0, L0
+        if leaf.any():
+            li = np.flatnonzero(leaf)
+            v, lo = self.leaf_values(post if li.size == R else post.select(torch.from_numpy(li)),
+                                     torch.from_numpy(depth[li]))
+            V0[li], L0[li] = v.numpy(), lo.numpy()
+        t.terminal.numpy()[ns] = ~leaf
+        t.solved.numpy()[ns] = ~leaf
+        t.V0.numpy()[ns], t.V.numpy()[ns], t.L0.numpy()[ns], t.L.numpy()[ns] = V0, V0, L0, L0
         return V0, L0, leaf
 
     def expand_nodes(self, nodes: np.ndarray, cap: int) -> np.ndarray:

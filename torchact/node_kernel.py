@@ -1,0 +1,390 @@
+"""The fused node kernel of a gated model (issue 23, "a fused hot path"): everything the sophisticated search's
+``expand`` computes per ``(node, action)`` before the tree's writes, in one call of a small C function.
+
+It serves a model of the shape of RockSample's factored models (``--model factorised`` / ``per-rock``):
+factor 0 a *gate* (the rover's cell) with a deterministic transition ``B_0(g' | g, u)``, known in every
+belief (one support entry); factors ``1..k`` dense *members* of one size ``S`` (the rocks) propagated together
+by one stacked transition group on the parents ``(member, gate)``; every modality either a table on the gate
+alone (the position) or a :class:`~torchact.model.GatedLikelihood` on ``(gate, member_1, .., member_k)``. Per
+row, the C function computes
+
+* the prediction ``x' = B(u) x`` (eq. 9, first line): the gate's one entry, each member's ``S`` entries;
+* ``G1 = sum_m risk_m + ambiguity_m`` (eq. 8-9): ``o_m = A_m x`` on the marginals (the one member a context
+  reads, or in a product context ``prod_j allow . x_j``), ``risk_m = o_m . (ln max(o_m, eps) - ln C_m)``,
+  ``ambiguity_m = x . H_m``; a pre-action modality on the parent's belief, the others on the prediction;
+* the outcome branches (:func:`torchact.efe.outcome_branches`' separable path): ``P(o_m | b, u)`` per observed
+  modality, the joint outcomes as products (edge by edge, the last modality fastest), the most probable kept
+  until their mass is ``>= 1 - threshold`` (:func:`torchact.efe.kept_by_mass`) and renormalised, and each
+  child's posterior (eq. 5): Bayes on the member the observed gated modality's context reads, every other
+  factor the prediction.
+
+The numbers are the numpy path's up to the order of the float operations (a sum over an edge's outcomes in
+one running sum instead of a cumulative sum over the batch, ``log`` from libm): ``tests/test_node_kernel.py``
+holds them equal to 1e-12 on every belief of real trees. Where the kernel does not apply (another model
+shape, an uncertain gate in some row, no C compiler: :data:`REASON`) :func:`for_model` / :meth:`NodeKernel.expand`
+return ``None`` and the numpy path is used. ``TORCHACT_NODE_KERNEL=0`` turns it off.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .ckernel import load_once, pointer
+from .model import LN_FLOOR_OUTCOME, Belief, GenerativeModel
+
+__all__ = ["NodeKernel", "for_model", "load", "REASON", "SOURCE"]
+
+SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+#include <string.h>
+
+/* per modality m, ints (NI of them) at mi + NI m: kind (0: a table on the gate, 1: gated), pre (pre-action),
+   observed, O (outcomes), ambiguous, up (1 or U: action-dependent), R (kind 0: entries per column), hit, miss,
+   has_product; pointers (NP) at mp + NP m: kind 0: index [up, G, R], prob [up, G, R], H [up, G], lnC [O];
+   kind 1: local [up, G, O, S], select [up, G], H [up, G, S], lnC [O], product [up, G] (uint8), allow [up, G, S] */
+enum { NI = 10, NP = 6 };
+
+/* one modality's o = A x [O] (eq. 9) and x . H (eq. 8) at gate (g, gv) and members X [k, S]; for an observed
+   gated modality also w [O, S] (the joint of the outcome and the member read) and that member (*sel) */
+static double outcome(const int64_t *I, void *const *P, int64_t u, int64_t G, int64_t S, int64_t k,
+                      int64_t g, double gv, const double *X, double *o, double *w, int64_t *sel)
+{
+    int64_t O = I[3], up = I[5] > 1 ? u : 0;
+    for (int64_t c = 0; c < O; c++) o[c] = 0.0;
+    double amb = 0.0;
+    if (I[0] == 0) {
+        int64_t R = I[6];
+        const int64_t *idx = (const int64_t *)P[0] + (up * G + g) * R;
+        const double *pr = (const double *)P[1] + (up * G + g) * R;
+        for (int64_t r = 0; r < R; r++) o[idx[r]] += gv * pr[r];
+        if (I[4]) amb = gv * ((const double *)P[2])[up * G + g];
+        *sel = -1;
+        return amb;
+    }
+    int64_t ctx = up * G + g;
+    int64_t s_ = ((const int64_t *)P[1])[ctx];
+    *sel = s_;
+    if (I[9] && ((const uint8_t *)P[4])[ctx]) {            /* product context: P(hit) = prod_j allow . x_j */
+        const double *al = (const double *)P[5] + ctx * S;
+        double hit = 1.0;
+        for (int64_t j = 0; j < k; j++) {
+            double a = 0.0;
+            for (int64_t s = 0; s < S; s++) a += X[j * S + s] * al[s];
+            hit *= a;
+        }
+        o[I[7]] = gv * hit;
+        o[I[8]] = gv * (1 - hit);
+        *sel = -1;
+        return 0.0;                                          /* H = 0 in product contexts */
+    }
+    const double *xs = X + (s_ >= 0 ? s_ : 0) * S;
+    const double *L = (const double *)P[0] + ctx * O * S;
+    for (int64_t c = 0; c < O; c++) {
+        double a = 0.0;
+        for (int64_t s = 0; s < S; s++) {
+            double ws = gv * L[c * S + s] * xs[s];
+            if (w) w[c * S + s] = ws;
+            a += L[c * S + s] * xs[s];
+        }
+        o[c] = gv * a;
+    }
+    if (I[4]) {
+        const double *H = (const double *)P[2] + ctx * S;
+        double a = 0.0;
+        for (int64_t s = 0; s < S; s++) a += H[s] * xs[s];
+        amb = gv * a;
+    }
+    return amb;
+}
+
+/* M edges (gate[i], gval[i], X[i] = the parent's members [k, S], action u[i]): the prediction (gate_out, gval_out,
+   Xp [M, k, S]), G1 [M], and the kept outcome children, edge by edge in increasing joint-outcome order: count [M],
+   dropped [M], crow [C], cprob [C], cout [C, n_obs], cX [C, k, S] (the child's members). Returns the number of
+   children, or -1 when more than cap would be written. */
+int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, const int64_t *mi, void *const *mp,
+                  const int64_t *bg_index, const double *bg_prob, int64_t bg_up,
+                  const int64_t *bm_index, const double *bm_prob, int64_t bm_up, int64_t bm_R,
+                  const int64_t *gate, const double *gval, const double *X, const int64_t *u,
+                  double eps, double threshold, int64_t cap, int64_t max_o, int64_t max_e,
+                  int64_t *gate_out, double *gval_out, double *Xp, double *G1, int64_t *count, double *dropped,
+                  int64_t *crow, double *cprob, int64_t *cout, double *cX,
+                  double *o, double *pm, double *w, int64_t *nz, int64_t *ord, double *P_e, int64_t *code_e)
+{
+    int64_t n_obs = 0, C = 0;
+    for (int64_t m = 0; m < n_mod; m++) n_obs += mi[NI * m + 2] != 0;
+    for (int64_t i = 0; i < M; i++) {
+        int64_t ui = u[i], g = gate[i];
+        int64_t bu = bg_up > 1 ? ui : 0;
+        int64_t g2 = bg_index[bu * G + g];
+        double gv2 = gval[i] * bg_prob[bu * G + g];
+        gate_out[i] = g2;
+        gval_out[i] = gv2;
+        const double *x = X + i * k * S;
+        double *xp = Xp + i * k * S;
+        int64_t mu = bm_up > 1 ? ui : 0;
+        for (int64_t j = 0; j < k; j++) {
+            double *y = xp + j * S;
+            for (int64_t s = 0; s < S; s++) y[s] = 0.0;
+            for (int64_t s = 0; s < S; s++) {
+                double jv = x[j * S + s] * gval[i];
+                int64_t col = ((j * bm_up + mu) * S * G + s * G + g) * bm_R;
+                for (int64_t r = 0; r < bm_R; r++) y[bm_index[col + r]] += jv * bm_prob[col + r];
+            }
+        }
+        /* G1: risk and ambiguity summed over the modalities (eq. 8), each on the parent (pre-action) or x' */
+        double risk = 0.0, amb = 0.0;
+        int64_t ob = 0;
+        for (int64_t m = 0; m < n_mod; m++) {
+            const int64_t *I = mi + NI * m;
+            void *const *Pm = mp + NP * m;
+            int64_t pre = I[1], O = I[3], sel;
+            double a = outcome(I, Pm, ui, G, S, k, pre ? g : g2, pre ? gval[i] : gv2, pre ? x : xp, o,
+                               (I[2] && I[0] == 1) ? w + ob * max_o * S : NULL, &sel);
+            const double *lnC = (const double *)Pm[3];
+            double r = 0.0;
+            for (int64_t c = 0; c < O; c++) r += o[c] * (log(o[c] > eps ? o[c] : eps) - lnC[c]);
+            risk += r;
+            amb += a;
+            if (I[2]) {                                   /* observed: P(o_m | b, u) (the same o) */
+                for (int64_t c = 0; c < O; c++) pm[ob * max_o + c] = o[c];
+                nz[ob] = sel;                             /* the member its posterior updates (-1: none) */
+                ob++;
+            }
+        }
+        G1[i] = risk + amb;
+        /* the joint outcomes with P > 0, last modality fastest */
+        int64_t E = 0, digit[64], mods[64];
+        ob = 0;
+        for (int64_t m = 0; m < n_mod; m++) if (mi[NI * m + 2]) mods[ob++] = m;
+        for (int64_t j = 0; j < n_obs; j++) digit[j] = 0;
+        for (;;) {
+            double p = 1.0;
+            int64_t ok = 1;
+            for (int64_t j = 0; j < n_obs; j++) {
+                double q = pm[j * max_o + digit[j]];
+                if (!(q > 0)) { ok = 0; break; }
+                p *= q;
+            }
+            if (ok) {
+                if (E >= max_e) return -1;
+                P_e[E] = p;
+                for (int64_t j = 0; j < n_obs; j++) code_e[E * n_obs + j] = digit[j];
+                E++;
+            }
+            int64_t j = n_obs - 1;
+            while (j >= 0) {
+                if (++digit[j] < mi[NI * mods[j] + 3]) break;
+                digit[j] = 0;
+                j--;
+            }
+            if (j < 0) break;
+        }
+        /* keep by mass: descending P (ties in outcome order), each kept while the mass before it < (1 - t) total */
+        double total = 0.0;
+        for (int64_t e = 0; e < E; e++) { total += P_e[e]; ord[e] = e; }
+        for (int64_t a = 1; a < E; a++) {                 /* a stable insertion sort: E is a few */
+            int64_t v = ord[a], b = a - 1;
+            while (b >= 0 && P_e[ord[b]] < P_e[v]) { ord[b + 1] = ord[b]; b--; }
+            ord[b + 1] = v;
+        }
+        double before = 0.0;
+        for (int64_t e = 0; e < E; e++) {
+            int64_t v = ord[e];
+            nz[n_obs + v] = before < (1.0 - threshold) * total;
+            before += P_e[v];
+        }
+        double kept = 0.0;
+        int64_t nk = 0;
+        for (int64_t e = 0; e < E; e++) if (nz[n_obs + e]) { kept += P_e[e]; nk++; }
+        if (C + nk > cap) return -1;
+        double dr = (total - kept) / total;
+        dropped[i] = dr > 0 ? dr : 0.0;
+        count[i] = nk;
+        for (int64_t e = 0; e < E; e++) {
+            if (!nz[n_obs + e]) continue;
+            crow[C] = i;
+            cprob[C] = P_e[e] / kept;
+            double *cx = cX + C * k * S;
+            memcpy(cx, xp, (size_t)(k * S) * sizeof(double));
+            for (int64_t j = 0; j < n_obs; j++) {
+                int64_t c = code_e[e * n_obs + j];
+                cout[C * n_obs + j] = c;
+                int64_t m = mods[j], sel = nz[j];
+                if (mi[NI * m] == 1 && sel >= 0) {         /* Bayes on the member the context read (eq. 5) */
+                    const double *wj = w + j * max_o * S + c * S;
+                    double z = 0.0;
+                    for (int64_t s = 0; s < S; s++) z += wj[s];
+                    z = z > 1e-300 ? z : 1e-300;
+                    for (int64_t s = 0; s < S; s++) cx[sel * S + s] = wj[s] / z;
+                }
+            }
+            C++;
+        }
+    }
+    return C;
+}
+"""
+
+#: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
+REASON = ""
+_LIB: Optional[ctypes.CDLL] = None
+_TRIED = False
+_i64, _dbl, _ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+NI, NP = 10, 6
+
+
+def _setup(lib: ctypes.CDLL) -> None:
+    f = lib.gk_expand
+    f.restype = _i64
+    f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 4
+                  + [_dbl, _dbl, _i64, _i64, _i64] + [_ptr] * 17)
+
+
+def load() -> Optional[ctypes.CDLL]:
+    """The compiled node kernel (built on first use, then cached: :func:`torchact.ckernel.load_once`), or
+    ``None`` with :data:`REASON` set."""
+    return load_once(globals(), "gated_node", SOURCE, _setup, "the compiled node kernel")
+
+
+def _shape(model: GenerativeModel) -> Optional[str]:
+    """Why ``model`` is not of the kernel's shape (module docstring), or ``None`` when it is."""
+    F = len(model.sizes)
+    if F < 2 or model.dtype != torch.float64:
+        return "fewer than two factors, or not float64"
+    G, S = model.sizes[0], model.sizes[1]
+    members = list(range(1, F))
+    if any(model.sizes[f] != S or not model.dense[f] for f in members):
+        return "the members are not dense factors of one size"
+    b0 = model.B[0]
+    if b0.parents != (0,) or b0.table.index.shape[2] != 1:
+        return "the gate's transition is not deterministic on the gate alone"
+    groups = [g for g in model.transition_groups if g.members != [0]]
+    if len(groups) != 1 or list(groups[0].members) != members or groups[0].index is None:
+        return "the members are not one stacked transition group"
+    if any(model.B[f].parents != (f, 0) for f in members):
+        return "a member's transition does not read (member, gate)"
+    for m, cond in enumerate(model.A):
+        if cond.gated is not None:
+            gt = cond.gated
+            if cond.parents != tuple(range(F)) or gt.gate_size != G or gt.member_size != S:
+                return f"modality {m} is gated on other parents"
+        elif cond.parents != (0,):
+            return f"modality {m} reads more than the gate"
+    if len(model.A) > 64:
+        return "too many modalities"
+    return None
+
+
+class NodeKernel:
+    """The compiled node kernel bound to one model (its tables as contiguous numpy arrays, held once)."""
+
+    def __init__(self, model: GenerativeModel, lib: ctypes.CDLL):
+        self.model, self.lib = model, lib
+        c = np.ascontiguousarray
+        F = len(model.sizes)
+        self.k, self.S, self.G = F - 1, model.sizes[1], model.sizes[0]
+        t0 = model.B[0].table
+        self.bg = (c(t0.index.numpy(), np.int64), c(t0.prob.numpy(), np.float64), t0.index.shape[0])
+        grp = [g for g in model.transition_groups if g.members != [0]][0]
+        Up = grp.index.shape[0] // self.k
+        self.bm = (c(grp.index.numpy(), np.int64), c(grp.prob.numpy(), np.float64), Up, grp.index.shape[2])
+        ints, ptrs, self.keep = [], [], []
+        self.obs = []
+        max_o, n_e = 1, 1
+        for m, cond in enumerate(model.A):
+            mod = model.modalities[m]
+            O = mod.size
+            lnC = c(model.lnC[m].numpy(), np.float64)
+            amb = 0 if model.unambiguous[m] else 1
+            if cond.gated is None:
+                tab = cond.table
+                arrs = [c(tab.index.numpy(), np.int64), c(tab.prob.numpy(), np.float64),
+                        c(model.H[m].numpy(), np.float64), lnC, None, None]
+                up, R, hit, miss, prod = tab.index.shape[0], tab.index.shape[2], 0, 0, 0
+                per = R
+            else:
+                gt = cond.gated
+                arrs = [c(gt.local.numpy(), np.float64), c(gt.select.numpy(), np.int64), c(gt.H.numpy(), np.float64),
+                        lnC, c(gt.product.numpy(), np.uint8), c(gt.allow.numpy(), np.float64)]
+                up, R, hit, miss, prod = gt.select.shape[0], 0, gt.hit, gt.miss, int(gt.has_product)
+                per = O
+            observed = 0 if mod.pre_action else 1
+            if observed:
+                self.obs.append(m)
+                max_o, n_e = max(max_o, O), n_e * per
+            ints += [0 if cond.gated is None else 1, int(mod.pre_action), observed, O, amb, up, R, hit, miss, prod]
+            self.keep += [a for a in arrs if a is not None]
+            ptrs += [0 if a is None else pointer(a) for a in arrs]
+        self.ints = np.array(ints, dtype=np.int64)
+        self.ptrs = (ctypes.c_void_p * len(ptrs))(*ptrs)
+        self.n_mod, self.n_obs, self.max_o, self.max_e = len(model.A), len(self.obs), max_o, n_e
+        self.eps = float(LN_FLOOR_OUTCOME)
+        bgi, bgp, bgu = self.bg
+        bmi, bmp, bmu, bmr = self.bm
+        self.tables = (pointer(self.ints), self.ptrs, pointer(bgi), pointer(bgp), bgu, pointer(bmi), pointer(bmp),
+                       bmu, bmr)
+        # the C function's per-edge scratch (sizes from the model alone), allocated once
+        no, S = max(self.n_obs, 1), self.S
+        self.scratch = (np.empty(max_o), np.empty(no * max_o), np.empty(no * max_o * S),
+                        np.empty(self.n_obs + n_e, np.int64), np.empty(n_e, np.int64), np.empty(n_e),
+                        np.empty(n_e * no, np.int64))
+        self.scratch_ptrs = [pointer(a) for a in self.scratch]
+
+    def gates(self, belief: Belief) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """Each row's known gate state and its probability, or ``None`` when some row's gate is uncertain."""
+        v, i = belief.val[0].numpy(), belief.idx[0]
+        nzc = (v != 0).sum(1)
+        if not (nzc == 1).all():
+            return None
+        at = np.argmax(v != 0, axis=1)
+        r = np.arange(v.shape[0])
+        g = at if i is None else i.numpy()[r, at]
+        return np.ascontiguousarray(g, dtype=np.int64), np.ascontiguousarray(v[r, at], dtype=np.float64)
+
+    def expand(self, parent: Belief, u: np.ndarray, threshold: float):
+        """``(G1 [M], predicted, children)`` for the edges ``(parent row i, u[i])``, or ``None`` when a row's gate
+        is uncertain. ``children``: ``(row, prob, outcome, posterior, count, dropped)`` as
+        :class:`torchact.efe.OutcomeBranches` holds them."""
+        gs = self.gates(parent)
+        if gs is None:
+            return None
+        gate, gval = gs
+        M, k, S = gate.shape[0], self.k, self.S
+        X = np.ascontiguousarray(np.stack([parent.val[f].numpy() for f in range(1, k + 1)], 1), dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.int64)
+        cap = M * self.max_e
+        gate_out, gval_out = np.empty(M, np.int64), np.empty(M)
+        Xp, G1 = np.empty((M, k, S)), np.empty(M)
+        count, dropped = np.empty(M, np.int64), np.empty(M)
+        crow, cprob = np.empty(cap, np.int64), np.empty(cap)
+        cout, cX = np.empty((cap, self.n_obs), np.int64), np.empty((cap, k, S))
+        C = self.lib.gk_expand(M, k, S, self.G, self.n_mod, *self.tables,
+                               pointer(gate), pointer(gval), pointer(X), pointer(u),
+                               self.eps, float(threshold), cap, self.max_o, self.max_e,
+                               *[pointer(a) for a in (gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout,
+                                                      cX)], *self.scratch_ptrs)
+        if C < 0:
+            raise RuntimeError("the compiled node kernel ran out of its outcome rows (a bug: cap is an upper bound)")
+        t = torch.from_numpy
+        pred = Belief([t(gval_out[:, None])] + [t(Xp[:, j]) for j in range(k)], [t(gate_out[:, None])] + [None] * k)
+        row = crow[:C]
+        cX = cX[:C]
+        post = Belief([t(gval_out[row][:, None])] + [t(cX[:, j]) for j in range(k)],
+                      [t(gate_out[row][:, None])] + [None] * k)
+        return t(G1), pred, (t(row), t(cprob[:C]), t(cout[:C]), post, t(count), t(dropped))
+
+
+def for_model(model: GenerativeModel) -> Optional[NodeKernel]:
+    """The node kernel for ``model``, or ``None`` (another shape, a dense gate store, no compiler, or
+    ``TORCHACT_NODE_KERNEL=0``)."""
+    if os.environ.get("TORCHACT_NODE_KERNEL", "1") == "0" or _shape(model) is not None:
+        return None
+    if model.dense[0]:
+        return None
+    lib = load()
+    return NodeKernel(model, lib) if lib is not None else None
