@@ -102,26 +102,43 @@ static double outcome(const int64_t *I, void *const *P, int64_t u, int64_t G, in
     return amb;
 }
 
-/* M edges (gate[i], gval[i], X[i] = the parent's members [k, S], action u[i]): the prediction (gate_out, gval_out,
+/* M edges (parents[i], action u[i]), the parents' beliefs read from a store: the gate's entries gv_store / gi_store
+   [N, W] (one of them non-zero), member j's marginals mem[j] [N, S]. Writes the prediction (gate_out, gval_out,
    Xp [M, k, S]), G1 [M], and the kept outcome children, edge by edge in increasing joint-outcome order: count [M],
-   dropped [M], crow [C], cprob [C], cout [C, n_obs], cX [C, k, S] (the child's members). Returns the number of
-   children, or -1 when more than cap would be written. */
+   dropped [M], crow [C], cprob [C], cout [C, n_obs], cX [C, k, S] (the child's members), X [M, k, S] (the
+   parents' members). Returns the number of children; -1 when more than cap would be written, -2 when a parent's
+   gate has more than one non-zero entry (nothing is then valid: the caller takes the numpy path). */
 int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, const int64_t *mi, void *const *mp,
                   const int64_t *bg_index, const double *bg_prob, int64_t bg_up,
                   const int64_t *bm_index, const double *bm_prob, int64_t bm_up, int64_t bm_R,
-                  const int64_t *gate, const double *gval, const double *X, const int64_t *u,
+                  const int64_t *parents, const double *gv_store, const int64_t *gi_store, int64_t W,
+                  void *const *mem, const int64_t *u,
                   double eps, double threshold, int64_t cap, int64_t max_o, int64_t max_e,
                   int64_t *gate_out, double *gval_out, double *Xp, double *G1, int64_t *count, double *dropped,
-                  int64_t *crow, double *cprob, int64_t *cout, double *cX,
+                  int64_t *crow, double *cprob, int64_t *cout, double *cX, double *X,
                   double *o, double *pm, double *w, int64_t *nz, int64_t *ord, double *P_e, int64_t *code_e)
 {
     int64_t n_obs = 0, C = 0;
     for (int64_t m = 0; m < n_mod; m++) n_obs += mi[NI * m + 2] != 0;
     for (int64_t i = 0; i < M; i++) {
-        int64_t ui = u[i], g = gate[i];
+        int64_t pi = parents[i], g = -1, found = 0;
+        double gvi = 0.0;
+        for (int64_t e = 0; e < W; e++) {
+            double v = gv_store[pi * W + e];
+            if (v != 0.0) { g = gi_store[pi * W + e]; gvi = v; found++; }
+        }
+        if (found != 1 || g < 0 || g >= G) return -2;
+        for (int64_t j = 0; j < k; j++)
+            memcpy(X + (i * k + j) * S, (const double *)mem[j] + pi * S, (size_t)S * sizeof(double));
+    }
+    for (int64_t i = 0; i < M; i++) {
+        int64_t ui = u[i], pi = parents[i], g = -1;
+        double gvi = 0.0;
+        for (int64_t e = 0; e < W; e++)
+            if (gv_store[pi * W + e] != 0.0) { g = gi_store[pi * W + e]; gvi = gv_store[pi * W + e]; }
         int64_t bu = bg_up > 1 ? ui : 0;
         int64_t g2 = bg_index[bu * G + g];
-        double gv2 = gval[i] * bg_prob[bu * G + g];
+        double gv2 = gvi * bg_prob[bu * G + g];
         gate_out[i] = g2;
         gval_out[i] = gv2;
         const double *x = X + i * k * S;
@@ -131,7 +148,7 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
             double *y = xp + j * S;
             for (int64_t s = 0; s < S; s++) y[s] = 0.0;
             for (int64_t s = 0; s < S; s++) {
-                double jv = x[j * S + s] * gval[i];
+                double jv = x[j * S + s] * gvi;
                 int64_t col = ((j * bm_up + mu) * S * G + s * G + g) * bm_R;
                 for (int64_t r = 0; r < bm_R; r++) y[bm_index[col + r]] += jv * bm_prob[col + r];
             }
@@ -143,7 +160,7 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
             const int64_t *I = mi + NI * m;
             void *const *Pm = mp + NP * m;
             int64_t pre = I[1], O = I[3], sel;
-            double a = outcome(I, Pm, ui, G, S, k, pre ? g : g2, pre ? gval[i] : gv2, pre ? x : xp, o,
+            double a = outcome(I, Pm, ui, G, S, k, pre ? g : g2, pre ? gvi : gv2, pre ? x : xp, o,
                                (I[2] && I[0] == 1) ? w + ob * max_o * S : NULL, &sel);
             const double *lnC = (const double *)Pm[3];
             double r = 0.0;
@@ -241,8 +258,8 @@ NI, NP = 10, 6
 def _setup(lib: ctypes.CDLL) -> None:
     f = lib.gk_expand
     f.restype = _i64
-    f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 4
-                  + [_dbl, _dbl, _i64, _i64, _i64] + [_ptr] * 17)
+    f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 3 + [_i64]
+                  + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64] + [_ptr] * 18)
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -346,37 +363,55 @@ class NodeKernel:
         g = at if i is None else i.numpy()[r, at]
         return np.ascontiguousarray(g, dtype=np.int64), np.ascontiguousarray(v[r, at], dtype=np.float64)
 
+    def _buffers(self, M: int) -> tuple:
+        """The output arrays for ``M`` edges (kept between calls, grown by doubling) and their addresses."""
+        if getattr(self, "_cap_rows", 0) < M:
+            n = max(M, 2 * getattr(self, "_cap_rows", 0), 64)
+            k, S, cap = self.k, self.S, n * self.max_e
+            self._out = (np.empty(n, np.int64), np.empty(n), np.empty((n, k, S)), np.empty(n), np.empty(n, np.int64),
+                         np.empty(n), np.empty(cap, np.int64), np.empty(cap), np.empty((cap, self.n_obs), np.int64),
+                         np.empty((cap, k, S)), np.empty((n, k, S)))
+            self._out_ptrs = [pointer(a) for a in self._out]
+            self._cap_rows = n
+        return self._out, self._out_ptrs
+
     def expand(self, parent: Belief, u: np.ndarray, threshold: float):
         """``(G1 [M], predicted, children)`` for the edges ``(parent row i, u[i])``, or ``None`` when a row's gate
         is uncertain. ``children``: ``(row, prob, outcome, posterior, count, dropped)`` as
-        :class:`torchact.efe.OutcomeBranches` holds them."""
-        gs = self.gates(parent)
-        if gs is None:
+        :class:`torchact.efe.OutcomeBranches` holds them. The arrays are the kernel's buffers, valid until its
+        next call (the search copies them into the tree)."""
+        if self.gates(parent) is None:
             return None
-        gate, gval = gs
-        M, k, S = gate.shape[0], self.k, self.S
-        X = np.ascontiguousarray(np.stack([parent.val[f].numpy() for f in range(1, k + 1)], 1), dtype=np.float64)
+        M = parent.batch
+        return self.expand_stored(parent.val, parent.idx, np.arange(M), u, threshold)
+
+    def expand_stored(self, val: list, idx: list, parents: np.ndarray, u: np.ndarray, threshold: float):
+        """:meth:`expand` for the beliefs at rows ``parents`` of a belief store (a tree's ``belief_val`` /
+        ``belief_idx``: the gate sparse, the members dense), read by the C function itself."""
+        M, k = parents.shape[0], self.k
+        gv, gi = val[0], idx[0]
+        if gi is None or gv.dtype != torch.float64 or any(val[f].dtype != torch.float64 for f in range(1, k + 1)):
+            return None
+        gv, gi = gv.contiguous(), gi.contiguous()
+        mem = [val[f].contiguous() for f in range(1, k + 1)]
+        mem_p = (ctypes.c_void_p * k)(*[m.data_ptr() for m in mem])
+        parents = np.ascontiguousarray(parents, dtype=np.int64)
         u = np.ascontiguousarray(u, dtype=np.int64)
-        cap = M * self.max_e
-        gate_out, gval_out = np.empty(M, np.int64), np.empty(M)
-        Xp, G1 = np.empty((M, k, S)), np.empty(M)
-        count, dropped = np.empty(M, np.int64), np.empty(M)
-        crow, cprob = np.empty(cap, np.int64), np.empty(cap)
-        cout, cX = np.empty((cap, self.n_obs), np.int64), np.empty((cap, k, S))
-        C = self.lib.gk_expand(M, k, S, self.G, self.n_mod, *self.tables,
-                               pointer(gate), pointer(gval), pointer(X), pointer(u),
-                               self.eps, float(threshold), cap, self.max_o, self.max_e,
-                               *[pointer(a) for a in (gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout,
-                                                      cX)], *self.scratch_ptrs)
+        out, ptrs = self._buffers(M)
+        C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, pointer(parents), gv.data_ptr(),
+                               gi.data_ptr(), gv.shape[1], mem_p, pointer(u), self.eps, float(threshold),
+                               out[6].shape[0], self.max_o, self.max_e, *ptrs, *self.scratch_ptrs)
+        if C == -2:
+            return None
         if C < 0:
             raise RuntimeError("the compiled node kernel ran out of its outcome rows (a bug: cap is an upper bound)")
+        gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout, cX, _ = out
         t = torch.from_numpy
-        pred = Belief([t(gval_out[:, None])] + [t(Xp[:, j]) for j in range(k)], [t(gate_out[:, None])] + [None] * k)
+        pred = Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(k)], [t(gate_out[:M, None])] + [None] * k)
         row = crow[:C]
-        cX = cX[:C]
-        post = Belief([t(gval_out[row][:, None])] + [t(cX[:, j]) for j in range(k)],
+        post = Belief([t(gval_out[row][:, None])] + [t(cX[:C, j]) for j in range(k)],
                       [t(gate_out[row][:, None])] + [None] * k)
-        return t(G1), pred, (t(row), t(cprob[:C]), t(cout[:C]), post, t(count), t(dropped))
+        return t(G1[:M]), pred, (t(row), t(cprob[:C]), t(cout[:C]), post, t(count[:M]), t(dropped[:M]))
 
 
 def for_model(model: GenerativeModel) -> Optional[NodeKernel]:

@@ -113,7 +113,7 @@ REUSE_TOL = 1e-9
 
 def _dense_rows(model: GenerativeModel, belief: Belief) -> np.ndarray:
     """``[n, sum S_f]`` the beliefs' dense marginals side by side, rounded for comparison (numpy on views: a
-    sparse factor's entries summed into its states in order, as :meth:`Belief.dense`'s scatter)."""
+    sparse factor's entries summed into its states in entry order, as :meth:`Belief.dense`'s scatter)."""
     cols = []
     for f, (v, i) in enumerate(zip(belief.val, belief.idx)):
         vn = v.numpy()
@@ -121,7 +121,9 @@ def _dense_rows(model: GenerativeModel, belief: Belief) -> np.ndarray:
             cols.append(vn)
             continue
         d = np.zeros((vn.shape[0], model.sizes[f]), dtype=vn.dtype)
-        np.add.at(d, (np.arange(vn.shape[0])[:, None], i.numpy()), vn)
+        r, ix = np.arange(vn.shape[0]), i.numpy()
+        for j in range(vn.shape[1]):  # entry by entry: a row's entries are distinct within one column
+            d[r, ix[:, j]] += vn[:, j]
         cols.append(d)
     return np.round(np.concatenate(cols, 1), MERGE_DECIMALS)
 
@@ -264,13 +266,14 @@ class _Search:
         t, cfg, model = self.tree, self.config, self.model
         M = parents_np.size
         parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
-        pb = t.read_beliefs(parents)
         cdepth = t.depth[parents] + 1
-        fused = self.kernel.expand(pb, acts_np, cfg.outcome_threshold) if self.kernel is not None else None
+        fused = None if self.kernel is None else \
+            self.kernel.expand_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold)
         if fused is not None:  # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5)
             g1, x, branches = fused
             ob = OutcomeBranches(*branches)
         else:
+            pb = t.read_beliefs(parents)
             x = propagate(model, pb, acts)                                   # x' = B(a) b
         if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
             g1 = self.root_g1[acts]
