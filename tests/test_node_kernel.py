@@ -3,6 +3,8 @@
 the prediction, ``G1`` (eq. 8-9) and the outcome branches (rows, outcomes, probabilities, posteriors, counts,
 dropped mass: eq. 5) equal the numpy path's (propagate, ExactEFE, outcome_branches) to 1e-12; the search with
 the kernel decides as the search without it; a model of another shape and a missing compiler fall back."""
+from types import SimpleNamespace
+
 import pytest
 import torch
 
@@ -11,6 +13,7 @@ from torchact import node_kernel as nk
 from torchact.efe import efe, outcome_branches, perceive, propagate
 from torchact.search import search
 from torchact.search_base import SearchConfig
+from torchact.sophisticated import _Search
 
 TOL = 1e-12
 
@@ -61,6 +64,13 @@ def test_kernel_equals_numpy_on_every_belief_of_a_tree(layout, preferences, monk
     for a, b in zip(x.dense(model.sizes), pred.dense(model.sizes)):
         assert float((a - b).abs().max()) <= TOL
     for a, b in zip(ob.posterior.dense(model.sizes), post.dense(model.sizes)):
+        assert float((a - b).abs().max()) <= TOL
+    # the kernel's merge of equal posteriors is the search's (sophisticated._Search.merged)
+    row_m, prob_m, out_m, post_m, count_m = _Search.merged(SimpleNamespace(compare=True, model=model), ob, rows.numel())
+    _, _, (row_k, prob_k, out_k, post_k, count_k, _) = kern.expand(pb, acts.numpy(), 1e-3, merge=True)
+    assert torch.equal(row_m, row_k) and torch.equal(out_m, out_k) and torch.equal(count_m, count_k)
+    assert float((prob_m - prob_k).abs().max()) <= TOL
+    for a, b in zip(post_m.dense(model.sizes), post_k.dense(model.sizes)):
         assert float((a - b).abs().max()) <= TOL
 
 

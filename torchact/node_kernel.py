@@ -36,7 +36,11 @@ import torch
 from .ckernel import load_once, pointer
 from .model import LN_FLOOR_OUTCOME, Belief, GenerativeModel
 
-__all__ = ["NodeKernel", "for_model", "load", "REASON", "SOURCE"]
+__all__ = ["NodeKernel", "for_model", "load", "REASON", "SOURCE", "MERGE_DECIMALS"]
+
+#: decimals to which posteriors are rounded before children of one edge are compared (the C source's 1e12;
+#: :data:`torchact.sophisticated.MERGE_DECIMALS` is this number)
+MERGE_DECIMALS = 12
 
 SOURCE = r"""
 #include <stdint.h>
@@ -113,7 +117,7 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
                   const int64_t *bm_index, const double *bm_prob, int64_t bm_up, int64_t bm_R,
                   const int64_t *parents, const double *gv_store, const int64_t *gi_store, int64_t W,
                   void *const *mem, const int64_t *u,
-                  double eps, double threshold, int64_t cap, int64_t max_o, int64_t max_e,
+                  double eps, double threshold, int64_t cap, int64_t max_o, int64_t max_e, int64_t merge,
                   int64_t *gate_out, double *gval_out, double *Xp, double *G1, int64_t *count, double *dropped,
                   int64_t *crow, double *cprob, int64_t *cout, double *cX, double *X,
                   double *o, double *pm, double *w, int64_t *nz, int64_t *ord, double *P_e, int64_t *code_e)
@@ -219,6 +223,7 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
         int64_t nk = 0;
         for (int64_t e = 0; e < E; e++) if (nz[n_obs + e]) { kept += P_e[e]; nk++; }
         if (C + nk > cap) return -1;
+        int64_t C0 = C;
         double dr = (total - kept) / total;
         dropped[i] = dr > 0 ? dr : 0.0;
         count[i] = nk;
@@ -242,6 +247,30 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
             }
             C++;
         }
+        if (merge && C - C0 > 1) {      /* children with equal posteriors (to 12 decimals) are the first, summed */
+            int64_t kept_n = 1;
+            for (int64_t c = C0 + 1; c < C; c++) {
+                const double *xc = cX + c * k * S;
+                int64_t into = -1;
+                for (int64_t d = C0; d < C0 + kept_n && into < 0; d++) {
+                    const double *xd = cX + d * k * S;
+                    int64_t eq = 1;
+                    for (int64_t e = 0; e < k * S && eq; e++)
+                        eq = rint(xc[e] * 1e12) / 1e12 == rint(xd[e] * 1e12) / 1e12;
+                    if (eq) into = d;
+                }
+                if (into >= 0) { cprob[into] += cprob[c]; continue; }
+                int64_t d = C0 + kept_n++;
+                if (d != c) {
+                    crow[d] = crow[c];
+                    cprob[d] = cprob[c];
+                    memcpy(cout + d * n_obs, cout + c * n_obs, (size_t)n_obs * sizeof(int64_t));
+                    memcpy(cX + d * k * S, xc, (size_t)(k * S) * sizeof(double));
+                }
+            }
+            C = C0 + kept_n;
+            count[i] = kept_n;
+        }
     }
     return C;
 }
@@ -259,7 +288,7 @@ def _setup(lib: ctypes.CDLL) -> None:
     f = lib.gk_expand
     f.restype = _i64
     f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 3 + [_i64]
-                  + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64] + [_ptr] * 18)
+                  + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64, _i64] + [_ptr] * 18)
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -375,17 +404,20 @@ class NodeKernel:
             self._cap_rows = n
         return self._out, self._out_ptrs
 
-    def expand(self, parent: Belief, u: np.ndarray, threshold: float):
+    def expand(self, parent: Belief, u: np.ndarray, threshold: float, merge: bool = False):
         """``(G1 [M], predicted, children)`` for the edges ``(parent row i, u[i])``, or ``None`` when a row's gate
         is uncertain. ``children``: ``(row, prob, outcome, posterior, count, dropped)`` as
         :class:`torchact.efe.OutcomeBranches` holds them. The arrays are the kernel's buffers, valid until its
-        next call (the search copies them into the tree)."""
+        next call (the search copies them into the tree). ``merge``: an edge's children whose posteriors are
+        equal to :data:`MERGE_DECIMALS` decimals are its first such child, their probabilities summed in
+        order (the sophisticated search's ``merge``, done here)."""
         if self.gates(parent) is None:
             return None
         M = parent.batch
-        return self.expand_stored(parent.val, parent.idx, np.arange(M), u, threshold)
+        return self.expand_stored(parent.val, parent.idx, np.arange(M), u, threshold, merge)
 
-    def expand_stored(self, val: list, idx: list, parents: np.ndarray, u: np.ndarray, threshold: float):
+    def expand_stored(self, val: list, idx: list, parents: np.ndarray, u: np.ndarray, threshold: float,
+                      merge: bool = False):
         """:meth:`expand` for the beliefs at rows ``parents`` of a belief store (a tree's ``belief_val`` /
         ``belief_idx``: the gate sparse, the members dense), read by the C function itself."""
         M, k = parents.shape[0], self.k
@@ -400,7 +432,7 @@ class NodeKernel:
         out, ptrs = self._buffers(M)
         C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, pointer(parents), gv.data_ptr(),
                                gi.data_ptr(), gv.shape[1], mem_p, pointer(u), self.eps, float(threshold),
-                               out[6].shape[0], self.max_o, self.max_e, *ptrs, *self.scratch_ptrs)
+                               out[6].shape[0], self.max_o, self.max_e, int(merge), *ptrs, *self.scratch_ptrs)
         if C == -2:
             return None
         if C < 0:

@@ -71,7 +71,7 @@ from .efe import OutcomeBranches, is_terminal, observed_modalities, outcome_bran
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
-from .node_kernel import for_model as node_kernel_for
+from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for
 from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
                           checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
                           walker_ranks)
@@ -105,8 +105,9 @@ def _all_actions_g1(model: GenerativeModel, evaluator: Evaluator, belief: Belief
 #: widest dense belief (sum of the factors' sizes) for which equal posteriors are merged and equal beliefs
 #: shared: the comparison reads every node's dense belief once (RockSample's factorised model: 66 at (7, 8))
 MERGE_WIDTH = 4096
-#: decimals to which beliefs are rounded before they are compared (equal posteriors, shared beliefs)
-MERGE_DECIMALS = 12
+#: decimals to which beliefs are rounded before they are compared (equal posteriors, shared beliefs; the node
+#: kernel's merge rounds as many)
+MERGE_DECIMALS = NODE_KERNEL_DECIMALS
 #: the largest entry-wise difference at which a child of the last tree holds the agent's posterior (reuse)
 REUSE_TOL = 1e-9
 
@@ -268,7 +269,8 @@ class _Search:
         parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
         cdepth = t.depth[parents] + 1
         fused = None if self.kernel is None else \
-            self.kernel.expand_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold)
+            self.kernel.expand_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold,
+                                      merge=self.compare)
         if fused is not None:  # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5)
             g1, x, branches = fused
             ob = OutcomeBranches(*branches)
@@ -285,7 +287,8 @@ class _Search:
         check_outcome_space(model, x, t.memory_limit, self.space_memo)       # before enumerating
         if fused is None:
             ob = outcome_branches(model, x, acts, cfg.outcome_threshold)     # P(o | b, a) and eq. (5)
-        row, prob, outcome, post, count = self.merged(ob, M)
+        row, prob, outcome, post, count = self.merged(ob, M) if fused is None else \
+            (ob.row, ob.prob, ob.outcome, ob.posterior, ob.count)      # the kernel merged (``merge``)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M, post)  # TreeFull (nothing written): the memory budget

@@ -166,10 +166,11 @@ def write_beliefs(belief_val: list, belief_idx: list, nodes, belief: Belief) -> 
             pad = K - belief_val[f].shape[1]
             belief_val[f] = torch.nn.functional.pad(belief_val[f], (0, pad))
             belief_idx[f] = torch.nn.functional.pad(belief_idx[f], (0, pad))
-        if K < belief_val[f].shape[1]:  # clear the padding of a narrower belief
-            belief_val[f][nodes] = 0
-        belief_val[f][nodes, :K] = v
-        belief_idx[f][nodes, :K] = i
+        sv, si = belief_val[f].numpy(), belief_idx[f].numpy()  # copies into the store's views (issue 23)
+        if K < sv.shape[1]:  # clear the padding of a narrower belief
+            sv[rows] = 0
+        sv[rows, :K] = v.numpy()
+        si[rows, :K] = i.numpy()
 
 
 class _BeliefStore:
