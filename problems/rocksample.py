@@ -1405,9 +1405,11 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         # the sophisticated search's leaf: the heuristic (or uniform) rollout on predicted beliefs to the horizon,
         # chosen by measurement at equal time (docs/rocksample.md §8; the paper search reads neither key);
         # K = 64 and the last decision's subtree kept (reuse), measured at equal simulations and timed
-        # interleaved (§8, "fourth pass"; the paper search reads K too)
+        # interleaved (§8, "fourth pass"; the paper search reads K too); the horizon eps = 0.2 (32 steps instead
+        # of 18: the rollouts see the exit and the farther rocks), measured at equal simulations on seeds 100-199
+        # (§8, "sixth pass")
         defaults.update(absorbing="continue", leaf="rollout", rollout="predicted", rollout_depth=None,
-                        anytime="best-first", batch=64, reuse=True)
+                        anytime="best-first", batch=64, reuse=True, epsilon=0.2)
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior,

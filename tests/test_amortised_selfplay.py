@@ -110,7 +110,7 @@ def test_label_noise_closed_form():
 
 def test_selfplay_leaves_pads_sizes(sp_file):
     path, _ = sp_file
-    d = selfplay_leaves(path, max_depth=18, delta=0.95)
+    d = selfplay_leaves(path, max_depth=32, delta=0.95)  # the task defaults: eps = 0.2, delta = 0.95
     assert d.rock.shape[1:] == (4, 8)
     small = (d.glob[:, 4] - 0.3).abs() < 1e-6  # k / 10 of RS(5,3)
     assert bool(small.any()) and bool((d.rock[small][:, 3, 0] == -1).all())

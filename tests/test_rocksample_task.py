@@ -12,6 +12,7 @@ import problems
 from problems.rocksample import (EAST, NORTH, REWARD_VALUES, SAMPLE, Layout, RockSampleEnv, build_factorised,
                                  build_per_rock, build_unfactorised, cell_rewards, efficiency)
 from torchact.efe import efe, efe_terms, propagate
+from torchact.search_base import SearchConfig
 
 torch.set_num_threads(1)
 
@@ -105,6 +106,9 @@ def test_problem_option_and_defaults():
     assert (p.defaults["leaf"], p.defaults["rollout"], p.defaults["rollout_depth"]) == ("rollout", "predicted", None)
     assert p.model.modalities[-1].size == 3 and p.model.modalities[-1].pre_action
     assert problems.make("rocksample", model="factorised").defaults["absorbing"] == "terminal"
+    # the task's horizon: eps = 0.2 (32 steps at delta = 0.95); the paper's preferences keep the paper's 0.4
+    assert p.defaults["epsilon"] == 0.2 and SearchConfig(delta=0.95, epsilon=0.2).max_depth == 32
+    assert problems.make("rocksample", model="factorised").defaults["epsilon"] == 0.4
     with pytest.raises(ValueError, match="preferences"):
         problems.make("rocksample", preferences="reward")
 
