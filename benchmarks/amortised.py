@@ -369,12 +369,122 @@ def cost_main(argv: Sequence[str]) -> int:
     return 0
 
 
+# ==================================================================================================
+# ``tiger``: the learned leaf against the exact values on Tiger's belief lattice (issue 27's diagnosis)
+# ==================================================================================================
+def _tiger_belief(problem, pl: float):
+    return problem.model.belief_from_dense([torch.tensor([[pl, 1.0 - pl]], dtype=torch.float64)])
+
+
+def tiger_values(problem, config, leaf, ns: Sequence[int], accuracy: float = 0.85) -> dict:
+    """``V(b_n, r)`` exact (``train.data.label_value`` ``solve``: the exhaustive recursion's value) and the
+    learned leaf's, at Tiger's lattice beliefs ``b_n`` (``n`` net listens to the left: ``P(left) = a^n /
+    (a^n + (1 - a)^n)``) and every ``r = 1 .. d_max``; ``error[i][r - 1] = net - exact`` (nats)."""
+    from train.data import label_value
+
+    dmax = config.max_depth
+    exact, net = [], []
+    for n in ns:
+        pl = accuracy ** n / (accuracy ** n + (1 - accuracy) ** n)
+        b = _tiger_belief(problem, pl)
+        exact.append([label_value(problem, b, r, config, generator=torch.Generator().manual_seed(0), method="solve")
+                      for r in range(1, dmax + 1)])
+        net.append([float(v) for v in leaf.leaf_value(problem.model, b.select(torch.zeros(dmax, dtype=torch.long)),
+                                                      torch.tensor([dmax - r for r in range(1, dmax + 1)]))])
+    err = [[a - e for a, e in zip(x, y)] for x, y in zip(net, exact)]
+    flat = torch.tensor(err).flatten()
+    return {"n": list(ns), "exact": exact, "net": net, "error": err, "rmse": float(flat.pow(2).mean().sqrt()),
+            "max_abs": float(flat.abs().max())}
+
+
+def tiger_policy(problem, config, evaluator, horizon: int, accuracy: float = 0.85) -> tuple[list, list]:
+    """The greedy root policy ``pi[n + H]`` (ties split) and ``q`` of a seeded search from every lattice
+    belief ``n = -H .. H``: the agent replans from its belief at every step, so this is its whole policy."""
+    from torchact.search import search
+
+    pi, qs = [], []
+    for n in range(-horizon, horizon + 1):
+        pl = accuracy ** n / (accuracy ** n + (1 - accuracy) ** n)
+        r = search(problem.model, _tiger_belief(problem, pl), config=config, generator=torch.Generator().manual_seed(0),
+                   prior=problem.prior, evaluator=evaluator)
+        q = r.q.to(torch.float64)
+        best = (q <= torch.nan_to_num(q, nan=math.inf).min() + 1e-12)
+        pi.append((best.to(torch.float64) / best.sum()).tolist())
+        qs.append([None if math.isnan(x) else x for x in q.tolist()])
+    return pi, qs
+
+
+def tiger_main(argv: Sequence[str]) -> int:
+    """``python -m benchmarks.amortised tiger --checkpoint CKPT --sims 10,30,100 [--epsilon 0.7351]``: a learned
+    Tiger leaf against the exact values, free of episode noise (issue 27). (1) ``V(b, r)`` of the network and of
+    the exact recursion at the lattice beliefs ``n = -N .. N`` and every ``r``; (2) for every budget, the greedy
+    root action at every lattice belief of the exact-leaf search (the search's own leaf rule) and of the
+    learned-leaf search, and the expected discounted return of each policy over ``--horizon`` steps from the
+    uniform belief (``benchmarks.tiger_policy_value.policy_value``: backward induction, no sampling)."""
+    import numpy as np
+
+    from benchmarks.tiger import DEFAULT_FILE
+    from benchmarks.tiger_policy_value import policy_value
+    from torchact.amortised import load_leaf_checkpoint
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.amortised tiger", description=tiger_main.__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--sims", dest="budget_sims", default="10,30,100", help="simulations per decision, comma-separated")
+    p.add_argument("--horizon", type=int, default=20, help="episode steps of the policy value (default 20)")
+    p.add_argument("--lattice", type=int, default=6, help="the value table's beliefs n = -N .. N (default 6)")
+    p.add_argument("--out", default=None, help="JSON record")
+    p.add_argument("--overwrite", action="store_true")
+    add_search_flags(p, ("epsilon", "greedy"))
+    args = p.parse_args(argv)
+    check_output_flags({"--out": args.out}, overwrite=args.overwrite, error=p.error)
+    torch.set_num_threads(1)
+    try:
+        budgets = [int(x) for x in args.budget_sims.split(",") if x]
+        if not budgets or min(budgets) < 1:
+            raise ValueError(f"--sims needs positive integers, got {args.budget_sims!r}")
+        problem = problem_registry.make("pomdp")
+        if problem.model.num_actions != 3 or list(problem.model.sizes) != [2]:
+            raise ValueError("the tiger diagnosis needs the Tiger model (2 states, 3 actions)")
+        cfg = dataclasses.replace(search_options(args), search="sophisticated", greedy=True).resolve(
+            {**problem.defaults, "seconds": None})
+        leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
+    except (ValueError, TypeError) as e:
+        p.error(str(e))
+    ns = list(range(-args.lattice, args.lattice + 1))
+    values = tiger_values(problem, cfg, leaf, ns)
+    print(f"net - exact V(b_n, r), nats (rows n = {ns[0]}..{ns[-1]}, columns r = 1..{cfg.max_depth}); "
+          f"RMSE {values['rmse']:.2f}, max {values['max_abs']:.2f}")
+    for n, row in zip(ns, values["error"]):
+        print(f"  n={n:+3d} " + " ".join(f"{e:+7.2f}" for e in row))
+    H = args.horizon
+    arms = []
+    for b in budgets:
+        c = dataclasses.replace(cfg, simulations=b)
+        for arm, ev in (("exact", ExactEFE()), ("amortised", leaf)):
+            pi, qs = tiger_policy(problem, c, ev, H)
+            value = policy_value(np.array(pi), H, DEFAULT_FILE)
+            acts = "".join(next((c for c, x in zip("L<>", row) if x == 1), "?")
+                           for row in pi[H - args.lattice:H + args.lattice + 1])
+            arms.append({"simulations": b, "arm": arm, "leaf_rule": "learned" if arm == "amortised" else c.leaf,
+                         "policy_value": value, "actions": acts, "policy": pi, "q": qs})
+            print(f"{b:6d} simulations {arm:9s}: expected return over {H} steps {value:7.3f}; greedy action at "
+                  f"n = {ns[0]}..{ns[-1]}: {acts}  (L listen, < open-left, > open-right, ? a tie)")
+    rec = {"checkpoint": args.checkpoint, "training": leaf.meta.get("training"), "data": leaf.meta.get("data"),
+           "config": dataclasses.asdict(cfg), "horizon": H, "values": values, "arms": arms}
+    if args.out:
+        with output_file(args.out, overwrite=args.overwrite) as f:
+            f.write(json.dumps(rec, indent=1, default=str) + "\n")
+    return 0
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["leaf"]:
         return leaf_main(argv[1:])
     if argv[:1] == ["cost"]:
         return cost_main(argv[1:])
+    if argv[:1] == ["tiger"]:
+        return tiger_main(argv[1:])
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--problem", default="tmaze")
     known, _ = pre.parse_known_args(argv)

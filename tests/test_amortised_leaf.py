@@ -1,16 +1,22 @@
-"""The learned leaf value of the sophisticated search (issue 17): targets, fit, behaviour, refusals, batching."""
+"""The learned leaf value of the sophisticated search (issue 17): targets, fit, behaviour, refusals, batching;
+issue 27's Tiger diagnosis (at the end)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
+import numpy as np
 import pytest
 import torch
 
 import problems
+import train.data as train_data
+from benchmarks.amortised import main as bench_main, tiger_policy, tiger_values
+from benchmarks.tiger_policy_value import policy_value
 from torchact import ActPlanner, SearchConfig, run_episode
 from torchact.amortised import (AmortisedLeaf, CheckpointError, RockFeatures, leaf_features_for, leaf_net_for,
                                 load_leaf_checkpoint, save_leaf_checkpoint)
-from torchact.evaluators import make_evaluator
+from torchact.evaluators import ExactEFE, make_evaluator
 from torchact.run import main as run_main
 from torchact.search import search
 from torchact.sophisticated import exhaustive_q, horizon_weights
@@ -191,17 +197,122 @@ def test_rocksample_random_layouts_network_serves_unseen_layouts_and_refuses_oth
 def test_leaf_benchmark_budget_flags_reach_the_search(tm_ckpt, tmp_path):
     """--sims / --seconds are the benchmark's budget lists, not the search flags' dests (issue 27: both were
     read as the search's own simulations / seconds, and the benchmark failed)."""
-    import json as _json
-
-    from benchmarks.amortised import main as bench_main
-
     path, _ = tm_ckpt
     out = tmp_path / "b.jsonl"
     common = ["leaf", "--problem", "tmaze", "--checkpoint", str(path), "--epsilon", "0.6561", "--greedy",
               "--episodes", "1", "--quiet", "--jsonl", str(out)]
     assert bench_main(common + ["--sims", "4"]) == 0
-    rows = [_json.loads(x) for x in out.read_text().splitlines()]
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
     assert {r["arm"] for r in rows} == {"exact", "amortised"}
     assert all(r["budget"] == 4 and r["simulations"] == 4 * r["steps"] for r in rows)
     assert bench_main(common + ["--seconds", "0.05"]) == 0
-    assert {_json.loads(x)["budget_kind"] for x in out.read_text().splitlines()} == {"simulations", "seconds"}
+    assert {json.loads(x)["budget_kind"] for x in out.read_text().splitlines()} == {"simulations", "seconds"}
+
+
+# --------------------------------------------------------------------------------------------------
+# Issue 27's Tiger diagnosis: exact ``solve`` labels, labels at every remaining horizon, and the noise-free
+# diagnosis of a learned Tiger leaf (its values on the belief lattice, its policy and that policy's value)
+# --------------------------------------------------------------------------------------------------
+#: Tiger (examples/tiger.pomdp, delta 0.95) at d_max 3 (epsilon 0.95^3): the exhaustive recursion is cheap
+TIGER_CFG = SearchConfig(search="sophisticated", simulations=100, delta=0.95, epsilon=0.95 ** 3, greedy=True)
+
+
+@pytest.fixture(scope="module")
+def tiger():
+    return problems.make("pomdp")
+
+
+def _belief(problem, pl: float):
+    return problem.model.belief_from_dense([torch.tensor([[pl, 1 - pl]], dtype=torch.float64)])
+
+
+def test_solve_labels_equal_the_exhaustive_recursion(tiger):
+    """The zero-leaf deepening search run until solved backs up the exhaustive recursion's value."""
+    assert TIGER_CFG.max_depth == 3
+    gen = torch.Generator().manual_seed(0)
+    for pl in (0.5, 0.85, 0.97, 0.15, 0.3):
+        b = _belief(tiger, pl)
+        for r in (1, 2, 3):
+            ex = label_value(tiger, b, r, TIGER_CFG, generator=gen, method="exhaustive")
+            assert label_value(tiger, b, r, TIGER_CFG, generator=gen, method="solve") == pytest.approx(ex, abs=1e-9)
+    # the value grows with the remaining horizon (every step costs at least the cheapest listen)
+    vs = [label_value(tiger, _belief(tiger, 0.5), r, TIGER_CFG, generator=gen, method="solve") for r in (1, 2, 3)]
+    assert vs[0] < vs[1] < vs[2]
+
+
+def test_solve_labels_refuse_an_unsolved_root(tiger, monkeypatch):
+    monkeypatch.setattr(train_data, "SOLVE_SIMULATIONS", 2)
+    with pytest.raises(ValueError, match="did not solve the root"):
+        label_value(tiger, _belief(tiger, 0.5), 3, TIGER_CFG, generator=torch.Generator(), method="solve")
+    with pytest.raises(ValueError, match="label method"):
+        label_value(tiger, _belief(tiger, 0.5), 3, TIGER_CFG, generator=torch.Generator(), method="bogus")
+
+
+def test_every_depth_labels_each_belief_at_every_remaining_horizon(tiger):
+    data = generate_leaves(lambda ep: tiger, TIGER_CFG, TIGER_CFG, episodes=1, seed=1000, per_decision=1,
+                           max_steps=3, method="solve", every_depth=True, progress=False)
+    dmax = TIGER_CFG.max_depth
+    assert len(data) % dmax == 0 and len(data) > 0
+    # the rows come in blocks of d_max per drawn belief (r = 1 .. d_max), each the solved value at that r
+    belief = data.glob[:, :2].to(torch.float64)
+    assert sorted(data.remaining[:dmax].tolist()) == [1, 2, 3]
+    for j in range(len(data)):
+        pl = float(belief[j, 0])
+        v = label_value(tiger, _belief(tiger, pl), int(data.remaining[j]), TIGER_CFG, generator=torch.Generator(),
+                        method="solve")
+        assert float(data.V[j]) == pytest.approx(v, abs=1e-4)   # the features store the belief as float32
+
+
+class _ExactLeaf:
+    """A leaf whose value is the exact recursion's (the reference a learned leaf is measured against)."""
+
+    name = "exact-leaf"
+
+    def __init__(self, problem, config):
+        self.problem, self.config, self.efe = problem, config, ExactEFE()
+
+    def __call__(self, *args):
+        return self.efe(*args)
+
+    def leaf_value(self, model, belief, depth):
+        d = belief.dense(model.sizes)[0]
+        dmax = self.config.max_depth
+        return torch.tensor([0.0 if dmax - int(depth[i]) == 0 else
+                             label_value(self.problem, _belief(self.problem, float(d[i, 0])), dmax - int(depth[i]),
+                                         self.config, generator=torch.Generator(), method="solve")
+                             for i in range(depth.numel())], dtype=torch.float64)
+
+
+def test_tiger_values_and_policy_of_an_exact_leaf(tiger):
+    """With the exact leaf the value table's error is 0 at every (n, r) (so its r <-> depth bookkeeping is right),
+    and the greedy policy listens at the uniform belief, opens the far door once it is sure, and is worth the
+    same as the exact-leaf search's."""
+    leaf = _ExactLeaf(tiger, TIGER_CFG)
+    v = tiger_values(tiger, TIGER_CFG, leaf, [-2, 0, 3])
+    assert v["max_abs"] < 1e-9 and len(v["exact"]) == 3 and len(v["exact"][0]) == TIGER_CFG.max_depth
+    cfg = dataclasses.replace(TIGER_CFG, simulations=6)
+    pi, q = tiger_policy(tiger, cfg, leaf, horizon=4)
+    assert pi[4] == [1.0, 0.0, 0.0]                    # n = 0: listen
+    assert pi[0][1] == 1.0 and pi[8][2] == 1.0          # n = -4 (tiger right): open left; n = +4: open right
+    pi_exact, _ = tiger_policy(tiger, dataclasses.replace(TIGER_CFG, simulations=1000), ExactEFE(), horizon=4)
+    assert policy_value(np.array(pi), 4) == pytest.approx(policy_value(np.array(pi_exact), 4), abs=1e-12)
+
+
+def test_tiger_cli_trains_and_diagnoses(tmp_path, capsys):
+    ckpt = tmp_path / "t.pt"
+    assert train_main(["--problem", "pomdp", "--target", "leaf", "--labels", "solve", "--every-depth",
+                       "--epsilon", str(0.95 ** 3), "--episodes", "2", "--max-steps", "3", "--per-decision", "1",
+                       "--split", "belief", "--epochs", "3", "--hidden", "8", "--out", str(ckpt), "--quiet"]) == 0
+    meta = json.loads((tmp_path / "t.pt.json").read_text())
+    assert meta["data"]["labels"] == "solve" and meta["data"]["every_depth"] is True
+    assert meta["data"]["label_simulations"] is None
+    out = tmp_path / "d.json"
+    assert bench_main(["tiger", "--checkpoint", str(ckpt), "--epsilon", str(0.95 ** 3), "--sims", "5",
+                       "--horizon", "4", "--lattice", "2", "--out", str(out)]) == 0
+    rec = json.loads(out.read_text())
+    assert [a["arm"] for a in rec["arms"]] == ["exact", "amortised"]
+    assert len(rec["values"]["error"]) == 5 and all(len(a["policy"]) == 9 for a in rec["arms"])
+    with pytest.raises(SystemExit) as e:
+        bench_main(["tiger", "--checkpoint", str(ckpt), "--epsilon", str(0.95 ** 3), "--sims", "0"])
+    assert e.value.code == 2
+    assert "error: --sims needs positive integers" in capsys.readouterr().err

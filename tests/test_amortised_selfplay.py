@@ -190,3 +190,52 @@ def test_residual_leaf_is_the_rollout_plus_the_net(sp_file, tmp_path):
     assert b.val[0][0].argmax().item() == p.params["layout_cells"]["start"][1] * 5 + p.params["layout_cells"]["start"][0]
     with pytest.raises(CheckpointError, match="rollout"):
         load_leaf_checkpoint(out, p, config=dataclasses.replace(cfg, rollout="sampled"))
+
+
+def test_siblings_rows_share_a_set_per_decision_and_match_the_tree(tmp_path):
+    """--siblings labels the root's children (depth 1) of each search; selfplay_leaves gives the rows one step
+    below the root of one decision one sibling set, and none to the others."""
+    path = tmp_path / "sib.jsonl"
+    assert selfplay_main(["--out", str(path), "--episodes", "2", "--sizes", "5x3", "--sims", "120", "--seed", "71",
+                          "--max-steps", "3", "--twin-every", "0", "--per-decision", "1", "--min-visits", "2",
+                          "--siblings", "--quiet"]) == 0
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    dmax = rows[0]["dmax"]
+    assert any(r["kind"] == "child" for r in rows)
+    assert all(r["r"] == dmax - 1 for r in rows if r["kind"] == "child")
+    # every decision labels several children of its root (two nodes may hold equal beliefs: not compared)
+    assert all(sum(r["t"] == t and r["r"] == dmax - 1 for r in rows) >= 2 for t in {r["t"] for r in rows})
+    d = selfplay_leaves(path, max_depth=dmax, delta=0.95)
+    depth1 = d.remaining == dmax - 1
+    assert bool((d.sib[~depth1] == -1).all()) and bool((d.sib[depth1] >= 0).all())
+    key = torch.tensor([r["seed"] * 1000 + r["t"] for r in rows])
+    for s in torch.unique(d.sib[depth1]).tolist():   # a set is one decision of one episode
+        assert torch.unique(key[d.sib == s]).numel() == 1
+    # the pair loss trains on them, and the summary reports the held-out sibling-difference error
+    out = tmp_path / "pw.pt"
+    base = ["--problem", "rocksample", "--n", "5", "--k", "3", "--layout", "random", "--heuristic", "--preferences", "task", "--target",
+            "leaf", "--selfplay", str(path), "--epochs", "2", "--hidden", "8", "--holdout", "0.5", "--out", str(out),
+            "--logdir", str(tmp_path / "tb"), "--quiet"]
+    assert train_main(base + ["--pair-weight", "1"]) == 0
+    meta = json.loads((tmp_path / "pw.pt.json").read_text())
+    assert meta["data"]["pair_weight"] == 1.0 and meta["training"]["heldout_sibling_sets"] >= 1
+    assert meta["training"]["heldout_sibling_rmse_nats"] >= 0
+    with pytest.raises(SystemExit):   # no sibling sets among root rows alone: one clear error line
+        train_main(base + ["--pair-weight", "1", "--kinds", "root", "--overwrite"])
+
+
+def test_sibling_errors_closed_form_and_pair_loss_trains():
+    """The sibling metrics are the errors centred within sets: a constant offset per set costs nothing."""
+    from train.amortised import sibling_errors
+    from train.data import LeafData
+
+    V = torch.tensor([1.0, 3.0, 10.0, 14.0, 5.0], dtype=torch.float64)
+    sib = torch.tensor([0, 0, 1, 1, -1])
+    d = LeafData(torch.zeros(5, 2), None, torch.ones(5, dtype=torch.long), V, V.float(), torch.zeros(5), None, sib)
+    err = torch.tensor([5.0, 5.0, -2.0, -2.0, 9.0], dtype=torch.float64)   # an offset per set
+    s = sibling_errors(d, err)
+    assert s["heldout_sibling_sets"] == 2 and s["heldout_sibling_rows"] == 4
+    assert s["heldout_sibling_rmse_nats"] == pytest.approx(0.0, abs=1e-12)
+    assert s["heldout_sibling_label_sd_nats"] == pytest.approx(math.sqrt((1 + 1 + 4 + 4) / 4), abs=1e-12)
+    err2 = torch.tensor([1.0, -1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    assert sibling_errors(d, err2)["heldout_sibling_rmse_nats"] == pytest.approx(math.sqrt(2 / 4), abs=1e-12)

@@ -121,16 +121,56 @@ def fit(data: NodeData, *, target: str = "subtree", hidden: Sequence[int] = (128
     return net, hist
 
 
+def _sibling_sets(sib: torch.Tensor) -> list[torch.Tensor]:
+    """Row indices of every sibling set with at least two rows."""
+    ids, inv, cnt = torch.unique(sib, return_inverse=True, return_counts=True)
+    order = torch.argsort(inv, stable=True)
+    out = list(torch.split(order, cnt.tolist()))
+    return [rows for i, rows in zip(ids.tolist(), out) if i >= 0 and rows.numel() >= 2]
+
+
+def _centred(x: torch.Tensor, sib: torch.Tensor) -> torch.Tensor:
+    """``x`` minus the mean of its sibling set (sets given by ``sib``)."""
+    _, inv, cnt = torch.unique(sib, return_inverse=True, return_counts=True)
+    mean = torch.zeros(cnt.numel(), dtype=x.dtype).index_add(0, inv, x) / cnt.to(x.dtype)
+    return x - mean[inv]
+
+
+def sibling_errors(data, err: torch.Tensor) -> dict:
+    """How well a leaf ranks siblings (issue 27), in nats of ``V``, over ``data``'s sibling sets of two or more
+    rows: the RMSE of ``err`` (prediction minus label) centred within each set (``sibling_rmse``), the sd of the
+    labels centred the same way (``sibling_label_sd``: the error of a leaf that calls all siblings equal) and, for
+    the residual form, the rollout leaf's centred error; ``{}`` without sets."""
+    if data.sib is None:
+        return {}
+    sets = _sibling_sets(data.sib)
+    if not sets:
+        return {}
+    rows = torch.cat(sets)
+    sib = data.sib[rows]
+    out = {"heldout_sibling_sets": len(sets), "heldout_sibling_rows": int(rows.numel()),
+           "heldout_sibling_rmse_nats": float(_centred(err[rows], sib).pow(2).mean().sqrt()),
+           "heldout_sibling_label_sd_nats": float(_centred(data.V[rows], sib).pow(2).mean().sqrt())}
+    if data.base is not None:
+        out["heldout_sibling_rollout_rmse_nats"] = float(_centred(data.base[rows] - data.V[rows], sib).pow(2).mean().sqrt())
+    return out
+
+
 def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: float = 3e-3, batch_size: int = 128,
              weight_decay: float = 1e-5, holdout: float = 0.2, seed: int = 0, progress: bool = False,
-             writer=None, resume: Optional[dict] = None, resume_out: Optional[dict] = None) -> dict:
+             writer=None, resume: Optional[dict] = None, resume_out: Optional[dict] = None,
+             pair_weight: float = 0.0, pair_sets: int = 32) -> dict:
     """Fit a :class:`torchact.amortised.LeafNet` to ``data.y`` (``V / h(r)``), MSE on standardised targets,
     held-out split by ``data.group``; keeps the weights of the best held-out epoch. Returns the summary, with
     the held-out error in nats of ``V`` next to the spread of the held-out targets (their sd, and the RMSE of
     predicting each ``r``'s training mean). ``resume_out`` (a dict) receives what continuing needs (the last
     epoch's weights, the optimizer's state, the epochs done, the best so far); ``resume``: such a record (training
     goes on for ``epochs`` more; the split and the standardisation are the same, being seeded by ``seed``).
-    ``writer``: a TensorBoard ``SummaryWriter`` (``leaf/train_loss``, ``leaf/heldout_rmse_nats`` per epoch)."""
+    ``writer``: a TensorBoard ``SummaryWriter`` (``leaf/train_loss``, ``leaf/heldout_rmse_nats`` per epoch).
+    ``pair_weight`` (issue 27; rows with sibling sets, ``data.sib``): every step adds ``pair_weight`` times the
+    mean square of the errors *centred within their sibling set* (``pair_sets`` random training sets a step), a
+    loss on the differences between siblings, which is what a leaf is used for (ranking them); the summary
+    reports the held-out sibling-difference error whenever the data have sets."""
     g = torch.Generator().manual_seed(seed)
     groups = torch.unique(data.group)
     if groups.numel() < 2:
@@ -156,6 +196,16 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
         with torch.no_grad():
             return pred(d).double() * h[dmax - d.remaining] + (0 if d.base is None else d.base) - d.V
 
+    sets = [] if tr.sib is None else _sibling_sets(tr.sib)
+    if pair_weight > 0 and not sets:
+        raise ValueError("pair_weight needs rows with sibling sets (self-play rows with r = d_max - 1)")
+
+    def pair_loss() -> torch.Tensor:
+        pick = torch.randperm(len(sets), generator=g)[:pair_sets]
+        rows = torch.cat([sets[int(i)] for i in pick])
+        b = tr.subset(rows)
+        return _centred(((pred(b) - b.y) / net.y_std), b.sib).pow(2).mean()
+
     best, best_state, best_epoch, curve = math.inf, None, -1, []
     if resume is not None:
         best, best_epoch, curve = float(resume["best_rmse"]), int(resume["best_epoch"]), list(resume["curve"])
@@ -167,6 +217,8 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
         for i in range(0, len(tr), batch_size):
             b = tr.subset(order[i: i + batch_size])
             loss = (((pred(b) - b.y) / net.y_std) ** 2).mean()
+            if pair_weight > 0:
+                loss = loss + pair_weight * pair_loss()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -194,6 +246,7 @@ def fit_leaf(data, net, *, h: torch.Tensor, dmax: int, epochs: int = 300, lr: fl
     extra = {}
     if te.base is not None:  # the residual form: how well the rollout leaf alone predicts the labels
         extra["heldout_rollout_rmse_nats"] = float((te.base - te.V).pow(2).mean().sqrt())
+    extra.update(sibling_errors(te, e))
     return {**extra,"examples": len(data), "n_train": len(tr), "n_heldout": len(te), "groups": int(groups.numel()),
             "heldout_groups": n_out, "heldout_group_ids": sorted(int(x) for x in perm[:n_out]), "heldout_rmse_nats": float(e.pow(2).mean().sqrt()),
             "heldout_mae_nats": float(e.abs().mean()), "heldout_max_abs_nats": float(e.abs().max()),
@@ -227,15 +280,20 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
                    help="subtree: the node's path-integrated value; hybrid: exact G / horizon + the learned rest; "
                         "leaf: the sophisticated search's leaf value V (see --labels)")
     lf = p.add_argument_group("--target leaf (the sophisticated search's leaf value, issue 17)")
-    lf.add_argument("--labels", choices=("search", "exhaustive"), default="search",
-                    help="label each leaf by a deep sophisticated search from it (--label-sims) or by the "
-                         "exhaustive recursion (tractable on the T-maze and Tiger)")
+    lf.add_argument("--labels", choices=("search", "exhaustive", "solve"), default="search",
+                    help="label each leaf by a deep sophisticated search from it (--label-sims), by the "
+                         "exhaustive recursion (tractable on the T-maze and Tiger), or by the same recursion's "
+                         "value from the zero-leaf deepening search run until solved (solve: exact, and fast "
+                         "where beliefs recur, e.g. Tiger)")
     lf.add_argument("--label-sims", type=int, default=2000, help="simulations of a label search (default 2000)")
     lf.add_argument("--per-decision", type=int, default=2, help="leaves labelled per decision (default 2)")
     lf.add_argument("--mix", type=int, default=0,
                     help="per labelled leaf, this many convex mixtures (weight U(0,1)) of it with an earlier leaf "
                          "belief, labelled the same way: coverage between the few beliefs a T-maze meets "
                          "(dense beliefs only; default 0)")
+    lf.add_argument("--every-depth", action="store_true",
+                    help="label every drawn leaf belief at every remaining horizon r = 1..d_max, not only at its "
+                         "own (coverage of (belief, r) pairs; issue 27's Tiger diagnosis)")
     lf.add_argument("--split", choices=("episode", "belief"), default="episode",
                     help="held-out unit: episodes (layouts), or distinct beliefs")
     lf.add_argument("--random-layouts", action="store_true",
@@ -243,7 +301,12 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     sp = p.add_argument_group("--target leaf --selfplay (issue 27: the search's own values, python -m train.selfplay)")
     sp.add_argument("--selfplay", default=None, metavar="JSONL",
                     help="train on self-play labels (size-free RockSample features) instead of generating data")
-    sp.add_argument("--kinds", default="root,node", help="which self-play rows: root, node or both (default both)")
+    sp.add_argument("--kinds", default="root,node,child",
+                    help="which self-play rows: root, node, child (train.selfplay --siblings), comma-separated "
+                         "(default all)")
+    sp.add_argument("--pair-weight", type=float, default=0.0,
+                    help="weight of the loss on sibling differences (errors centred within the root's children "
+                         "of one search; issue 27; default 0)")
     sp.add_argument("--min-visits", type=float, default=0.0, help="self-play rows with at least this many visits")
     sp.add_argument("--residual", action="store_true",
                     help="learn the correction to the rollout leaf (V = rollout + learned), not V itself")
@@ -411,8 +474,9 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
         gen_seconds = 0.0
     else:
         data = generate_leaves(make_problem, config, label_cfg, episodes=args.episodes, seed=args.seed,
-                               per_decision=args.per_decision, mix=args.mix, exhaustive=args.labels == "exhaustive",
-                               explore=args.explore, max_steps=args.max_steps, split=args.split, progress=show)
+                               per_decision=args.per_decision, mix=args.mix, method=args.labels,
+                               every_depth=args.every_depth, explore=args.explore, max_steps=args.max_steps,
+                               split=args.split, progress=show)
         gen_seconds = time.perf_counter() - t0
         if args.data:
             Path(args.data).parent.mkdir(parents=True, exist_ok=True)
@@ -426,8 +490,8 @@ def _main_leaf(parser, args, problem, popts: dict, hidden: tuple, show: bool) ->
                        weight_decay=args.weight_decay, holdout=args.holdout, seed=args.train_seed, progress=show)
     summary.update(data_seconds=gen_seconds, train_seconds=time.perf_counter() - t1)
     data_desc = {"episodes": args.episodes, "seed": args.seed, "acting_simulations": config.simulations,
-                 "labels": args.labels, "label_simulations": None if args.labels == "exhaustive" else args.label_sims,
-                 "per_decision": args.per_decision, "mix": args.mix, "explore": args.explore, "split": args.split,
+                 "labels": args.labels, "label_simulations": args.label_sims if args.labels == "search" else None,
+                 "per_decision": args.per_decision, "mix": args.mix, "every_depth": args.every_depth, "explore": args.explore, "split": args.split,
                  "layout_seeds": ([args.seed, args.seed + args.episodes - 1] if args.random_layouts else None)}
     _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=make_problem(0), config=config,
              layout_free=args.random_layouts, extra={"data": data_desc, "training": summary})
@@ -450,8 +514,10 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     if args.problem != "rocksample":
         parser.error("--selfplay is for --problem rocksample (train.selfplay's labels)")
     kinds = tuple(x for x in args.kinds.split(",") if x)
-    if not kinds or set(kinds) - {"root", "node"}:
-        parser.error(f"--kinds {args.kinds!r}: give root, node or root,node")
+    if not kinds or set(kinds) - {"root", "node", "child"}:
+        parser.error(f"--kinds {args.kinds!r}: give some of root, node, child (comma-separated)")
+    if args.pair_weight < 0:
+        parser.error(f"--pair-weight must be >= 0, got {args.pair_weight}")
     config = search_config(problem, args, search="sophisticated")
     try:
         data = selfplay_leaves(args.selfplay, max_depth=config.max_depth, delta=config.delta, kinds=kinds,
@@ -482,14 +548,19 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     writer = SummaryWriter(logdir)
     state: dict = {}
     t1 = time.perf_counter()
-    summary = fit_leaf(data, net, h=torch.from_numpy(horizon_weights(config.delta, config.max_depth)),
-                       dmax=config.max_depth, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
-                       weight_decay=args.weight_decay, holdout=args.holdout, seed=args.train_seed, progress=show,
-                       writer=writer, resume=resume, resume_out=state)
-    writer.close()
+    try:
+        summary = fit_leaf(data, net, h=torch.from_numpy(horizon_weights(config.delta, config.max_depth)),
+                           dmax=config.max_depth, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
+                           weight_decay=args.weight_decay, holdout=args.holdout, seed=args.train_seed, progress=show,
+                           writer=writer, resume=resume, resume_out=state, pair_weight=args.pair_weight)
+    except ValueError as e:
+        parser.error(f"--selfplay {args.selfplay!r}: {e}")
+    finally:
+        writer.close()
     summary.update(train_seconds=time.perf_counter() - t1, logdir=logdir, resumed_from=args.resume)
     seeds = sorted({int(x) for x in data.group.tolist()})
     data_desc = {"selfplay": args.selfplay, "kinds": list(kinds), "min_visits": args.min_visits, "residual": args.residual,
+                 "pair_weight": args.pair_weight,
                  "episodes": len(seeds), "layout_seeds": [seeds[0], seeds[-1]], "labels": "selfplay"}
     _written(parser, args.out, save_leaf_checkpoint, args.out, net, feats, problem=problem, config=config,
              layout_free=True, extra={"data": data_desc, "training": summary,

@@ -194,7 +194,8 @@ class LeafData:
 
     ``glob [N, G]`` / ``rock [N, k, 5]`` (RockSample) are the features (:mod:`torchact.amortised`),
     ``remaining [N]`` the steps to the horizon, ``V [N]`` the label, ``y = V / h(r)`` the per-step target,
-    ``group [N]`` the unit of the held-out split (an episode, or a distinct belief).
+    ``group [N]`` the unit of the held-out split (an episode, or a distinct belief); ``sib [N]`` (self-play
+    rows, issue 27) the sibling set of a row (the children of one root, labelled by one search), -1 for none.
     """
 
     glob: torch.Tensor
@@ -205,16 +206,18 @@ class LeafData:
     group: torch.Tensor
     #: the residual form (issue 27): the rollout leaf's value of each row, ``y = (V - base) / h(r)``
     base: Optional[torch.Tensor] = None
+    sib: Optional[torch.Tensor] = None
 
     def __len__(self) -> int:
         return int(self.V.numel())
 
     def subset(self, rows: torch.Tensor) -> "LeafData":
-        return LeafData(self.glob[rows], None if self.rock is None else self.rock[rows], self.remaining[rows],
-                        self.V[rows], self.y[rows], self.group[rows], None if self.base is None else self.base[rows])
+        pick = lambda x: None if x is None else x[rows]  # noqa: E731
+        return LeafData(self.glob[rows], pick(self.rock), self.remaining[rows], self.V[rows], self.y[rows],
+                        self.group[rows], pick(self.base), pick(self.sib))
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("glob", "rock", "remaining", "V", "y", "group", "base")}
+        return {k: getattr(self, k) for k in ("glob", "rock", "remaining", "V", "y", "group", "base", "sib")}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LeafData":
@@ -226,41 +229,64 @@ class LeafData:
             raise ValueError("no leaf examples were collected (every leaf was terminal?)")
         rock = None if parts[0].rock is None else torch.cat([p.rock for p in parts])
         base = None if parts[0].base is None else torch.cat([p.base for p in parts])
+        sib = None if parts[0].sib is None else torch.cat([p.sib for p in parts])
         return LeafData(torch.cat([p.glob for p in parts]), rock, torch.cat([p.remaining for p in parts]),
                         torch.cat([p.V for p in parts]), torch.cat([p.y for p in parts]),
-                        torch.cat([p.group for p in parts]), base)
+                        torch.cat([p.group for p in parts]), base, sib)
 
 
-def label_value(problem, belief, remaining: int, config: SearchConfig, *, exhaustive: bool,
-                generator: torch.Generator) -> float:
-    """``V`` of ``belief`` with ``remaining`` steps to go: the exhaustive recursion
-    (:func:`torchact.sophisticated.exhaustive_q`) or the backed-up root ``V`` of a sophisticated search of
-    ``config.simulations`` from it, both with ``d_max = remaining`` (and the same delta, value rule, ...)."""
+#: label methods of :func:`label_value`
+LABELS = ("search", "exhaustive", "solve")
+#: the simulation cap of a ``solve`` label (the search stops as soon as its root is solved)
+SOLVE_SIMULATIONS = 200_000
+
+
+def label_value(problem, belief, remaining: int, config: SearchConfig, *, exhaustive: bool = False,
+                generator: torch.Generator, method: Optional[str] = None) -> float:
+    """``V`` of ``belief`` with ``remaining`` steps to go, with ``d_max = remaining`` (and the same delta, value
+    rule, ...): ``method="exhaustive"`` (or ``exhaustive=True``) the exhaustive recursion
+    (:func:`torchact.sophisticated.exhaustive_q`); ``"search"`` the backed-up root ``V`` of a sophisticated
+    search of ``config.simulations``; ``"solve"`` the same recursion's value from the sophisticated search
+    with the ``zero`` leaf under deepening (its depth-``r`` tree is the exact ``r``-step problem, equal beliefs
+    shared), run until its root is solved (at most :data:`SOLVE_SIMULATIONS`; refused if it is not): the
+    exhaustive value at a fraction of its cost where beliefs recur (Tiger at ``r = 6``: 33 edges, 0.02 s
+    against 40 s; equal to ``exhaustive`` to 1e-9, tested)."""
     from torchact.search import search
     from torchact.sophisticated import exhaustive_q
 
+    method = method or ("exhaustive" if exhaustive else "search")
+    if method not in LABELS:
+        raise ValueError(f"label method must be one of {LABELS}, got {method!r}")
     cfg = dataclasses.replace(config, epsilon=config.delta ** remaining, search="sophisticated", seconds=None)
     if cfg.max_depth != remaining:
         raise ValueError(f"cannot set d_max = {remaining} from delta {config.delta} (got {cfg.max_depth})")
-    if exhaustive:
+    if method == "exhaustive":
         q = exhaustive_q(problem.model, belief, cfg, prior=problem.prior)
         q = q[~torch.isnan(q)]
         if cfg.value == "min":
             return float(q.min())
         return float((torch.softmax(-cfg.gamma * q, 0) * q).sum())
+    if method == "solve":
+        cfg = dataclasses.replace(cfg, leaf="zero", anytime="deepening", simulations=SOLVE_SIMULATIONS, reuse=False)
     res = search(problem.model, belief, config=cfg, generator=generator, prior=problem.prior)
+    if method == "solve" and not res.stats.solved:
+        raise ValueError(f"--labels solve: the search did not solve the root within {SOLVE_SIMULATIONS} "
+                         f"simulations at r = {remaining} (use --labels exhaustive or search)")
     return float(res.stats["root_G"])
 
 
 def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig, label_config: SearchConfig, *,
                     episodes: int, seed: int, per_decision: int = 2, mix: int = 0, exhaustive: bool = False, explore: float = 0.1,
-                    max_steps: Optional[int] = None, split: str = "episode", progress: bool = True) -> LeafData:
+                    max_steps: Optional[int] = None, split: str = "episode", progress: bool = True,
+                    method: Optional[str] = None, every_depth: bool = False) -> LeafData:
     """Leaf examples from ``episodes`` episodes of the sophisticated search (episode ``i``: problem
     ``make_problem(i)``, seed ``seed + i``; the agent acts on its own plans at ``config``, with ``explore``
     random root actions). After every decision ``per_decision`` leaves of its tree (not expanded, not
     terminal, drawn uniformly) are labelled by :func:`label_value` at ``label_config``; ``mix`` more per leaf
     are convex mixtures ``w b + (1 - w) b'`` (``w ~ U(0, 1)``) of it with an earlier leaf belief ``b'``
-    (dense beliefs only), at the leaf's remaining steps.
+    (dense beliefs only), at the leaf's remaining steps. ``every_depth``: every such belief is labelled at
+    every ``r = 1 .. d_max`` instead of its own leaf's ``r`` only (the search meets a belief at other depths than
+    the acting trees' leaves put it; issue 27's Tiger diagnosis). ``method``: :func:`label_value`'s.
     ``split="belief"``: the held-out unit is the distinct belief (for problems whose episodes all meet the
     same few beliefs, e.g. the T-maze), else the episode."""
     from torchact.amortised import leaf_features_for
@@ -303,6 +329,12 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
                 b = Belief([torch.cat([v, m]) for v, m in zip(b.val, mixed.val)], [None] * len(b.val))
                 r = torch.cat([r, r[base]])
                 pick = torch.arange(b.batch)
+            if every_depth:  # each belief at every remaining horizon 1 .. d_max
+                nb = b.batch
+                rep = torch.arange(nb).repeat(dmax)
+                b = b.select(rep)
+                r = torch.arange(1, dmax + 1).repeat_interleave(nb)
+                pick = torch.arange(b.batch)
             glob, rock = feats(b, r)
             V = []
             for j in range(pick.numel()):
@@ -310,7 +342,7 @@ def generate_leaves(make_problem: Callable[[int], object], config: SearchConfig,
                        None if rock is None else rock[j].numpy().round(9).tobytes())
                 if key not in cache:
                     cache[key] = label_value(problem, b.select(torch.tensor([j])), int(r[j]), label_config,
-                                             exhaustive=exhaustive, generator=gen)
+                                             exhaustive=exhaustive, generator=gen, method=method)
                 V.append(cache[key])
             V = torch.tensor(V, dtype=torch.float64)
             parts.append(LeafData(glob, rock, r, V, (V / h[dmax - r]).to(torch.float32),
@@ -366,13 +398,15 @@ def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
     return out
 
 
-def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node"), min_visits: float = 0.0,
+def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node", "child"), min_visits: float = 0.0,
                     residual_config=None) -> LeafData:
     """The labels of ``python -m train.selfplay`` (JSONL) as :class:`LeafData` on the size-free RockSample
     features (:func:`torchact.amortised.rock_step_features`); the held-out unit is the episode (its seed).
     Rows of another horizon than ``max_depth`` are refused (the label is the value of the remaining steps at
     the search's delta and horizon). ``residual_config`` (a search config): the residual form, ``base`` = the
-    rollout leaf's value of each row at that config (:func:`rollout_base`) and ``y = (V - base) / h(r)``."""
+    rollout leaf's value of each row at that config (:func:`rollout_base`) and ``y = (V - base) / h(r)``.
+    ``sib``: rows one step below the root (``r = d_max - 1``: the root's children, kinds ``node`` and
+    ``child``) of one decision share a sibling set; every other row has -1."""
     import json
 
     from torchact.amortised import rock_step_features
@@ -391,6 +425,9 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
     if bad:
         raise ValueError(f"{path}: rows with d_max {sorted(bad)}, the search has {max_depth} (another delta or epsilon)")
     h = torch.from_numpy(horizon_weights(delta, max_depth))
+    sets: dict = {}
+    for r in rows:  # the children of one root: one sibling set per (episode, decision)
+        r["_sib"] = sets.setdefault((r["seed"], r["t"]), len(sets)) if r["r"] == max_depth - 1 else -1
     parts = []
     by_size: dict = {}
     for r in rows:
@@ -406,7 +443,8 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
         base = None if residual_config is None else rollout_base(rs, residual_config)
         parts.append(LeafData(glob, rock, remaining, V,
                               ((V - (0 if base is None else base)) / h[max_depth - remaining]).to(torch.float32),
-                              torch.tensor([r["seed"] for r in rs], dtype=torch.int64), base))
+                              torch.tensor([r["seed"] for r in rs], dtype=torch.int64), base,
+                              torch.tensor([r["_sib"] for r in rs], dtype=torch.int64)))
     kmax = max(p.rock.shape[1] for p in parts)
     for p in parts:  # several sizes: pad to the most rocks with absent rocks (P(good) = -1; LeafNet skips them)
         if p.rock.shape[1] < kmax:

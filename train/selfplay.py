@@ -12,6 +12,9 @@ random root actions (among the expanded ones) for coverage. After every decision
 * the root's backed-up ``V`` (``kind = "root"``, ``r = d_max`` steps to go), and
 * up to ``--per-decision`` non-terminal inner nodes with at least ``--min-visits`` visits (``kind = "node"``,
   ``r = d_max - depth``; drawn uniformly), their ``V`` after the search (undiscounted at their depth);
+* with ``--siblings``, every non-terminal child of the root (depth 1) with at least ``--min-visits`` visits
+  (``kind = "child"``, its ``action``): siblings labelled by one search, for a loss on their differences (the
+  leaf's job is to rank siblings; issue 27);
 
 and on every ``--twin-every``-th decision a second, independent search (another generator) from the same root
 belief, whose root ``V`` is the row's ``twin``: ``V - twin`` over those rows measures the label noise.
@@ -169,6 +172,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--sims", type=int, default=1000, help="simulations per search (default 1000)")
     p.add_argument("--per-decision", type=int, default=6, help="inner nodes labelled per decision (default 6)")
     p.add_argument("--min-visits", type=int, default=20, help="an inner node's visits to be labelled (default 20)")
+    p.add_argument("--siblings", action="store_true",
+                   help="also label every child of the root with --min-visits visits (kind child)")
     p.add_argument("--twin-every", type=int, default=3, help="a second search every this many decisions (0: none)")
     p.add_argument("--explore", type=float, default=0.1)
     p.add_argument("--max-steps", type=int, default=60)
@@ -216,6 +221,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     ok = (~t.terminal[:m]) & (t.visits[:m] >= args.min_visits) & (t.depth[:m] > 0)
                     cand = ok.nonzero().flatten()
                     pick = cand[torch.randperm(cand.numel(), generator=gen)[: args.per_decision]]
+                    kinds = ["root"] + ["node"] * pick.numel()
+                    if args.siblings:
+                        kids = (ok & (t.depth[:m] == 1)).nonzero().flatten()
+                        kids = kids[~torch.isin(kids, pick)]   # a child drawn above is labelled once
+                        pick = torch.cat([pick, kids])
+                        kinds += ["child"] * kids.numel()
                     ids = torch.cat([torch.zeros(1, dtype=torch.long), pick])
                     raw = belief_rows(t.read_beliefs(ids), problem.model.sizes, n, k)
                     twin = None
@@ -224,7 +235,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         twin = float(search(problem.model, belief, config=cfg, generator=g2,
                                             prior=problem.prior).stats["root_G"])
                     for j, node in enumerate(ids.tolist()):
-                        rows.append({"seed": seed, "n": n, "k": k, "t": step[0], "kind": "node" if j else "root",
+                        rows.append({"seed": seed, "n": n, "k": k, "t": step[0], "kind": kinds[j],
                                      "r": dmax - int(t.depth[node]), "V": float(t.V[node]),
                                      "visits": float(t.visits[node]) if j else float(res.stats["simulations"]),
                                      "ex": float(raw["ex"][j]), "ey": float(raw["ey"][j]),
