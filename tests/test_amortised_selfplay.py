@@ -239,3 +239,17 @@ def test_sibling_errors_closed_form_and_pair_loss_trains():
     assert s["heldout_sibling_label_sd_nats"] == pytest.approx(math.sqrt((1 + 1 + 4 + 4) / 4), abs=1e-12)
     err2 = torch.tensor([1.0, -1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
     assert sibling_errors(d, err2)["heldout_sibling_rmse_nats"] == pytest.approx(math.sqrt(2 / 4), abs=1e-12)
+
+
+def test_selfplay_epsilon_sets_the_labels_horizon(sp_file, tmp_path):
+    """Labels carry their search's d_max: the task default (eps = 0.2: 32 steps) or ``--epsilon`` (0.4: 18, the
+    labels made before the eighth landing), and reading them for another horizon is refused."""
+    path, _ = sp_file
+    assert {json.loads(x)["dmax"] for x in path.read_text().splitlines()} == {32}
+    old = tmp_path / "old.jsonl"
+    assert selfplay_main(["--out", str(old), "--episodes", "1", "--sizes", "5x3", "--sims", "20", "--seed", "80",
+                          "--max-steps", "1", "--twin-every", "0", "--min-visits", "1", "--epsilon", "0.4",
+                          "--quiet"]) == 0
+    assert {json.loads(x)["dmax"] for x in old.read_text().splitlines()} == {18}
+    with pytest.raises(ValueError, match="d_max"):
+        selfplay_leaves(old, max_depth=32, delta=0.95)

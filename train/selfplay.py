@@ -37,7 +37,7 @@ import torch
 
 import problems as problem_registry
 from torchact.agent import run_episode
-from torchact.config import SearchOptions
+from torchact.config import SearchOptions, float_in
 from torchact.planners import make_planner
 from torchact.search import search
 
@@ -70,8 +70,11 @@ def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
     return {"ex": ex, "ey": ey, "pexit": pos[:, n * n], "good": good}
 
 
-def _config(problem, sims: int):
-    cfg = SearchOptions(search="sophisticated", simulations=sims).resolve({**problem.defaults, "seconds": None})
+def _config(problem, sims: int, epsilon=None):
+    """The task search of the labels: the problem's defaults (``epsilon`` overriding its horizon: the labels of
+    the seventh landing were made at the then default 0.4, d_max 18; the task default is 0.2 since the eighth)."""
+    cfg = SearchOptions(search="sophisticated", simulations=sims,
+                        epsilon=epsilon).resolve({**problem.defaults, "seconds": None})
     return dataclasses.replace(cfg, reuse=False)
 
 
@@ -107,6 +110,8 @@ def report(argv: Sequence[str]) -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--out", default=None)
+    p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
+                   help="the search's horizon eps (default: the problem's; 0.4 for labels made before the eighth landing)")
     args = p.parse_args(argv)
     with open(args.data) as f:
         rows = [json.loads(line) for line in f if line.strip()]
@@ -116,7 +121,7 @@ def report(argv: Sequence[str]) -> int:
         first = rows[0]
         problem = problem_registry.make("rocksample", n=first["n"], k=first["k"], heuristic=True, preferences="task",
                                         layout="random", layout_seed=first["seed"])
-        cfg = _config(problem, first["sims"])
+        cfg = _config(problem, first["sims"], args.epsilon)
         leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
         held = set(leaf.meta["training"]["heldout_group_ids"])
         h = torch.from_numpy(horizon_weights(cfg.delta, cfg.max_depth))
@@ -179,6 +184,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--max-steps", type=int, default=60)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
+                   help="the search's horizon eps (default: the problem's)")
     args = p.parse_args(argv)
     try:
         sizes = parse_sizes(args.sizes)
@@ -206,7 +213,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task",
                                             layout="random", layout_seed=seed)
             rocks = [list(map(int, r)) for r in problem.params["layout_cells"]["rocks"]]
-            cfg = _config(problem, args.sims)
+            cfg = _config(problem, args.sims, args.epsilon)
             dmax = cfg.max_depth
             planner = make_planner("act", problem, cfg, None)
             gen = torch.Generator().manual_seed(seed * 7919 + 1)
