@@ -91,18 +91,13 @@ def test_search_with_the_kernel_decides_as_without(anytime, monkeypatch):
     assert out["0"].stats.evaluations == out["1"].stats.evaluations
 
 
-def test_other_shapes_and_no_compiler_fall_back(monkeypatch, tmp_path):
+def test_other_shapes_and_no_compiler_fall_back(no_compiler):
     for model in ("unfactorised", "per-rock"):
         p = problems.make("rocksample", n=5, k=3, layout="random", model=model)
         assert nk._shape(p.model) is not None and nk.for_model(p.model) is None
     tmaze = problems.make("tmaze")
     assert nk.for_model(tmaze.model) is None
-    monkeypatch.setattr(nk, "_TRIED", False)
-    monkeypatch.setattr(nk, "_LIB", None)
-    monkeypatch.setattr(nk, "REASON", "")
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    monkeypatch.setenv("TORCHACT_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("HOME", str(tmp_path))
+    no_compiler(nk)
     p, root = _problem("random", "paper")
     assert nk.for_model(p.model) is None
     assert "not available" in nk.REASON and "no-such-cc" in nk.REASON

@@ -89,13 +89,8 @@ def test_compiled_search_takes_the_same_decision():
     assert res["c"].stats.tree_nodes == res["numpy"].stats.tree_nodes
 
 
-def test_without_a_compiler_numpy_is_used(monkeypatch, tmp_path):
-    monkeypatch.setattr(rk, "_TRIED", False)
-    monkeypatch.setattr(rk, "_LIB", None)
-    monkeypatch.setattr(rk, "REASON", "")
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    monkeypatch.setenv("TORCHACT_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("HOME", str(tmp_path))
+def test_without_a_compiler_numpy_is_used(no_compiler):
+    no_compiler(rk)
     assert rk.load() is None
     assert "not available" in rk.REASON and "no-such-cc" in rk.REASON
     p = problems.make("rocksample", n=3, k=2, layout="random", heuristic=True, preferences="task")

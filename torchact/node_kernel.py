@@ -1,7 +1,8 @@
 """The fused node kernel of a gated model (issue 23, "a fused hot path"): everything the sophisticated search's
 ``expand`` computes per ``(node, action)`` before the tree's writes, in one call of a small C function.
 
-It serves a model of the shape of RockSample's factored models (``--model factorised`` / ``per-rock``):
+It serves a model of the shape of RockSample's factorised model (``--model factorised``; not ``per-rock``, whose
+sensors are tables on ``(gate, rock_i)``, nor the unfactorised joint):
 factor 0 a *gate* (the rover's cell) with a deterministic transition ``B_0(g' | g, u)``, known in every
 belief (one support entry); factors ``1..k`` dense *members* of one size ``S`` (the rocks) propagated together
 by one stacked transition group on the parents ``(member, gate)``; every modality either a table on the gate
