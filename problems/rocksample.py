@@ -1400,7 +1400,11 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
     prior = (RockSampleHeuristic(lay, model != "unfactorised", heuristic_strength, rule=heuristic_rule)
              if heuristic else None)
     defaults = {"delta": 0.95, "epsilon": 0.4, "kappa": 1.0, "simulations": paper_budget(n, k), "batch": 16,
-                "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal"}
+                "root_action": "efe", "greedy": True, "backup": "mean", "absorbing": "terminal",
+                # the sophisticated search (the paper search reads no `anytime`): best-first, not the library's
+                # iterative deepening, which at 0.25 s solves 2-3 steps exactly and, on the paper's preferences,
+                # checks to the step cap (RS(7,8): 0.04 against 12.3; docs/rocksample.md §8, eighth landing)
+                "anytime": "best-first"}
     if preferences == "task":  # the exit goes on emitting reward 0: every path has the horizon's length
         # the sophisticated search's leaf: the heuristic (or uniform) rollout on predicted beliefs to the horizon,
         # chosen by measurement at equal time (docs/rocksample.md §8; the paper search reads neither key);
@@ -1409,7 +1413,7 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         # of 18: the rollouts see the exit and the farther rocks), measured at equal simulations on seeds 100-199
         # (§8, "sixth pass")
         defaults.update(absorbing="continue", leaf="rollout", rollout="predicted", rollout_depth=None,
-                        anytime="best-first", batch=64, reuse=True, epsilon=0.2)
+                        batch=64, reuse=True, epsilon=0.2)
     env = PerRockEnv(lay) if model == "per-rock" else RockSampleEnv(lay)
     return Problem(name="rocksample", env=env, model=m, defaults=defaults,
                    max_steps=100 if n * n <= 64 else 200, prior=prior,

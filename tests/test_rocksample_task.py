@@ -109,6 +109,9 @@ def test_problem_option_and_defaults():
     # the task's horizon: eps = 0.2 (32 steps at delta = 0.95); the paper's preferences keep the paper's 0.4
     assert p.defaults["epsilon"] == 0.2 and SearchConfig(delta=0.95, epsilon=0.2).max_depth == 32
     assert problems.make("rocksample", model="factorised").defaults["epsilon"] == 0.4
+    # best-first for the sophisticated search under both preferences (deepening checks to the step cap on the
+    # paper's at 0.25 s: docs/rocksample.md §8, eighth landing)
+    assert p.defaults["anytime"] == problems.make("rocksample").defaults["anytime"] == "best-first"
     with pytest.raises(ValueError, match="preferences"):
         problems.make("rocksample", preferences="reward")
 
