@@ -119,12 +119,12 @@ def test_an_uncertain_gate_is_left_to_numpy():
 
 
 def test_all_unused_actions_is_expansion_actions_all():
-    """The deepening expansion's action list (sophisticated._all_unused_actions) is expansion_actions' "all"
-    with zero noise: the same parents and actions on random trees with forbidden and tied actions."""
+    """The deepening expansion's action list (expansion_actions' "all" without noise, ``noise=None``) is
+    expansion_actions' "all" with zero noise: the same parents and actions on random trees with forbidden and
+    tied actions."""
     import numpy as np
 
     from torchact.search_base import expansion_actions
-    from torchact.sophisticated import _all_unused_actions
     from torchact.tree import UNVISITED
     rng = np.random.default_rng(0)
     for _ in range(500):
@@ -133,5 +133,5 @@ def test_all_unused_actions_is_expansion_actions_all():
         ln = np.where(rng.random((N, U)) < 0.2, -np.inf, rng.choice([0.0, -1.0, -3.0, np.log(0.3)], (N, U)))
         nodes = rng.choice(N, size=int(rng.integers(1, 20)), replace=bool(rng.integers(2)))
         p1, a1 = expansion_actions(nodes, edge, ln, np.zeros((nodes.size, U)), "all")
-        p2, a2 = _all_unused_actions(nodes, edge, ln)
+        p2, a2 = expansion_actions(nodes, edge, ln, None, "all")
         assert np.array_equal(p1, p2) and np.array_equal(a1, a2)

@@ -438,28 +438,28 @@ def walker_ranks(groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return g[first], inv, rank
 
 
-def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_heuristic: np.ndarray, noise: np.ndarray,
-                      expand: str) -> tuple[np.ndarray, np.ndarray]:
+def expansion_actions(nodes: np.ndarray, children: np.ndarray, ln_heuristic: np.ndarray,
+                      noise: Optional[np.ndarray], expand: str) -> tuple[np.ndarray, np.ndarray]:
     """EXPANSION's "draw randomly an unused action" for walkers at ``nodes`` (one per walker): ``(parents,
     actions)`` of the new edges.
 
-    Unused actions are ranked by ``ln E_h + Gumbel noise`` (random, prior-weighted); with ``expand="one"``
-    walker j at a node takes that node's rank-th unused action (a walker left without one is dropped), with
-    ``"all"`` every unused action of every reached node is taken. ``children`` ``[N, U]`` (``UNVISITED``
-    where unused), ``ln_heuristic`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
+    Unused actions are ranked by ``ln E_h + Gumbel noise`` (random, prior-weighted; ``noise=None``: by
+    ``ln E_h`` alone, ties in action order); with ``expand="one"`` walker j at a node takes that node's
+    rank-th unused action (a walker left without one is dropped), with ``"all"`` every unused action of every
+    reached node is taken (the nodes in id order). ``children`` ``[N, U]`` (``UNVISITED`` where unused),
+    ``ln_heuristic`` ``[N, U]``, ``noise`` ``[>= n_nodes, U]``.
     """
-    U = children.shape[1]
-    uniq, inv, rank = walker_ranks(nodes)
-    unused = (children[uniq] == UNVISITED) & (ln_heuristic[uniq] > -np.inf)   # [n_u, U]
-    score = np.where(unused, ln_heuristic[uniq] + noise[:uniq.size], -np.inf)
+    if expand == "one":
+        uniq, inv, rank = walker_ranks(nodes)
+    else:            # every unused action: no walker's rank is read (walker_ranks' groups are np.unique's)
+        uniq = np.unique(nodes)
+    lnEh = ln_heuristic[uniq]
+    unused = (children[uniq] == UNVISITED) & (lnEh > -np.inf)               # [n_u, U]
+    score = np.where(unused, lnEh if noise is None else lnEh + noise[:uniq.size], -np.inf)
     order = np.argsort(-score, axis=1, kind="stable")
     n_unused = unused.sum(1)
     if expand == "one":
         ok = rank < n_unused[inv]
-        par_u, rnk = inv[ok], rank[ok]
-    else:
-        rnk_all = np.broadcast_to(np.arange(U), (uniq.size, U))
-        ok = rnk_all < n_unused[:, None]
-        par_u = np.broadcast_to(np.arange(uniq.size)[:, None], (uniq.size, U))[ok]
-        rnk = rnk_all[ok]
-    return uniq[par_u], order[par_u, rnk]
+        return uniq[inv[ok]], order[inv[ok], rank[ok]]
+    ok = np.arange(unused.shape[1]) < n_unused[:, None]                      # each node's first n_unused ranks
+    return np.repeat(uniq, n_unused), order[ok]

@@ -139,18 +139,6 @@ def _first_of_equal(keys: np.ndarray) -> np.ndarray:
     return first[inv.reshape(-1)]
 
 
-def _all_unused_actions(nodes: np.ndarray, edge: np.ndarray, ln_heuristic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``expansion_actions(nodes, edge, ln_heuristic, zero noise, "all")`` in fewer calls (issue 23: 18 % of a
-    deepening decision): every unexpanded allowed action of the distinct ``nodes`` (in id order), each node's in
-    ``ln E_h`` descending order, ties in action order; ``(parents, actions)``."""
-    uniq = np.unique(nodes)
-    lnEh = ln_heuristic[uniq]
-    unused = (edge[uniq] == UNVISITED) & (lnEh > -np.inf)
-    order = np.argsort(-np.where(unused, lnEh, -np.inf), axis=1, kind="stable")
-    ok = np.arange(unused.shape[1]) < unused.sum(1)[:, None]
-    return np.repeat(uniq, ok.sum(1)), order[ok]
-
-
 class _Search:
     """The runtime state of one sophisticated search (the config stays in :class:`SearchConfig`).
 
@@ -384,7 +372,7 @@ class _Search:
         """Every unexpanded allowed action of ``nodes`` (in the heuristic prior's order), at most ``cap`` of
         them: :meth:`expand`. Returns the new edge ids."""
         t = self.tree
-        parents, acts = _all_unused_actions(nodes, t.edge.numpy(), t.ln_heuristic.numpy())
+        parents, acts = expansion_actions(nodes, t.edge.numpy(), t.ln_heuristic.numpy(), None, "all")
         return self.expand(parents[:cap], acts[:cap]) if parents.size else parents
 
     # -- stage 4: backup -------------------------------------------------------------------------------------
