@@ -76,7 +76,7 @@ from . import Option, Problem, register
 
 __all__ = ["Layout", "standard_layout", "gated_outcomes", "random_layout", "RockSampleEnv", "build_unfactorised",
            "build_factorised", "build_per_rock", "PerRockEnv", "build_appendix_2_1", "RockSampleHeuristic", "HEURISTIC_RULES", "action_names",
-           "efficiency", "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
+           "efficiency", "parse_sizes", "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "NONE", "GOOD", "BAD", "REWARD", "PENALTY"]
 
 NORTH, SOUTH, EAST, WEST, SAMPLE = range(5)
 NONE, GOOD, BAD = range(3)        # sensor outcomes
@@ -128,6 +128,21 @@ def random_layout(n: int, k: int, seed: int) -> Layout:
     rng = np.random.default_rng(seed)
     cells = rng.choice(n * n, size=k, replace=False)
     return Layout(n, (0, n // 2), tuple((int(c % n), int(c // n)) for c in cells))
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"7x8,11x11"`` -> ``[(7, 8), (11, 11)]`` (RockSample(n, k) sizes on a command line); a clear
+    ``ValueError`` naming the part that is not ``NxK`` with ``n >= 2``, ``k >= 1``."""
+    out = []
+    for part in text.split(","):
+        try:
+            n, k = (int(x) for x in part.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--sizes: {part!r} is not NxK (e.g. 7x8)") from None
+        if n < 2 or k < 1:
+            raise ValueError(f"--sizes: {part!r} needs n >= 2 and k >= 1")
+        out.append((n, k))
+    return out
 
 
 def efficiency(layout: Layout) -> np.ndarray:

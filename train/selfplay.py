@@ -36,26 +36,13 @@ from typing import Optional, Sequence
 import torch
 
 import problems as problem_registry
+from problems.rocksample import parse_sizes
 from torchact.agent import run_episode
 from torchact.config import SearchOptions, float_in
 from torchact.planners import make_planner
 from torchact.search import search
 
 __all__ = ["main", "belief_rows", "parse_sizes"]
-
-
-def parse_sizes(text: str) -> list[tuple[int, int]]:
-    """``"7x8,11x11"`` -> ``[(7, 8), (11, 11)]``."""
-    out = []
-    for part in text.split(","):
-        try:
-            n, k = (int(x) for x in part.lower().split("x"))
-        except ValueError:
-            raise ValueError(f"--sizes: {part!r} is not NxK (e.g. 7x8)") from None
-        if n < 2 or k < 1:
-            raise ValueError(f"--sizes: {part!r} needs n >= 2 and k >= 1")
-        out.append((n, k))
-    return out
 
 
 def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:

@@ -35,6 +35,7 @@ from typing import Optional
 import torch
 
 import problems
+from problems.rocksample import parse_sizes
 from torchact.agent import run_episode
 from torchact.search import ActPlanner
 from torchact.search_base import SearchConfig
@@ -49,14 +50,6 @@ PAPER = {  # section 4.3 and note 3: (ADR, sd, steps, simulations per episode)
     ((7, 8), False): (13.4251, 5.89, None, None),
     ((11, 11), False): (6.15488, 3.82329, None, None),
 }
-
-
-def _sizes(s: str) -> list[tuple[int, int]]:
-    out = []
-    for part in s.split(","):
-        n, _, k = part.partition("x")
-        out.append((int(n), int(k)))
-    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -457,10 +450,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     bad = sorted(set(parts) - {"main", "eps", "kappa", "readings"})
     if bad:
         raise SystemExit(f"unknown part(s) {bad}; parts are main, eps, kappa, readings")
+    try:
+        sizes = parse_sizes(args.sizes)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     if not args.report_only:
         for part in parts:
             path = os.path.join(args.out, f"rocksample_{part}{_tag(args.heuristic_rule)}.jsonl")
-            for n, k in _sizes(args.sizes):
+            for n, k in sizes:
                 if part == "main":
                     hs = [True] if args.heuristic_only else [False] if args.no_heuristic_only else [True, False]
                     for h in hs:
