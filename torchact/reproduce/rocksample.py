@@ -450,10 +450,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     bad = sorted(set(parts) - {"main", "eps", "kappa", "readings"})
     if bad:
         raise SystemExit(f"unknown part(s) {bad}; parts are main, eps, kappa, readings")
-    try:
-        sizes = parse_sizes(args.sizes)
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
+    sizes = parse_sizes(args.sizes)  # a ValueError: one line and status 2 (torchact.reproduce.run)
     if not args.report_only:
         for part in parts:
             path = os.path.join(args.out, f"rocksample_{part}{_tag(args.heuristic_rule)}.jsonl")
