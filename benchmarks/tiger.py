@@ -21,11 +21,14 @@ from torchact.pomdp_file import load_pomdp
 
 DEFAULT_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples", "tiger.pomdp")
 
-#: (label, extra flags, raw JSONL name) of the planner rows; rows 1-5 ran before issue 22 (best-first, no merge)
+#: (label, extra flags, raw JSONL name) of the planner rows; rows 1-5 ran before issue 22 (best-first, no merge);
+#: the rows without --greedy ran when the .pomdp default sampled the root's softmax(-gamma q) (before the ninth
+#: landing, docs/pomdp.md §8): they name --no-greedy so that they reproduce their JSONL
 _OLD = ["--anytime", "best-first", "--no-merge"]
+_S = "--no-greedy"
 ROWS = (
-    ("paper search", ["--search", "paper"], "tiger_row0"),
-    ("sophisticated best-first (the .pomdp default before issue 22)", ["--search", "sophisticated", *_OLD],
+    ("paper search", ["--search", "paper", _S], "tiger_row0"),
+    ("sophisticated best-first (the .pomdp default before issue 22)", ["--search", "sophisticated", _S, *_OLD],
      "tiger_row1"),
     ("sophisticated best-first, greedy", ["--search", "sophisticated", "--greedy", *_OLD], "tiger_row2"),
     ("sophisticated best-first, greedy, 1000 sims", ["--search", "sophisticated", "--greedy", "--sims", "1000",
@@ -35,16 +38,18 @@ ROWS = (
     ("exact EFE plan, d_max 3 (whole tree)", ["--search", "sophisticated", "--greedy", "--epsilon", "0.8574",
                                               "--sims", "100000", "--batch", "256", "--expand", "all", *_OLD],
      "tiger_row5"),
-    ("sophisticated, iterative deepening (the .pomdp default before share_depths)", ["--no-share-depths"],
+    ("sophisticated, iterative deepening (the .pomdp default before share_depths)", [_S, "--no-share-depths"],
      "tiger22_deepening"),
     ("sophisticated, iterative deepening, greedy", ["--greedy", "--no-share-depths"], "tiger22_deepening_greedy"),
-    ("sophisticated, bounds", ["--anytime", "bounds"], "tiger22_bounds"),
-    ("sophisticated, best-first, merged", ["--anytime", "best-first"], "tiger22_best-first"),
-    ("sophisticated, iterative deepening, reuse", ["--reuse", "--no-share-depths"], "tiger22_deepening_reuse"),
+    ("sophisticated, bounds", ["--anytime", "bounds", _S], "tiger22_bounds"),
+    ("sophisticated, best-first, merged", ["--anytime", "best-first", _S], "tiger22_best-first"),
+    ("sophisticated, iterative deepening, reuse", ["--reuse", _S, "--no-share-depths"], "tiger22_deepening_reuse"),
     # issue 22, second half: beliefs shared across depths (the default since), and the rollout leaf at the frontier
-    ("sophisticated, deepening, shared across depths (the .pomdp default)", [], "tiger22/share_sampled"),
-    ("sophisticated, deepening, shared across depths, greedy", ["--greedy"], "tiger22/share_greedy"),
-    ("sophisticated, deepening, rollout leaf (uniform, predicted)", ["--leaf", "rollout"],
+    ("sophisticated, deepening, shared across depths, sampled (the .pomdp default before the ninth landing)", [_S],
+     "tiger22/share_sampled"),
+    ("sophisticated, deepening, shared across depths, greedy (the .pomdp default)", ["--greedy"],
+     "tiger22/share_greedy"),
+    ("sophisticated, deepening, rollout leaf (uniform, predicted)", ["--leaf", "rollout", _S],
      "tiger22/rollout_uniform_sampled"),
 )
 

@@ -1,12 +1,14 @@
 """Tiger (``examples/tiger.pomdp``): the exact expected discounted return of the agent's policy, free of the
 episodes' sampling noise. Tiger's belief is fixed by the net count ``n`` of agreeing listens since the last
 open, and the agent replans from its belief with the same horizon at every step, so its policy is a
-stationary ``pi(a | n)``: the search's root policy (``softmax(-gamma q)``, or ``argmin q`` with ``--greedy``)
+stationary ``pi(a | n)``: the search's root policy (``argmin q``, the .pomdp default, or ``softmax(-gamma q)`` with
+``--no-greedy``)
 from the belief after ``n`` net listens, one search per ``n`` in ``-H .. H``. The return is then the policy's
 value by backward induction over ``(t, n)`` for the episode's ``H`` steps, from ``n = 0``.
 
-    python -m benchmarks.tiger_policy_value                      # the .pomdp defaults
-    python -m benchmarks.tiger_policy_value --no-share-depths --greedy
+    python -m benchmarks.tiger_policy_value                      # the .pomdp defaults (greedy)
+    python -m benchmarks.tiger_policy_value --no-greedy          # sampled at gamma = 1 (the default before)
+    python -m benchmarks.tiger_policy_value --no-share-depths
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from torchact.search import search
 def policy_table(flags: dict, horizon: int) -> np.ndarray:
     """``pi[n + H, a]`` for ``n = -H .. H``: the root policy at the belief after ``n`` net listens left."""
     p = problems.make("pomdp")
-    greedy = flags.pop("greedy", False)
+    greedy = flags.pop("greedy", p.defaults.get("greedy", False))
     cfg = SearchOptions(**flags).resolve(p.defaults)
     pi = np.zeros((2 * horizon + 1, p.model.num_actions))
     for i, n in enumerate(range(-horizon, horizon + 1)):
@@ -61,13 +63,16 @@ def policy_value(pi: np.ndarray, horizon: int, path: str = DEFAULT_FILE) -> floa
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--horizon", type=int, default=20)
-    ap.add_argument("--greedy", action="store_true")
+    ap.add_argument("--greedy", action=argparse.BooleanOptionalAction, default=None,
+                    help="the root's argmin (default: the .pomdp problem's, greedy) or --no-greedy: softmax(-gamma q)")
     ap.add_argument("--no-share-depths", action="store_true")
     ap.add_argument("--sims", type=int, default=None)
     ap.add_argument("--leaf", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    flags = {"greedy": a.greedy, "share_depths": not a.no_share_depths}
+    flags = {"share_depths": not a.no_share_depths}
+    if a.greedy is not None:
+        flags["greedy"] = a.greedy
     if a.sims:
         flags["simulations"] = a.sims
     if a.leaf:

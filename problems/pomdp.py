@@ -55,7 +55,9 @@ def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0, absorbing_
         absorbing = [] if absorbing_states.strip().lower() == "none" else \
             [x.strip() for x in absorbing_states.split(",") if x.strip()]
     model = build_model(spec, reward_scale=reward_scale, absorbing=absorbing)
-    defaults = {"simulations": 100, "search": "sophisticated"}  # Tiger at these defaults: docs/pomdp.md §8
+    # Tiger at these defaults: docs/pomdp.md §8; greedy (the root's argmin, not a softmax(-gamma q) draw) since the
+    # ninth landing: Tiger's exact policy value 11.64 against 10.78, the Cheese maze +1.34 +- 0.06 (100 paired)
+    defaults = {"simulations": 100, "search": "sophisticated", "greedy": True}
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
     return Problem(name="pomdp", env=PomdpEnv(spec, info={"file": path, "reward_scale": reward_scale}), model=model, defaults=defaults, max_steps=MAX_STEPS,
