@@ -32,7 +32,7 @@ from torchact.evaluators import ExactEFE
 from torchact.planners import make_planner
 from torchact.results import check_output_flags, output_file
 from torchact.run import summarise
-from torchact.config import SearchOptions
+from torchact.config import SearchOptions, float_in
 from torchact.search_base import SearchConfig
 from torchact.flags import add_problem_flags, add_search_flags, problem_options, search_options
 
@@ -304,12 +304,17 @@ def leaf_main(argv: Sequence[str]) -> int:
 
 
 def cost_main(argv: Sequence[str]) -> int:
-    """``python -m benchmarks.amortised cost --checkpoint CKPT [--n 7 --k 8] [--rounds 200]``: the learned leaf's
-    cost against the rollout leaf's (the task rows' compiled walk) on the same leaves, interleaved call by call
-    in one process (issue 27). The leaves are the unexpanded, non-terminal nodes of seeded searches of the
-    task rows' configuration on random layouts (``--layouts``), taken ``--batch`` at a time (the search's K);
-    each round times one call of each, alternating which goes first. Prints µs per leaf for each, their ratio
-    (the median over rounds of per-round ratios) and the load average."""
+    """``python -m benchmarks.amortised cost --checkpoint CKPT [--n 7 --k 8] [--rounds 200] [--search-sims 300]``:
+    the learned leaf's cost against the rollout leaf's (the task rows' compiled walk) on the same leaves,
+    interleaved call by call in one process (issue 27). The leaves are the unexpanded, non-terminal nodes of
+    seeded searches of the task rows' configuration on random layouts (``--layouts``), taken ``--batch`` at a
+    time (the search's K); each round times one call of each arm, in a rotating order: ``rollout``, ``learned``
+    (the features in one pass, :mod:`torchact.feature_kernel`, and the lean forward) and ``learned-before``
+    (``AmortisedLeaf.fast = False``: the torch features and the former forward, the eighth landing's path).
+    Prints µs per leaf for each, their ratios (medians over rounds of per-round ratios) and the load average.
+    ``--search-sims S``: also, per layout and round of ``--search-rounds``, one seeded search of ``S``
+    simulations with each learned arm (alternating which goes first), and the leaf's and the edges' exact EFE
+    µs per simulation from the leaf's own timers (issue 27's item 3 figure: leaf ≤ 0.5 × the exact EFE)."""
     import os
 
     from torchact.amortised import load_leaf_checkpoint
@@ -323,15 +328,28 @@ def cost_main(argv: Sequence[str]) -> int:
     p.add_argument("--layouts", type=int, default=4, help="random layouts 0.. whose search trees give the leaves")
     p.add_argument("--batch", type=int, default=64, help="leaves per call (default 64, the task rows' K)")
     p.add_argument("--rounds", type=int, default=200)
+    p.add_argument("--search-sims", type=int, default=0, help="also time whole searches of this many simulations")
+    p.add_argument("--search-rounds", type=int, default=3, help="searches per layout and arm (default 3)")
+    p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
+                   help="the search's horizon eps (default: the problem's)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    for name in ("layouts", "batch", "rounds", "search_rounds"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if args.search_sims < 0:
+        p.error(f"--search-sims must be >= 0, got {args.search_sims}")
     torch.set_num_threads(1)
-    arms = {"rollout": [], "learned": []}
-    ratios = []
+    names = ("rollout", "learned", "learned-before")
+    arms: dict = {a: [] for a in names}
+    ratios: dict = {"learned/rollout": [], "learned-before/rollout": [], "learned/learned-before": []}
+    per_sim: dict = {a: {"leaf_s": 0.0, "g1_s": 0.0, "sims": 0, "search_s": 0.0} for a in ("learned", "learned-before")}
+    load0 = os.getloadavg()
     for lay in range(args.layouts):
         problem = problem_registry.make("rocksample", n=args.n, k=args.k, heuristic=True, preferences="task",
                                         layout="random", layout_seed=lay)
-        cfg = SearchOptions(search="sophisticated", simulations=600).resolve({**problem.defaults, "seconds": None})
+        cfg = SearchOptions(search="sophisticated", simulations=600,
+                            epsilon=args.epsilon).resolve({**problem.defaults, "seconds": None})
         try:
             leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
         except (ValueError, TypeError) as e:
@@ -345,9 +363,10 @@ def cost_main(argv: Sequence[str]) -> int:
         gen = torch.Generator().manual_seed(0)
         ev = ExactEFE()
         for r in range(args.rounds // args.layouts):
-            order = ["rollout", "learned"] if r % 2 == 0 else ["learned", "rollout"]
+            order = names[r % 3:] + names[: r % 3]
             dt = {}
             for arm in order:
+                leaf.fast = arm == "learned"
                 t0 = time.perf_counter()
                 if arm == "rollout":
                     rollout_values(problem.model, ev, problem.prior, b, depth, dmax=cfg.max_depth, delta=cfg.delta,
@@ -357,11 +376,38 @@ def cost_main(argv: Sequence[str]) -> int:
                     leaf.leaf_value(problem.model, b, depth)
                 dt[arm] = (time.perf_counter() - t0) / ids.numel()
                 arms[arm].append(dt[arm])
-            ratios.append(dt["learned"] / dt["rollout"])
+            for key in ratios:
+                a, c = key.split("/")
+                ratios[key].append(dt[a] / dt[c])
+        if args.search_sims:
+            scfg = dataclasses.replace(cfg, simulations=args.search_sims)
+            leaf.check_search(scfg)
+            for r in range(args.search_rounds):
+                for arm in (("learned", "learned-before") if r % 2 == 0 else ("learned-before", "learned")):
+                    leaf.fast = arm == "learned"
+                    leaf.reset_timing()
+                    t0 = time.perf_counter()
+                    out = search(problem.model, b0, config=scfg, generator=torch.Generator().manual_seed(100 + lay),
+                                 prior=problem.prior, evaluator=leaf)
+                    acc = per_sim[arm]
+                    acc["search_s"] += time.perf_counter() - t0
+                    acc["leaf_s"] += leaf.timing["leaf_seconds"]
+                    acc["g1_s"] += leaf.timing["g1_seconds"]
+                    acc["sims"] += int(out.stats["simulations"])
     med = lambda x: float(torch.tensor(x).median())  # noqa: E731
-    rec = {"n": args.n, "k": args.k, "batch": args.batch, "rounds": len(ratios), "checkpoint": args.checkpoint,
-           "rollout_us_per_leaf": 1e6 * med(arms["rollout"]), "learned_us_per_leaf": 1e6 * med(arms["learned"]),
-           "ratio_learned_over_rollout": med(ratios), "loadavg": os.getloadavg(), "threads": 1}
+    rec = {"n": args.n, "k": args.k, "batch": args.batch, "rounds": len(arms["rollout"]), "checkpoint": args.checkpoint,
+           "architecture": leaf.meta["architecture"], "max_depth": cfg.max_depth,
+           **{f"{a}_us_per_leaf": 1e6 * med(arms[a]) for a in names},
+           **{f"ratio_{k.replace('/', '_over_').replace('-', '_')}": med(v) for k, v in ratios.items()},
+           "loadavg_start": load0, "loadavg": os.getloadavg(), "threads": 1}
+    if args.search_sims:
+        for arm, acc in per_sim.items():
+            key = arm.replace("-", "_")
+            rec[f"{key}_search"] = {"simulations": acc["sims"], "leaf_us_per_sim": 1e6 * acc["leaf_s"] / acc["sims"],
+                                    "efe_us_per_sim": 1e6 * acc["g1_s"] / acc["sims"],
+                                    "search_us_per_sim": 1e6 * acc["search_s"] / acc["sims"],
+                                    "leaf_over_efe": acc["leaf_s"] / acc["g1_s"]}
+        rec["search_sims"] = args.search_sims
     print(json.dumps(rec))
     if args.out:
         with output_file(args.out, append=True, what="--out") as fh:

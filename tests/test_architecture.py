@@ -15,7 +15,7 @@ PACKAGES = ("torchact", "problems", "train")
 #: ``*`` is a package and everything in it. The core is every layer below ``problems``.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("format", ("torchact.version", "torchact.model", "torchact.reward", "torchact.types", "torchact.pomdp_file",
-                "torchact.pymdp_io", "torchact.joint", "torchact.ckernel")),
+                "torchact.pymdp_io", "torchact.joint", "torchact.ckernel", "torchact.feature_kernel")),
     ("efe", ("torchact.efe", "torchact.node_kernel")),
     ("search", ("torchact.action_selection", "torchact.tree", "torchact.evaluators", "torchact.search_base", "torchact.leaf",
                 "torchact.paper_search", "torchact.sophisticated", "torchact.search", "torchact.amortised")),

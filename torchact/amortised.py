@@ -50,7 +50,7 @@ __all__ = ["FeatureLayout", "ValueNet", "AmortisedEFE", "CheckpointError", "feat
            "AmortisedLeaf", "LeafNet", "MarginalFeatures", "RockFeatures", "leaf_features_for", "leaf_net_for",
            "model_identity", "save_leaf_checkpoint", "load_leaf_checkpoint", "LEAF_FORMAT",
            "model_signature", "save_checkpoint", "load_checkpoint", "TARGETS", "FORMAT", "RockStepFeatures",
-           "rock_step_features", "STEP_SCALE", "PROXIMITY", "POOLS", "SIZE_FREE_OPTIONS"]
+           "rock_step_features", "STEP_SCALE", "PROXIMITY", "POOLS", "ACTIVATIONS", "SIZE_FREE_OPTIONS"]
 
 #: checkpoint format tag (bumped when the feature layout or the file changes meaning)
 FORMAT = "torchact.amortised/1"
@@ -526,8 +526,8 @@ PROXIMITY = 0.95
 
 
 def rock_step_features(ex: torch.Tensor, ey: torch.Tensor, p_exit: torch.Tensor, good: torch.Tensor,
-                       rx: torch.Tensor, ry: torch.Tensor, n: int, remaining: torch.Tensor, max_depth: int
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+                       rx: torch.Tensor, ry: torch.Tensor, n: int, remaining: torch.Tensor, max_depth: int,
+                       dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """RockSample leaf features in *steps* (issue 27), so that one network serves every size: per rock
     ``[P(good), dx / S, dy / S, d / S, on the rock, (n - x_rock) / S, q^d, P(good) q^d]`` with ``d`` the
     Manhattan distance from the rover's expected cell (in cells), ``S`` = :data:`STEP_SCALE` and
@@ -535,20 +535,21 @@ def rock_step_features(ex: torch.Tensor, ey: torch.Tensor, p_exit: torch.Tensor,
     (the steps to the exit on the east edge; ``n`` and ``k`` because the preferences' constants depend on
     ``k``). ``ex, ey`` are in cells, ``good [M, k]``, ``rx, ry [k]`` (or ``[M, k]``: a layout per row); float32 ``glob [M, 5 + d_max + 2]``,
     ``rock [M, k, 8]``. The one definition: the featuriser (:class:`RockStepFeatures`) and the training
-    rows (``train.selfplay``) both call it."""
-    ex, ey, p_exit, good = (x.to(torch.float32) for x in (ex, ey, p_exit, good))
-    dx = rx.to(torch.float32) - ex.unsqueeze(1)                               # [M, k] (cells)
-    dy = ry.to(torch.float32) - ey.unsqueeze(1)
+    rows (``train.selfplay``) both call it; the search's leaves take the same numbers from
+    :mod:`torchact.feature_kernel` (held to this function at ``dtype=torch.float64`` to 1e-12)."""
+    ex, ey, p_exit, good = (x.to(dtype) for x in (ex, ey, p_exit, good))
+    dx = rx.to(dtype) - ex.unsqueeze(1)                                       # [M, k] (cells)
+    dy = ry.to(dtype) - ey.unsqueeze(1)
     d = dx.abs() + dy.abs()
     near = PROXIMITY ** d
-    to_exit = (n - rx.to(torch.float32)).expand_as(d)
-    rock = torch.stack([good, dx / STEP_SCALE, dy / STEP_SCALE, d / STEP_SCALE, (d < 1e-3).float(),
+    to_exit = (n - rx.to(dtype)).expand_as(d)
+    rock = torch.stack([good, dx / STEP_SCALE, dy / STEP_SCALE, d / STEP_SCALE, (d < 1e-3).to(dtype),
                         to_exit / STEP_SCALE, near, good * near], 2)
     steps_out = n - ex
     k = good.shape[1]
     glob = torch.cat([p_exit.unsqueeze(1), (steps_out / STEP_SCALE).unsqueeze(1), (PROXIMITY ** steps_out).unsqueeze(1),
                       torch.full_like(ex, n / STEP_SCALE).unsqueeze(1), torch.full_like(ex, k / STEP_SCALE).unsqueeze(1),
-                      _remaining_block(remaining, max_depth)], 1)
+                      _remaining_block(remaining, max_depth).to(dtype)], 1)
     return glob, rock
 
 
@@ -565,9 +566,33 @@ class RockStepFeatures(RockFeatures):
         return 5 + self.max_depth + 2
 
     def __call__(self, belief: Belief, remaining: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """float32 ``(glob, rock)``: :meth:`one_pass` where it applies, else :meth:`reference`."""
+        f64 = self.one_pass(belief, remaining)
+        if f64 is None:
+            return self.reference(belief, remaining)
+        return f64[0].to(torch.float32), f64[1].to(torch.float32)
+
+    _rxy = None
+
+    def one_pass(self, belief: Belief, remaining: torch.Tensor) -> Optional[tuple[torch.Tensor, torch.Tensor]]:
+        """float64 ``(glob, rock)`` in one pass over the belief arrays (:mod:`torchact.feature_kernel`, issue 27
+        item 3) on the factorised model (dense rock marginals), else ``None``."""
+        if not self.factorised or any(belief.idx[1 + i] is not None or belief.val[1 + i].shape[1] != 2
+                                      for i in range(self.k)):
+            return None
+        from .feature_kernel import rock_features
+        if self._rxy is None:
+            self._rxy = (self.rx.to(torch.float64).numpy().copy(), self.ry.to(torch.float64).numpy().copy())
+        return rock_features(belief.val[0], belief.idx[0], belief.val[1:1 + self.k], *self._rxy, self.n,
+                             remaining, self.max_depth, STEP_SCALE, PROXIMITY)
+
+    def reference(self, belief: Belief, remaining: torch.Tensor, dtype: torch.dtype = torch.float32
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The torch path (:meth:`RockFeatures.moments` and :func:`rock_step_features`): any model of the
+        family; the definition the fast path is tested against, and the cost benchmark's "before"."""
         ex, ey, p_exit, good = self.moments(belief)
         return rock_step_features(ex * self.n, ey * self.n, p_exit, good, self.rx, self.ry, self.n, remaining,
-                                  self.max_depth)
+                                  self.max_depth, dtype)
 
 
 _FEATURES = {"marginals": MarginalFeatures, "rocksample": RockFeatures, "rocksample-steps": RockStepFeatures}
@@ -591,19 +616,22 @@ class LeafNet(nn.Module):
     """
 
     def __init__(self, kind: str, global_width: int, per_rock: int = 0, hidden: Sequence[int] = (64, 64),
-                 pool: str = "mean"):
+                 pool: str = "mean", activation: str = "SiLU"):
         super().__init__()
         if kind not in ("mlp", "sets"):
             raise ValueError(f"LeafNet kind must be 'mlp' or 'sets', got {kind!r}")
         if pool not in POOLS:
             raise ValueError(f"LeafNet pool must be one of {POOLS}, got {pool!r}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"LeafNet activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
         self.kind, self.global_width, self.per_rock, self.pool = kind, int(global_width), int(per_rock), pool
+        self.activation = activation
         self.hidden = tuple(int(h) for h in hidden)
 
         def mlp(width: int, out: Optional[int]) -> nn.Sequential:
             layers: list[nn.Module] = []
             for h in self.hidden:
-                layers += [nn.Linear(width, h), nn.SiLU()]
+                layers += [nn.Linear(width, h), ACTIVATIONS[activation]()]
                 width = h
             if out is not None:
                 layers.append(nn.Linear(width, out))
@@ -617,38 +645,62 @@ class LeafNet(nn.Module):
         self.register_buffer("y_mean", torch.zeros(()))
         self.register_buffer("y_std", torch.ones(()))
 
-    def forward(self, glob: torch.Tensor, rock: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, glob: torch.Tensor, rock: Optional[torch.Tensor] = None, padded: bool = True) -> torch.Tensor:
+        """The value (target units). ``phi``'s first layer on ``[rock | glob]`` is split into its rock columns
+        on ``[M, k, per_rock]`` and its global columns on ``[M, G]`` once per row, broadcast over the rocks: the
+        same map as :meth:`reference_forward` without repeating the global features ``k`` times (issue 27,
+        item 3: the leaf is on the search's hot path). ``padded=False`` promises that no row has absent rocks
+        (a featuriser's own batch: one size), so the pooling skips the mask (the same numbers)."""
+        if self.kind != "sets":
+            return self.rho(glob).squeeze(1) * self.y_std + self.y_mean
+        first, P = self.phi[0], self.per_rock
+        z = nn.functional.linear(rock, first.weight[:, :P]) + \
+            nn.functional.linear(glob, first.weight[:, P:], first.bias).unsqueeze(1)
+        for j in range(1, len(self.phi)):
+            z = self.phi[j](z)
+        return self._head(z, glob, rock if padded else None)
+
+    def reference_forward(self, glob: torch.Tensor, rock: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """:meth:`forward` as written before issue 27's item 3 (``phi`` on the concatenation): the test's
+        reference and ``benchmarks.amortised cost``'s "before"."""
         if self.kind == "sets":
             g = glob.unsqueeze(1).expand(-1, rock.shape[1], -1)
-            z = self.phi(torch.cat([rock, g], 2))
-            if self.pool == "mean+sum":  # the sum sees how many rocks there are (a value adds over rocks)
-                # rows padded to more rocks (a batch of sizes) carry absent rocks with P(good) = -1
-                present = (rock[..., :1] >= 0).to(z.dtype)
-                total = (z * present).sum(1)
-                pooled = torch.cat([total / present.sum(1).clamp_min(1.0), total / STEP_SCALE], 1)
-            else:
-                pooled = z.mean(1)
-            x = torch.cat([pooled, glob], 1)
+            return self._head(self.phi(torch.cat([rock, g], 2)), glob, rock)
+        return self.rho(glob).squeeze(1) * self.y_std + self.y_mean
+
+    def _head(self, z: torch.Tensor, glob: torch.Tensor, rock: Optional[torch.Tensor]) -> torch.Tensor:
+        """The pooling over rocks and ``rho`` (``rock=None``: every rock present)."""
+        if self.pool == "mean+sum" and rock is None:
+            total = z.sum(1)
+            pooled = torch.cat([total / z.shape[1], total / STEP_SCALE], 1)
+        elif self.pool == "mean+sum":  # the sum sees how many rocks there are (a value adds over rocks)
+            # rows padded to more rocks (a batch of sizes) carry absent rocks with P(good) = -1
+            present = (rock[..., :1] >= 0).to(z.dtype)
+            total = (z * present).sum(1)
+            pooled = torch.cat([total / present.sum(1).clamp_min(1.0), total / STEP_SCALE], 1)
         else:
-            x = glob
-        return self.rho(x).squeeze(1) * self.y_std + self.y_mean
+            pooled = z.mean(1)
+        return self.rho(torch.cat([pooled, glob], 1)).squeeze(1) * self.y_std + self.y_mean
 
     def architecture(self) -> dict:
         return {"class": "LeafNet", "kind": self.kind, "global_width": self.global_width, "per_rock": self.per_rock,
-                "hidden": list(self.hidden), "activation": "SiLU", "pool": self.pool}
+                "hidden": list(self.hidden), "activation": self.activation, "pool": self.pool}
 
 
 #: how LeafNet's set encoder pools over rocks
 POOLS = ("mean", "mean+sum")
+#: LeafNet's hidden activations (``ReLU``: ~7x cheaper than ``SiLU`` per element on the search's CPU, issue 27)
+ACTIVATIONS = {"SiLU": nn.SiLU, "ReLU": lambda: nn.ReLU(inplace=True)}
 
 
-def leaf_net_for(featuriser, hidden: Sequence[int] = (64, 64), pool: Optional[str] = None) -> LeafNet:
+def leaf_net_for(featuriser, hidden: Sequence[int] = (64, 64), pool: Optional[str] = None,
+                 activation: str = "SiLU") -> LeafNet:
     """The network for a featuriser: the set encoder on RockSample's per-rock features (``pool`` default
     ``mean``; ``mean+sum`` for the size-free features), else an MLP."""
     if featuriser.kind in ("rocksample", "rocksample-steps"):
         pool = pool or ("mean+sum" if featuriser.kind == "rocksample-steps" else "mean")
-        return LeafNet("sets", featuriser.global_width, featuriser.per_rock, hidden, pool)
-    return LeafNet("mlp", featuriser.width, 0, hidden)
+        return LeafNet("sets", featuriser.global_width, featuriser.per_rock, hidden, pool, activation)
+    return LeafNet("mlp", featuriser.width, 0, hidden, activation=activation)
 
 
 def model_identity(problem: Any) -> dict:
@@ -700,6 +752,9 @@ class AmortisedLeaf:
         self.residual = meta.get("form") == "residual-rollout"
         self.prior, self.search_config = prior, None
         self.generator = torch.Generator().manual_seed(0)  # the rollout's tie-breaks (seeded at check_search)
+        # issue 27 item 3: the fast features and forward (False: the former path, for the cost benchmark)
+        self.fast = True
+        self.compiled = None  # the compiled leaf (feature_kernel.LeafKernel), False where it does not apply
         self.reset_timing()
 
     def reset_timing(self) -> None:
@@ -751,10 +806,20 @@ class AmortisedLeaf:
                                   f"call .check_search(config) first (the runner does)")
         t0 = time.perf_counter()
         dmax = self.config["max_depth"]
-        r = (dmax - depth.long()).clamp(0, dmax)
-        with torch.inference_mode():  # no autograd record (issue 27: the leaf is on the search's hot path)
-            y = self.net(*self.features(belief, r)).to(torch.float64)
-        v = y * self.h[dmax - r]
+        if self.fast and self.compiled is None:
+            from .feature_kernel import LeafKernel
+            self.compiled = LeafKernel.of(self.features, self.net, STEP_SCALE, PROXIMITY) or False
+        # features, network and h(r) in one compiled call (torchact.feature_kernel, issue 27 item 3)
+        v = self.compiled(belief, depth, self.h) if self.fast and self.compiled else None
+        if v is None:  # the torch path: the net's lean forward, or (fast False) the former path
+            r = (dmax - depth.long()).clamp(0, dmax)
+            with torch.inference_mode():  # no autograd record (issue 27: the leaf is on the search's hot path)
+                if self.fast:
+                    y = self.net(*self.features(belief, r), padded=False).to(torch.float64)
+                else:  # before issue 27's item 3 (benchmarks.amortised cost's "before")
+                    feats = getattr(self.features, "reference", self.features)
+                    y = self.net.reference_forward(*feats(belief, r)).to(torch.float64)
+            v = y * self.h[dmax - r]
         if self.residual:  # the rollout leaf's value (torchact.leaf, the compiled walk where the model has one)
             from .evaluators import ExactEFE
             from .leaf import rollout_values
@@ -777,6 +842,7 @@ class AmortisedLeaf:
                                                         self.meta["features"]["kind"]), self.meta,
                             getattr(problem, "prior", None))
         out.config, out.h, out.timing, out.search_config = self.config, self.h, self.timing, self.search_config
+        out.fast = self.fast  # its own compiled leaf (the layout's rocks), built at its first call
         return out
 
     def __repr__(self) -> str:
@@ -846,7 +912,11 @@ def load_leaf_checkpoint(path: Union[str, Path], problem: Any, *, config: Any = 
     check_leaf_identity(meta, problem, path=str(path))
     a = meta["architecture"]
     feats = leaf_features_for(problem, meta["features"]["max_depth"], meta["features"]["kind"])
-    net = LeafNet(a["kind"], a["global_width"], a["per_rock"], a["hidden"], a.get("pool", "mean"))
+    try:
+        net = LeafNet(a["kind"], a["global_width"], a["per_rock"], a["hidden"], a.get("pool", "mean"),
+                      a.get("activation", "SiLU"))
+    except ValueError as e:
+        raise CheckpointError(f"{str(path)!r}: its metadata does not describe a network ({e})") from None
     try:
         net.load_state_dict(state)
     except (RuntimeError, TypeError, KeyError) as e:

@@ -1,0 +1,155 @@
+"""Issue 27, item 3: the learned leaf's features in one pass over the search's belief arrays (C and numpy, equal
+to the one definition, rock_step_features, at float64 to 1e-12) and the network's lean forward (equal to the
+former one)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import problems
+from torchact import feature_kernel as fk
+from torchact.amortised import (CheckpointError, LeafNet, PROXIMITY, STEP_SCALE, RockStepFeatures, leaf_net_for,
+                                load_leaf_checkpoint, rock_step_features, save_leaf_checkpoint)
+from torchact.config import SearchOptions
+from torchact.model import Belief
+from torchact.search import search
+from train.selfplay import belief_rows
+
+
+def _tree_leaves(n, k, seed, sims=80):
+    p = problems.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random", layout_seed=seed)
+    cfg = SearchOptions(search="sophisticated", simulations=sims).resolve({**p.defaults, "seconds": None})
+    t = search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(seed),
+               prior=p.prior).tree
+    ids = torch.arange(t.num_nodes)
+    b = t.read_beliefs(ids)
+    r = (cfg.max_depth - t.depth[ids].long()).clamp_min(0)
+    return p, cfg, b, r
+
+
+def _reference(p, cfg, b, r):
+    """rock_step_features at float64 on the beliefs' exact moments (train.selfplay's rows of them)."""
+    n, k = p.params["layout_cells"]["n"], len(p.params["layout_cells"]["rocks"])
+    raw = belief_rows(b, p.model.sizes, n, k)
+    rocks = torch.tensor(p.params["layout_cells"]["rocks"], dtype=torch.float64)
+    return rock_step_features(raw["ex"], raw["ey"], raw["pexit"], raw["good"], rocks[:, 0], rocks[:, 1], n, r,
+                              cfg.max_depth, dtype=torch.float64)
+
+
+def _args(p, cfg, b, r, dense=False):
+    n, rocks = p.params["layout_cells"]["n"], p.params["layout_cells"]["rocks"]
+    k = len(rocks)
+    rx = torch.tensor([float(c[0]) for c in rocks], dtype=torch.float64).numpy()
+    ry = torch.tensor([float(c[1]) for c in rocks], dtype=torch.float64).numpy()
+    pos_val, pos_idx = b.val[0], b.idx[0]
+    if dense:  # the same position marginal as a dense [M, n^2 + 1] row
+        pos_val, pos_idx = b.dense(p.model.sizes)[0], None
+    return (pos_val, pos_idx, list(b.val[1:1 + k]), rx, ry, n, r, cfg.max_depth, STEP_SCALE, PROXIMITY)
+
+
+@pytest.mark.parametrize("n,k,seed", [(7, 8, 0), (5, 3, 4), (11, 11, 2)])
+@pytest.mark.parametrize("dense", [False, True])
+def test_kernel_and_numpy_equal_the_definition(n, k, seed, dense):
+    p, cfg, b, r = _tree_leaves(n, k, seed)
+    g_ref, q_ref = _reference(p, cfg, b, r)
+    args = _args(p, cfg, b, r, dense)
+    g_np, q_np = fk.rock_features_numpy(*args)
+    assert g_np.shape == g_ref.shape and q_np.shape == q_ref.shape
+    assert torch.allclose(g_np, g_ref, atol=1e-12, rtol=0) and torch.allclose(q_np, q_ref, atol=1e-12, rtol=0)
+    if fk.load() is None:
+        pytest.skip(fk.REASON)
+    g_c, q_c = fk.rock_features(*args)
+    assert torch.allclose(g_c, g_ref, atol=1e-12, rtol=0) and torch.allclose(q_c, q_ref, atol=1e-12, rtol=0)
+    # the featuriser (float32, what the net reads) is the definition rounded once
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    g32, q32 = feats(b, r)
+    assert g32.dtype == torch.float32 and torch.equal(g32, g_ref.float()) and torch.equal(q32, q_ref.float())
+
+
+def test_uncertain_position_and_the_exit():
+    """A position spread over two cells and the exit: E x, E y weigh the cells, P(exit) the rest (by hand)."""
+    p, cfg, b, r = _tree_leaves(5, 3, 1, sims=10)
+    M = 2
+    val = torch.tensor([[0.25, 0.5, 0.25], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    idx = torch.tensor([[6, 13, 25], [25, 0, 0]])                   # cells (1, 1), (3, 2), the exit (25)
+    good = [torch.tensor([[0.2, 0.8], [0.5, 0.5]], dtype=torch.float64) for _ in range(3)]
+    bel = Belief([val] + good, [idx] + [None] * 3)
+    rem = torch.tensor([5, 40])                                         # 40 > d_max: clamped
+    g, q = fk.rock_features_numpy(val, idx, good, *_args(p, cfg, b, r)[3:5], 5, rem, cfg.max_depth, STEP_SCALE,
+                                  PROXIMITY)
+    ex, ey = 0.25 * 1 + 0.5 * 3, 0.25 * 1 + 0.5 * 2
+    assert g[0, 0].item() == pytest.approx(0.25) and g[1, 0].item() == 1.0
+    assert g[0, 1].item() == pytest.approx((5 - ex) / 10) and g[0, 2].item() == pytest.approx(0.95 ** (5 - ex))
+    assert g[0, 5].item() == pytest.approx(5 / cfg.max_depth) and g[1, 5].item() == 1.0
+    assert g[0, 6 + 5].item() == 1.0 and g[1, 6 + cfg.max_depth].item() == 1.0 and float(g[:, 6:].sum()) == M
+    rx = p.params["layout_cells"]["rocks"][0][0]
+    ry = p.params["layout_cells"]["rocks"][0][1]
+    assert q[0, 0, 3].item() == pytest.approx((abs(rx - ex) + abs(ry - ey)) / 10)
+    if fk.load() is not None:
+        g_c, q_c = fk.rock_features(val, idx, good, *_args(p, cfg, b, r)[3:5], 5, rem, cfg.max_depth, STEP_SCALE,
+                                    PROXIMITY)
+        assert torch.allclose(g_c, g, atol=1e-12, rtol=0) and torch.allclose(q_c, q, atol=1e-12, rtol=0)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    g2, q2 = feats.reference(bel, rem, torch.float64)
+    assert torch.allclose(g2, g, atol=1e-6) and torch.allclose(q2, q, atol=1e-6)
+
+
+def test_no_compiler_and_switch_give_the_numpy_path(no_compiler, monkeypatch):
+    p, cfg, b, r = _tree_leaves(5, 3, 4)
+    args = _args(p, cfg, b, r)
+    want = fk.rock_features_numpy(*args)
+    no_compiler(fk)
+    assert fk.load() is None and "not available" in fk.REASON
+    got = fk.rock_features(*args)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    monkeypatch.setattr(fk, "_TRIED", False)
+    monkeypatch.setenv("TORCHACT_FEATURE_KERNEL", "0")
+    assert fk.load() is None
+
+
+@pytest.mark.parametrize("activation", ["SiLU", "ReLU"])
+def test_lean_forward_is_the_former_forward(activation):
+    """The split first layer (and the unmasked pooling of a featuriser's own batch) is the same map."""
+    torch.manual_seed(0)
+    net = LeafNet("sets", 39, 8, (16, 12), "mean+sum", activation).eval()
+    glob, rock = torch.randn(30, 39), torch.randn(30, 6, 8)
+    rock[..., 0] = rock[..., 0].abs()
+    with torch.inference_mode():
+        ref = net.reference_forward(glob, rock)
+        assert torch.allclose(net(glob, rock), ref, atol=1e-5, rtol=1e-5)
+        assert torch.allclose(net(glob, rock, padded=False), ref, atol=1e-5, rtol=1e-5)
+        padded = torch.cat([rock, torch.zeros(30, 2, 8)], 1)
+        padded[:, 6:, 0] = -1.0                                       # two absent rocks
+        assert torch.allclose(net(glob, padded), ref, atol=1e-5, rtol=1e-5)
+    mean = LeafNet("sets", 39, 8, (16,), "mean", activation).eval()
+    with torch.inference_mode():
+        assert torch.allclose(mean(glob, rock, padded=False), mean.reference_forward(glob, rock), atol=1e-5)
+    with pytest.raises(ValueError, match="activation"):
+        LeafNet("sets", 39, 8, (16,), "mean", "tanh")
+
+
+def test_fast_leaf_equals_the_former_leaf_and_relu_checkpoint_roundtrip(tmp_path):
+    """AmortisedLeaf's fast path (features in one pass, lean forward) gives the former path's values; a ReLU
+    checkpoint records and reloads its activation, and a bad one is refused in one line."""
+    p, cfg, b, r = _tree_leaves(7, 8, 0)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    torch.manual_seed(1)
+    net = leaf_net_for(feats, (32, 32), activation="ReLU")
+    path = tmp_path / "relu.pt"
+    save_leaf_checkpoint(path, net, feats, problem=p, config=cfg)
+    leaf = load_leaf_checkpoint(path, p, config=cfg)
+    assert leaf.net.activation == "ReLU" and leaf.meta["architecture"]["activation"] == "ReLU"
+    depth = torch.tensor(cfg.max_depth) - r
+    fast = leaf.leaf_value(p.model, b, depth)
+    leaf.fast = False
+    slow = leaf.leaf_value(p.model, b, depth)
+    assert torch.allclose(fast, slow, rtol=1e-5, atol=1e-5) and leaf.timing["leaf_calls"] == 2
+    meta = json.loads((tmp_path / "relu.pt.json").read_text())
+    blob = torch.load(path, weights_only=True)
+    meta["architecture"]["activation"] = "GELU"
+    blob["meta_json"] = json.dumps(meta)
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="activation"):
+        load_leaf_checkpoint(tmp_path / "bad.pt", p, config=cfg)
