@@ -207,10 +207,10 @@ def test_siblings_rows_share_a_set_per_decision_and_match_the_tree(tmp_path):
     assert all(sum(r["t"] == t and r["r"] == dmax - 1 for r in rows) >= 2 for t in {r["t"] for r in rows})
     d = selfplay_leaves(path, max_depth=dmax, delta=0.95)
     depth1 = d.remaining == dmax - 1
-    assert bool((d.sib[~depth1] == -1).all()) and bool((d.sib[depth1] >= 0).all())
-    key = torch.tensor([r["seed"] * 1000 + r["t"] for r in rows])
-    for s in torch.unique(d.sib[depth1]).tolist():   # a set is one decision of one episode
-        assert torch.unique(key[d.sib == s]).numel() == 1
+    assert bool((d.sib[depth1] >= 0).all()) and bool((d.sib[d.remaining == dmax] == -1).all())
+    key = torch.tensor([(r["seed"] * 1000 + r["t"]) * 10000 + r.get("parent", 0) for r in rows])
+    for s in torch.unique(d.sib[d.sib >= 0]).tolist():   # a set: one parent in one decision of one episode
+        assert torch.unique(key[d.sib == s]).numel() == 1 and int((d.sib == s).sum()) >= 2
     # the pair loss trains on them, and the summary reports the held-out sibling-difference error
     out = tmp_path / "pw.pt"
     base = ["--problem", "rocksample", "--n", "5", "--k", "3", "--layout", "random", "--heuristic", "--preferences", "task", "--target",
@@ -222,6 +222,35 @@ def test_siblings_rows_share_a_set_per_decision_and_match_the_tree(tmp_path):
     assert meta["training"]["heldout_sibling_rmse_nats"] >= 0
     with pytest.raises(SystemExit):   # no sibling sets among root rows alone: one clear error line
         train_main(base + ["--pair-weight", "1", "--kinds", "root", "--overwrite"])
+
+
+def test_deep_sibling_sets_label_the_children_of_inner_nodes(tmp_path):
+    """--deep-sets S labels the children of up to S inner nodes at depths 1 .. --deep-max - 1, one parent per
+    depth in turn; each row's parent is its parent node in the tree (its parent edge's node), and the rows of
+    one parent in one decision are one sibling set."""
+    from train.selfplay import deep_sibling_sets
+
+    path = tmp_path / "deep.jsonl"
+    assert selfplay_main(["--out", str(path), "--episodes", "1", "--sizes", "5x3", "--sims", "400", "--seed", "72",
+                          "--max-steps", "2", "--twin-every", "0", "--per-decision", "1", "--min-visits", "2",
+                          "--deep-sets", "3", "--deep-max", "4", "--quiet"]) == 0
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    dmax = rows[0]["dmax"]
+    child_depths = {dmax - r["r"] for r in rows if r["kind"] == "child"}
+    assert child_depths and child_depths <= {2, 3, 4} and 2 in child_depths
+    assert all(r["parent"] == -1 for r in rows if r["kind"] == "root")
+    d = selfplay_leaves(path, max_depth=dmax, delta=0.95)
+    deep = torch.tensor([r["kind"] == "child" for r in rows])
+    assert bool((d.sib[deep] >= 0).all())
+    # the selection by hand: a tree of parents 0 <- 1, 2 (depth 1) <- 3, 4 (of 1), 5 (of 2) at depth 2
+    parent = torch.tensor([-1, 0, 0, 1, 1, 2, 3, 3])
+    depth = torch.tensor([0, 1, 1, 2, 2, 2, 3, 3])
+    ok = torch.tensor([False, True, True, True, True, True, True, True])
+    g = torch.Generator().manual_seed(0)
+    assert deep_sibling_sets(ok, parent, depth, 1, 4, g).tolist() == [3, 4]        # depth 1 first: node 1 (2 kids)
+    assert deep_sibling_sets(ok, parent, depth, 5, 4, g).tolist() == [3, 4, 6, 7]  # then depth 2: node 3
+    assert deep_sibling_sets(ok, parent, depth, 5, 2, g).tolist() == [3, 4]        # --deep-max 2: parents at depth 1
+    assert deep_sibling_sets(ok, parent, depth, 0, 4, g).numel() == 0
 
 
 def test_sibling_errors_closed_form_and_pair_loss_trains():

@@ -313,6 +313,8 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     sp.add_argument("--resume", default=None, metavar="CKPT",
                     help="continue training from this checkpoint (its weights, optimizer and epoch count)")
     t.add_argument("--hidden", default="128,128", help="hidden widths, comma-separated (default 128,128)")
+    t.add_argument("--activation", default="SiLU", choices=("SiLU", "ReLU"),
+                   help="--selfplay: the leaf network's hidden activation (default SiLU; ReLU is cheaper at the leaves)")
     t.add_argument("--embed", type=int, default=32, help="embedding width for sparse factors (default 32)")
     t.add_argument("--epochs", type=int, default=150)
     t.add_argument("--lr", type=float, default=3e-3)
@@ -543,7 +545,7 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
         net.load_state_dict(resume["last_state_dict"])
     else:
         torch.manual_seed(args.train_seed)
-        net = leaf_net_for(feats, hidden)
+        net = leaf_net_for(feats, hidden, activation=args.activation)
     logdir = args.logdir or f"runs/amortised/selfplay__{args.train_seed}__{int(time.time())}"
     writer = SummaryWriter(logdir)
     state: dict = {}

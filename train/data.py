@@ -405,8 +405,9 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
     Rows of another horizon than ``max_depth`` are refused (the label is the value of the remaining steps at
     the search's delta and horizon). ``residual_config`` (a search config): the residual form, ``base`` = the
     rollout leaf's value of each row at that config (:func:`rollout_base`) and ``y = (V - base) / h(r)``.
-    ``sib``: rows one step below the root (``r = d_max - 1``: the root's children, kinds ``node`` and
-    ``child``) of one decision share a sibling set; every other row has -1."""
+    ``sib``: the non-root rows of one decision with one ``parent`` node share a sibling set (rows written
+    before ``parent`` was: those one step below the root, ``r = d_max - 1``); the roots have -1 (a set of one
+    row is no set: :func:`train.amortised.fit_leaf` skips it)."""
     import json
 
     from torchact.amortised import rock_step_features
@@ -426,8 +427,19 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
         raise ValueError(f"{path}: rows with d_max {sorted(bad)}, the search has {max_depth} (another delta or epsilon)")
     h = torch.from_numpy(horizon_weights(delta, max_depth))
     sets: dict = {}
-    for r in rows:  # the children of one root: one sibling set per (episode, decision)
-        r["_sib"] = sets.setdefault((r["seed"], r["t"]), len(sets)) if r["r"] == max_depth - 1 else -1
+    for r in rows:  # the children of one node: one sibling set per (episode, decision, parent)
+        if r["kind"] == "root":
+            r["_sib"] = -1
+        elif "parent" in r:  # rows since issue 27's ninth session: sets at every depth
+            r["_sib"] = sets.setdefault((r["seed"], r["t"], r["parent"]), len(sets))
+        else:  # earlier rows: the root's children only
+            r["_sib"] = sets.setdefault((r["seed"], r["t"], 0), len(sets)) if r["r"] == max_depth - 1 else -1
+    size: dict = {}
+    for r in rows:
+        size[r["_sib"]] = size.get(r["_sib"], 0) + 1
+    for r in rows:  # a set of one row is no set
+        if size[r["_sib"]] < 2:
+            r["_sib"] = -1
     parts = []
     by_size: dict = {}
     for r in rows:

@@ -15,6 +15,13 @@ random root actions (among the expanded ones) for coverage. After every decision
 * with ``--siblings``, every non-terminal child of the root (depth 1) with at least ``--min-visits`` visits
   (``kind = "child"``, its ``action``): siblings labelled by one search, for a loss on their differences (the
   leaf's job is to rank siblings; issue 27);
+* with ``--deep-sets S``, the children of up to ``S`` inner nodes at depths 1 .. ``--deep-max - 1`` (children at
+  depths 2 .. ``--deep-max``, where the search actually reads its leaves; one parent per depth in turn, each
+  drawn uniformly among those with at least two labellable children), every child with ``--min-visits``
+  visits (kind ``child``);
+
+every non-root row carries ``parent`` (its parent node's id in that decision's tree): rows of one decision with
+one parent are one sibling set (:func:`train.data.selfplay_leaves`);
 
 and on every ``--twin-every``-th decision a second, independent search (another generator) from the same root
 belief, whose root ``V`` is the row's ``twin``: ``V - twin`` over those rows measures the label noise.
@@ -42,7 +49,7 @@ from torchact.config import SearchOptions, float_in
 from torchact.planners import make_planner
 from torchact.search import search
 
-__all__ = ["main", "belief_rows", "parse_sizes"]
+__all__ = ["main", "belief_rows", "parse_sizes", "deep_sibling_sets"]
 
 
 def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
@@ -55,6 +62,24 @@ def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
     ey = pos[:, : n * n] @ (cells // n).to(torch.float64)
     good = torch.stack([dense[1 + i][:, 1].to(torch.float64) for i in range(k)], 1)
     return {"ex": ex, "ey": ey, "pexit": pos[:, n * n], "good": good}
+
+
+def deep_sibling_sets(ok: torch.Tensor, parent: torch.Tensor, depth: torch.Tensor, sets: int, deep_max: int,
+                      gen: torch.Generator) -> torch.Tensor:
+    """The labellable children (``ok [m]``) of up to ``sets`` parents at depths ``1 .. deep_max - 1`` with at
+    least two of them: one parent per depth in turn (the shallowest first), each uniform among its depth's."""
+    kids = ok.nonzero().flatten()
+    par = parent[kids]
+    par_ids, counts = torch.unique(par[par >= 0], return_counts=True)
+    cand = par_ids[(counts >= 2) & (depth[par_ids] >= 1) & (depth[par_ids] < deep_max)]
+    by_depth = [cand[depth[cand] == d] for d in range(1, deep_max)]
+    by_depth = [c[torch.randperm(c.numel(), generator=gen)] for c in by_depth if c.numel()]
+    chosen: list[int] = []
+    j = 0
+    while len(chosen) < sets and any(j < c.numel() for c in by_depth):
+        chosen += [int(c[j]) for c in by_depth if j < c.numel()][: sets - len(chosen)]
+        j += 1
+    return kids[torch.isin(par, torch.tensor(chosen, dtype=torch.long))]
 
 
 def _config(problem, sims: int, epsilon=None):
@@ -166,6 +191,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--min-visits", type=int, default=20, help="an inner node's visits to be labelled (default 20)")
     p.add_argument("--siblings", action="store_true",
                    help="also label every child of the root with --min-visits visits (kind child)")
+    p.add_argument("--deep-sets", type=int, default=0,
+                   help="also label the children of this many inner nodes at depths 1 .. --deep-max - 1 (kind child)")
+    p.add_argument("--deep-max", type=int, default=6, help="the deepest sibling set's depth (default 6)")
     p.add_argument("--twin-every", type=int, default=3, help="a second search every this many decisions (0: none)")
     p.add_argument("--explore", type=float, default=0.1)
     p.add_argument("--max-steps", type=int, default=60)
@@ -181,6 +209,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for name in ("episodes", "sims", "per_decision", "min_visits", "max_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if args.deep_sets < 0 or args.deep_max < 2:
+        p.error("--deep-sets must be >= 0 and --deep-max >= 2")
     if args.twin_every < 0 or not 0 <= args.explore <= 1:
         p.error("--twin-every must be >= 0 and --explore in [0, 1]")
     torch.set_num_threads(args.threads)
@@ -216,9 +246,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     cand = ok.nonzero().flatten()
                     pick = cand[torch.randperm(cand.numel(), generator=gen)[: args.per_decision]]
                     kinds = ["root"] + ["node"] * pick.numel()
+                    parent = torch.full((m,), -1, dtype=torch.long)   # a node's parent node (the root: -1)
+                    pe = t.parent_edge[1:m]
+                    parent[1:] = torch.where(pe >= 0, t.e_node[pe.clamp_min(0)], -1)
                     if args.siblings:
                         kids = (ok & (t.depth[:m] == 1)).nonzero().flatten()
                         kids = kids[~torch.isin(kids, pick)]   # a child drawn above is labelled once
+                        pick = torch.cat([pick, kids])
+                        kinds += ["child"] * kids.numel()
+                    if args.deep_sets:
+                        kids = deep_sibling_sets(ok, parent, t.depth[:m], args.deep_sets, args.deep_max, gen)
+                        kids = kids[~torch.isin(kids, pick)]
                         pick = torch.cat([pick, kids])
                         kinds += ["child"] * kids.numel()
                     ids = torch.cat([torch.zeros(1, dtype=torch.long), pick])
@@ -234,7 +272,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                      "visits": float(t.visits[node]) if j else float(res.stats["simulations"]),
                                      "ex": float(raw["ex"][j]), "ey": float(raw["ey"][j]),
                                      "pexit": float(raw["pexit"][j]), "good": [round(float(x), 6) for x in raw["good"][j]],
-                                     "twin": twin if j == 0 else None})
+                                     "twin": twin if j == 0 else None, "parent": int(parent[node])})
                     step[0] += 1
                     if args.explore > 0 and float(torch.rand((), generator=gen)) < args.explore:
                         allowed = (res.policy > 0).nonzero().flatten()
