@@ -309,8 +309,9 @@ def cost_main(argv: Sequence[str]) -> int:
     interleaved call by call in one process (issue 27). The leaves are the unexpanded, non-terminal nodes of
     seeded searches of the task rows' configuration on random layouts (``--layouts``), taken ``--batch`` at a
     time (the search's K); each round times one call of each arm, in a rotating order: ``rollout``, ``learned``
-    (the features in one pass, :mod:`torchact.feature_kernel`, and the lean forward) and ``learned-before``
-    (``AmortisedLeaf.fast = False``: the torch features and the former forward, the eighth landing's path).
+    (features, network and ``h(r)`` in one compiled call, :mod:`torchact.feature_kernel`; the lean torch forward
+    without a compiler) and ``learned-before`` (``--before-checkpoint``'s network, default the same, with
+    ``AmortisedLeaf.fast = False``: the torch features and the former forward, the eighth landing's path).
     Prints µs per leaf for each, their ratios (medians over rounds of per-round ratios) and the load average.
     ``--search-sims S``: also, per layout and round of ``--search-rounds``, one seeded search of ``S``
     simulations with each learned arm (alternating which goes first), and the leaf's and the edges' exact EFE
@@ -323,6 +324,8 @@ def cost_main(argv: Sequence[str]) -> int:
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.amortised cost")
     p.add_argument("--checkpoint", required=True)
+    p.add_argument("--before-checkpoint", default=None,
+                   help="the learned-before arm's network (default --checkpoint's), e.g. the eighth landing's 64-64 SiLU")
     p.add_argument("--n", type=int, default=7)
     p.add_argument("--k", type=int, default=8)
     p.add_argument("--layouts", type=int, default=4, help="random layouts 0.. whose search trees give the leaves")
@@ -352,8 +355,11 @@ def cost_main(argv: Sequence[str]) -> int:
                             epsilon=args.epsilon).resolve({**problem.defaults, "seconds": None})
         try:
             leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
+            before = load_leaf_checkpoint(args.before_checkpoint or args.checkpoint, problem, config=cfg)
         except (ValueError, TypeError) as e:
             p.error(str(e))
+        before.fast = False
+        learned = {"learned": leaf, "learned-before": before}
         b0 = problem.model.initial_belief()
         res = search(problem.model, b0, config=cfg, generator=torch.Generator().manual_seed(lay), prior=problem.prior)
         t = res.tree
@@ -366,14 +372,13 @@ def cost_main(argv: Sequence[str]) -> int:
             order = names[r % 3:] + names[: r % 3]
             dt = {}
             for arm in order:
-                leaf.fast = arm == "learned"
                 t0 = time.perf_counter()
                 if arm == "rollout":
                     rollout_values(problem.model, ev, problem.prior, b, depth, dmax=cfg.max_depth, delta=cfg.delta,
                                    rollout_depth=cfg.rollout_depth, rollout=cfg.rollout, generator=gen,
                                    threshold=cfg.outcome_threshold)
                 else:
-                    leaf.leaf_value(problem.model, b, depth)
+                    learned[arm].leaf_value(problem.model, b, depth)
                 dt[arm] = (time.perf_counter() - t0) / ids.numel()
                 arms[arm].append(dt[arm])
             for key in ratios:
@@ -381,22 +386,25 @@ def cost_main(argv: Sequence[str]) -> int:
                 ratios[key].append(dt[a] / dt[c])
         if args.search_sims:
             scfg = dataclasses.replace(cfg, simulations=args.search_sims)
-            leaf.check_search(scfg)
+            for ev_ in learned.values():
+                ev_.check_search(scfg)
             for r in range(args.search_rounds):
                 for arm in (("learned", "learned-before") if r % 2 == 0 else ("learned-before", "learned")):
-                    leaf.fast = arm == "learned"
-                    leaf.reset_timing()
+                    ev_ = learned[arm]
+                    ev_.reset_timing()
                     t0 = time.perf_counter()
                     out = search(problem.model, b0, config=scfg, generator=torch.Generator().manual_seed(100 + lay),
-                                 prior=problem.prior, evaluator=leaf)
+                                 prior=problem.prior, evaluator=ev_)
                     acc = per_sim[arm]
                     acc["search_s"] += time.perf_counter() - t0
-                    acc["leaf_s"] += leaf.timing["leaf_seconds"]
-                    acc["g1_s"] += leaf.timing["g1_seconds"]
+                    acc["leaf_s"] += ev_.timing["leaf_seconds"]
+                    acc["g1_s"] += ev_.timing["g1_seconds"]
                     acc["sims"] += int(out.stats["simulations"])
     med = lambda x: float(torch.tensor(x).median())  # noqa: E731
     rec = {"n": args.n, "k": args.k, "batch": args.batch, "rounds": len(arms["rollout"]), "checkpoint": args.checkpoint,
-           "architecture": leaf.meta["architecture"], "max_depth": cfg.max_depth,
+           "architecture": leaf.meta["architecture"], "before_checkpoint": args.before_checkpoint or args.checkpoint,
+           "before_architecture": before.meta["architecture"], "max_depth": cfg.max_depth,
+           "compiled": bool(leaf.compiled),
            **{f"{a}_us_per_leaf": 1e6 * med(arms[a]) for a in names},
            **{f"ratio_{k.replace('/', '_over_').replace('-', '_')}": med(v) for k, v in ratios.items()},
            "loadavg_start": load0, "loadavg": os.getloadavg(), "threads": 1}

@@ -104,6 +104,8 @@ def test_no_compiler_and_switch_give_the_numpy_path(no_compiler, monkeypatch):
     assert fk.load() is None and "not available" in fk.REASON
     got = fk.rock_features(*args)
     assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    assert fk.LeafKernel.of(feats, leaf_net_for(feats, (8,), activation="ReLU"), STEP_SCALE, PROXIMITY) is None
     monkeypatch.setattr(fk, "_TRIED", False)
     monkeypatch.setenv("TORCHACT_FEATURE_KERNEL", "0")
     assert fk.load() is None
@@ -130,26 +132,72 @@ def test_lean_forward_is_the_former_forward(activation):
         LeafNet("sets", 39, 8, (16,), "mean", "tanh")
 
 
-def test_fast_leaf_equals_the_former_leaf_and_relu_checkpoint_roundtrip(tmp_path):
-    """AmortisedLeaf's fast path (features in one pass, lean forward) gives the former path's values; a ReLU
-    checkpoint records and reloads its activation, and a bad one is refused in one line."""
+@pytest.mark.parametrize("activation,hidden", [("ReLU", (32, 32)), ("SiLU", (16, 8, 12))])
+def test_fast_leaf_equals_the_former_leaf_and_checkpoint_roundtrip(tmp_path, activation, hidden):
+    """AmortisedLeaf's compiled leaf (feature_kernel.LeafKernel: features, network, h(r) in one call) and its
+    torch fallback (the lean forward) give the former path's values; the compiled weights follow an in-place
+    change of the net; another layout (for_problem) gets its own; a checkpoint records and reloads its
+    activation, and a bad one is refused in one line."""
     p, cfg, b, r = _tree_leaves(7, 8, 0)
     feats = RockStepFeatures.for_problem(p, cfg.max_depth)
     torch.manual_seed(1)
-    net = leaf_net_for(feats, (32, 32), activation="ReLU")
-    path = tmp_path / "relu.pt"
+    net = leaf_net_for(feats, hidden, activation=activation)
+    path = tmp_path / "net.pt"
     save_leaf_checkpoint(path, net, feats, problem=p, config=cfg)
     leaf = load_leaf_checkpoint(path, p, config=cfg)
-    assert leaf.net.activation == "ReLU" and leaf.meta["architecture"]["activation"] == "ReLU"
+    assert leaf.net.activation == activation and leaf.meta["architecture"]["activation"] == activation
     depth = torch.tensor(cfg.max_depth) - r
+    depth[:3] = torch.tensor([0, cfg.max_depth, cfg.max_depth + 2])   # the clamps at both ends
     fast = leaf.leaf_value(p.model, b, depth)
+    assert fk.load() is None or leaf.compiled                          # the compiled leaf where it loads
     leaf.fast = False
     slow = leaf.leaf_value(p.model, b, depth)
-    assert torch.allclose(fast, slow, rtol=1e-5, atol=1e-5) and leaf.timing["leaf_calls"] == 2
-    meta = json.loads((tmp_path / "relu.pt.json").read_text())
+    leaf.fast, compiled, leaf.compiled = True, leaf.compiled, False
+    lean = leaf.leaf_value(p.model, b, depth)
+    assert torch.allclose(fast, slow, rtol=1e-5, atol=1e-5) and torch.allclose(lean, slow, rtol=1e-5, atol=1e-5)
+    assert leaf.timing["leaf_calls"] == 3 and float(slow.abs().max()) > 0
+    leaf.compiled = compiled
+    with torch.no_grad():
+        leaf.net.rho[-1].bias += 1.0                                   # V moves by h(depth) * y_std
+    moved = leaf.leaf_value(p.model, b, depth)
+    hd = leaf.h[depth.clamp(0, cfg.max_depth)]
+    assert torch.allclose(moved - fast, hd * float(leaf.net.y_std), rtol=1e-4, atol=1e-4)
+    other = problems.make("rocksample", n=7, k=8, heuristic=True, preferences="task", layout="random", layout_seed=9)
+    o = leaf.for_problem(other)
+    assert o.compiled is None and o.fast
+    o.leaf_value(other.model, b, depth)
+    if fk.load() is not None:
+        assert o.compiled and o.compiled is not leaf.compiled and o.compiled.f is o.features
+    meta = json.loads((tmp_path / "net.pt.json").read_text())
     blob = torch.load(path, weights_only=True)
     meta["architecture"]["activation"] = "GELU"
     blob["meta_json"] = json.dumps(meta)
     torch.save(blob, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match="activation"):
         load_leaf_checkpoint(tmp_path / "bad.pt", p, config=cfg)
+
+
+def test_cost_benchmark_times_every_arm(tmp_path, capsys):
+    """benchmarks.amortised cost: per leaf (rollout, learned, learned-before on another network) and per
+    simulation (the leaf against the edges' exact EFE), one JSON record appended to --out."""
+    from benchmarks.amortised import main as bench_main
+
+    p, cfg, _, _ = _tree_leaves(5, 3, 0, sims=10)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    for name, act, hidden in (("a.pt", "ReLU", (8,)), ("b.pt", "SiLU", (8, 8))):
+        save_leaf_checkpoint(tmp_path / name, leaf_net_for(feats, hidden, activation=act), feats, problem=p, config=cfg)
+    out = tmp_path / "cost.jsonl"
+    assert bench_main(["cost", "--checkpoint", str(tmp_path / "a.pt"), "--before-checkpoint", str(tmp_path / "b.pt"),
+                       "--n", "5", "--k", "3", "--layouts", "1", "--rounds", "3", "--batch", "8", "--search-sims", "30",
+                       "--search-rounds", "2", "--out", str(out)]) == 0
+    rec = json.loads(out.read_text().splitlines()[-1])
+    assert rec["rounds"] == 3 and rec["architecture"]["activation"] == "ReLU"
+    assert rec["before_architecture"]["hidden"] == [8, 8]
+    for arm in ("rollout", "learned", "learned-before"):
+        assert rec[f"{arm}_us_per_leaf"] > 0
+    for arm in ("learned_search", "learned_before_search"):
+        s = rec[arm]
+        assert s["simulations"] == 60 and s["leaf_over_efe"] == pytest.approx(s["leaf_us_per_sim"] / s["efe_us_per_sim"])
+    with pytest.raises(SystemExit):
+        bench_main(["cost", "--checkpoint", str(tmp_path / "a.pt"), "--rounds", "0"])
+    capsys.readouterr()

@@ -35,6 +35,13 @@ SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
 
+/* the network's loops in an AVX2 clone too, chosen at load time where the CPU has it (x86-64, GCC or clang) */
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__)) && !defined(TORCHACT_NO_CLONES)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
+
 /* the size-free RockSample leaf features of M beliefs (torchact/feature_kernel.py): float64 out */
 void rock_step_features(int64_t M, int64_t k, int64_t n, int64_t dmax, int64_t Kp,
                         const double *pos_val, const int64_t *pos_idx, const double *const *good,
@@ -71,11 +78,12 @@ void rock_step_features(int64_t M, int64_t k, int64_t n, int64_t dmax, int64_t K
 
 /* y = act(b + x Wt), Wt [nin, nout] row-major (a torch Linear's weight transposed), float32 as torch's
    network: an axpy over the outputs (vectorised) */
-static void dense(const float *x, int64_t nin, const float *Wt, const float *b, int64_t nout, float *y, int act) {
+static inline void dense(const float *x, int64_t nin, const float *Wt, const float *b, int64_t nout, float *y, int act,
+                         int sparse) {
     for (int64_t j = 0; j < nout; j++) y[j] = b[j];
     for (int64_t i = 0; i < nin; i++) {
         const float xi = x[i];
-        if (xi == 0.0f) continue;                      /* the one-hot of r: most inputs are 0 */
+        if (sparse && xi == 0.0f) continue;            /* the global features: the one-hot of r is mostly 0 */
         const float *w = Wt + i * nout;
         for (int64_t j = 0; j < nout; j++) y[j] += xi * w[j];
     }
@@ -88,7 +96,7 @@ static void dense(const float *x, int64_t nin, const float *Wt, const float *b, 
    layers per rock, the pool (mean, or mean and sum / scale), rho; out [M] = raw * y_std + y_mean (float64).
    dims: phi's widths (nphi), then rho's (nrho, the last 1); W[l], B[l]: layer l's transposed weight and bias
    (phi's, then rho's). */
-void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, const double *rock,
+CLONES void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, const double *rock,
              int64_t nphi, int64_t nrho, const int64_t *dims, const float *const *W, const float *const *B,
              int64_t act, int64_t sum_pool, double scale, double y_std, double y_mean, double *out) {
     int64_t wmax = G + 2;
@@ -97,7 +105,7 @@ void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, con
     float gvec[wmax], a[wmax], c[wmax], total[wmax], x[pooled + G], r[P];
     for (int64_t m = 0; m < M; m++) {
         for (int64_t j = 0; j < G; j++) x[pooled + j] = (float)glob[m * G + j];
-        dense(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0);      /* the global rows' part, with the bias */
+        dense(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);   /* the global rows' part, with the bias */
         for (int64_t j = 0; j < H; j++) total[j] = 0.0f;
         for (int64_t i = 0; i < k; i++) {
             for (int64_t q = 0; q < P; q++) r[q] = (float)rock[(m * k + i) * P + q];
@@ -111,7 +119,7 @@ void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, con
             else { for (int64_t j = 0; j < h0; j++) a[j] = a[j] / (1.0f + expf(-a[j])); }
             float *cur = a, *nxt = c;
             for (int64_t l = 1; l < nphi; l++) {
-                dense(cur, dims[l - 1], W[l], B[l], dims[l], nxt, (int)act);
+                dense(cur, dims[l - 1], W[l], B[l], dims[l], nxt, (int)act, 0);
                 float *t = cur; cur = nxt; nxt = t;
             }
             for (int64_t j = 0; j < H; j++) total[j] += cur[j];
@@ -123,7 +131,7 @@ void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, con
         float *bufs[2] = {a, c};
         for (int64_t l = 0; l < nrho; l++) {
             float *nxt = bufs[l % 2];
-            dense(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt, l + 1 < nrho ? (int)act : 0);
+            dense(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt, l + 1 < nrho ? (int)act : 0, l == 0);
             cur = nxt; width = dims[nphi + l];
         }
         out[m] = (double)cur[0] * y_std + y_mean;
