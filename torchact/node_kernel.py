@@ -37,7 +37,8 @@ import torch
 from .ckernel import load_once, pointer
 from .model import LN_FLOOR_OUTCOME, Belief, GenerativeModel
 
-__all__ = ["NodeKernel", "for_model", "load", "REASON", "SOURCE", "MERGE_DECIMALS"]
+__all__ = ["NodeKernel", "TreeWalk", "for_model", "walk_for", "load", "REASON", "SOURCE", "MERGE_DECIMALS",
+           "WALK_FIELDS"]
 
 #: decimals to which posteriors are rounded before children of one edge are compared (the C source's 1e12;
 #: :data:`torchact.sophisticated.MERGE_DECIMALS` is this number)
@@ -275,6 +276,241 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
     }
     return C;
 }
+
+/* ---- best-first's per-iteration bookkeeping (torchact.sophisticated._Search.descend / backup) -------------
+   The tree's fields, F[f] in the order of WALK_FIELDS (torchact/node_kernel.py): */
+enum { T_TERMINAL, T_SOLVED, T_N_EDGES, T_N_ALLOWED, T_EDGE, T_Q, T_E_VISITS, T_E_SOLVED, T_START, T_N_CHILD,
+       T_PROB, T_VISITS, T_LNEH, T_E_NODE, T_G1, T_PARENT_EDGE, T_DEPTH, T_V, T_V0 };
+#define FU8(f) ((uint8_t *)F[f])
+#define FI64(f) ((int64_t *)F[f])
+#define FDBL(f) ((double *)F[f])
+
+/* numpy's pairwise sum of n doubles (its add.reduce over a contiguous row): the same bits */
+static double np_sum(const double *a, int64_t n)
+{
+    if (n < 8) {
+        double r = 0.0;
+        for (int64_t i = 0; i < n; i++) r += a[i];
+        return r;
+    }
+    if (n <= 128) {
+        double r[8];
+        int64_t i;
+        for (int64_t j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int64_t j = 0; j < 8; j++) r[j] += a[i + j];
+        double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) s += a[i];
+        return s;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return np_sum(a, n2) + np_sum(a + n2, n - n2);
+}
+
+/* k walkers descend from the root (node 0) on softmax(kappa ln E(v') - gamma Q + ln E_h [+ ln E]) + Gumbel
+   noise[level, walker] among the unsolved edges (eq. 5, second line; action_selection.selection_logits), a
+   node with an unexpanded action (within the widening, widen > 0) stopping its walker; at an edge the walker
+   takes the unsolved child with the largest P(o) / (1 + N), the r-th walker at one edge the r-th of that order.
+   Then every node and edge passed gets one visit, and each stopped walker its node's r-th unused action by
+   ln E_h + noise[levels - 1, slot] (search_base.expansion_actions, expand="one"). Writes exp_nodes [k]
+   (*n_exp of them, in the order numpy's descent gives) and (parents, acts) [k]; returns how many pairs, or -1
+   when a walker would pass the noise's levels. Scratch: cur, live, e_of [k], pn, pe [levels * k], lg [U]. */
+int64_t bf_descend(int64_t k, int64_t U, int64_t levels, void *const *F, const double *noise, const double *lnE,
+                   double kappa, double gamma, double widen, int64_t *exp_nodes, int64_t *n_exp, int64_t *parents,
+                   int64_t *acts, int64_t *cur, int64_t *live, int64_t *e_of, int64_t *pn, int64_t *pe, double *lg,
+                   double *ex)
+{
+    const uint8_t *terminal = FU8(T_TERMINAL), *solved = FU8(T_SOLVED), *e_solved = FU8(T_E_SOLVED);
+    const int64_t *n_edges = FI64(T_N_EDGES), *n_allowed = FI64(T_N_ALLOWED), *edge = FI64(T_EDGE);
+    const int64_t *start = FI64(T_START), *n_child = FI64(T_N_CHILD);
+    const double *Q = FDBL(T_Q), *prob = FDBL(T_PROB), *lnEh = FDBL(T_LNEH);
+    double *visits = FDBL(T_VISITS), *e_visits = FDBL(T_E_VISITS);
+    int64_t nl = k, npn = 0, npe = 0, ne = 0;
+    for (int64_t i = 0; i < k; i++) { live[i] = i; cur[i] = 0; }
+    for (int64_t level = 0; nl > 0; level++) {
+        int64_t m = 0;
+        for (int64_t j = 0; j < nl; j++) {              /* only a solved root can stop a walker here */
+            int64_t v = cur[live[j]];
+            if (!(terminal[v] | solved[v])) live[m++] = live[j];
+        }
+        nl = m;
+        m = 0;
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t v = cur[live[j]];
+            pn[npn++] = v;
+            int64_t can = n_edges[v] < n_allowed[v];    /* unexpanded actions first */
+            if (widen != 0.0) {                         /* progressive widening, unless every edge is solved */
+                int64_t all_solved = 1;
+                for (int64_t a = 0; a < U; a++) {
+                    int64_t e = edge[v * U + a];
+                    if (e != -1 && !e_solved[e]) all_solved = 0;
+                }
+                int64_t room = (double)n_edges[v] < 1 + floor(widen * sqrt(visits[v]));
+                can = can && (room || all_solved);
+            }
+            if (can) exp_nodes[ne++] = v;
+            else live[m++] = live[j];
+        }
+        nl = m;
+        if (!nl) break;
+        if (level >= levels) return -1;
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t w = live[j], v = cur[w];
+            const int64_t *ed = edge + v * U;
+            const double *nz = noise + (level * k + w) * U;
+            /* selection_logits: (-gamma Q + ln E_h) + kappa ln E(v') [+ ln E], -inf where no unsolved edge */
+            double amax = -INFINITY;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                int64_t has = e != -1 && !e_solved[e < 0 ? 0 : e];
+                lg[a] = has ? -0.5 * log(e_visits[e]) : -INFINITY;
+                if (lg[a] > amax) amax = lg[a];
+            }
+            for (int64_t a = 0; a < U; a++) ex[a] = exp(lg[a] - amax);
+            double lse = log(np_sum(ex, U));
+            int64_t best = 0;
+            double top = -INFINITY;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                int64_t has = e != -1 && !e_solved[e < 0 ? 0 : e];
+                double x = -INFINITY;
+                if (has) {
+                    x = -gamma * Q[e] + lnEh[v * U + a];
+                    if (kappa != 0.0) x = x + kappa * (lg[a] - amax - lse);
+                    if (lnE) x = x + lnE[a];
+                }
+                x = x + nz[a];
+                if (a == 0 || x > top) { top = x; best = a; }   /* np.argmax: the first maximum */
+            }
+            e_of[j] = ed[best];
+            pe[npe++] = ed[best];
+        }
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t w = live[j], e = e_of[j], rank = 0;
+            for (int64_t i = 0; i < j; i++) rank += e_of[i] == e;
+            int64_t s = start[e], n = n_child[e], nv = 0;
+            for (int64_t c = 0; c < n; c++) nv += !solved[s + c];
+            rank %= nv > 0 ? nv : 1;
+            int64_t pick = 0;                           /* the rank-th by descending score, ties in order */
+            if (nv > 0)
+                for (int64_t c = 0; c < n; c++) {
+                    if (solved[s + c]) continue;
+                    double sc = prob[s + c] / (1.0 + visits[s + c]);
+                    int64_t pos = 0;
+                    for (int64_t d = 0; d < n; d++) {
+                        if (solved[s + d] || d == c) continue;
+                        double sd = prob[s + d] / (1.0 + visits[s + d]);
+                        pos += -sd < -sc || (-sd == -sc && d < c);
+                    }
+                    if (pos == rank) { pick = c; break; }
+                }
+            cur[w] = s + pick;
+        }
+    }
+    for (int64_t i = 0; i < npn; i++) visits[pn[i]] += 1.0;
+    for (int64_t i = 0; i < npe; i++) e_visits[pe[i]] += 1.0;
+    *n_exp = ne;
+    /* expansion_actions(exp_nodes, ..., noise[-1], "one"): the unique nodes in increasing order (their slot
+       reads the noise's last level), each walker its node's rank-th unused action by descending score */
+    const double *last = noise + (levels - 1) * k * U;
+    int64_t np_ = 0;
+    for (int64_t i = 0; i < ne; i++) {
+        int64_t v = exp_nodes[i], slot = 0, rank = 0;
+        for (int64_t j = 0; j < ne; j++) {
+            if (exp_nodes[j] < v) {                     /* count the distinct smaller nodes */
+                int64_t dup = 0;
+                for (int64_t h = 0; h < j && !dup; h++) dup = exp_nodes[h] == exp_nodes[j];
+                slot += !dup;
+            }
+        }
+        for (int64_t j = 0; j < i; j++) rank += exp_nodes[j] == v;
+        const int64_t *ed = edge + v * U;
+        const double *lh = lnEh + v * U, *nz = last + slot * U;
+        int64_t nu = 0;
+        for (int64_t a = 0; a < U; a++) {
+            int64_t un = ed[a] == -1 && lh[a] > -INFINITY;
+            lg[a] = un ? lh[a] + nz[a] : -INFINITY;
+            nu += un;
+        }
+        if (rank >= nu) continue;                       /* a walker left without an action is dropped */
+        for (int64_t a = 0; a < U; a++) {
+            if (!(ed[a] == -1 && lh[a] > -INFINITY)) continue;
+            int64_t pos = 0;
+            for (int64_t b = 0; b < U; b++) {
+                if (b == a || !(ed[b] == -1 && lh[b] > -INFINITY)) continue;
+                pos += -lg[b] < -lg[a] || (-lg[b] == -lg[a] && b < a);
+            }
+            if (pos == rank) { parents[np_] = v; acts[np_] = a; np_++; break; }
+        }
+    }
+    return np_;
+}
+
+/* best-first's incremental backup (value "min") of the edges new[0..n_new): per depth, the deepest first,
+   Q = G1 + delta sum_o P(o) V(child) of the pending edges (their children contiguous), then V(b) = min_a Q(b, a)
+   of their parents (V0 when none is expanded), solved = fully expanded and every edge solved, e_solved = every
+   child solved, and the parents' own edges pending one level up. head [D + 1], next [E], nodes [N] and the
+   marks emark [E], nmark [N] are scratch (the marks zero on entry, zeroed again on return). Returns 0, or -1
+   when a depth passes D. */
+int64_t bf_backup(int64_t n_new, const int64_t *fresh, int64_t U, int64_t D, void *const *F, double delta,
+                  int64_t *head, int64_t *next, int64_t *nodes, uint8_t *emark, uint8_t *nmark)
+{
+    const int64_t *e_node = FI64(T_E_NODE), *start = FI64(T_START), *n_child = FI64(T_N_CHILD);
+    const int64_t *parent_edge = FI64(T_PARENT_EDGE), *depth = FI64(T_DEPTH), *edge = FI64(T_EDGE);
+    const int64_t *n_edges = FI64(T_N_EDGES), *n_allowed = FI64(T_N_ALLOWED);
+    const double *G1 = FDBL(T_G1), *prob = FDBL(T_PROB), *V0 = FDBL(T_V0);
+    double *Q = FDBL(T_Q), *V = FDBL(T_V);
+    uint8_t *e_solved = FU8(T_E_SOLVED), *solved = FU8(T_SOLVED);
+    for (int64_t d = 0; d <= D; d++) head[d] = -1;
+    int64_t top = -1;
+    for (int64_t i = 0; i < n_new; i++) {
+        int64_t e = fresh[i], d = depth[e_node[e]];
+        if (emark[e]) continue;
+        if (d < 0 || d > D) return -1;
+        emark[e] = 1; next[e] = head[d]; head[d] = e;
+        if (d > top) top = d;
+    }
+    for (int64_t d = top; d >= 0; d--) {
+        int64_t nn = 0;
+        for (int64_t e = head[d]; e >= 0; e = next[e]) {
+            int64_t s = start[e], n = n_child[e];
+            double acc = n > 0 ? prob[s] * V[s] : 0.0;   /* np.add.reduceat: the segment's first, then in order */
+            uint8_t ok = 1;
+            for (int64_t c = 1; c < n; c++) acc += prob[s + c] * V[s + c];
+            for (int64_t c = 0; c < n; c++) ok &= solved[s + c];
+            Q[e] = G1[e] + delta * acc;
+            e_solved[e] = ok;
+            int64_t v = e_node[e];
+            if (!nmark[v]) { nmark[v] = 1; nodes[nn++] = v; }
+        }
+        for (int64_t e = head[d]; e >= 0; e = next[e]) emark[e] = 0;
+        for (int64_t i = 0; i < nn; i++) {
+            int64_t v = nodes[i];
+            nmark[v] = 0;
+            const int64_t *ed = edge + v * U;
+            double q = INFINITY;
+            int64_t any = 0;
+            uint8_t all = 1;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                if (e == -1) continue;
+                any = 1;
+                if (Q[e] < q) q = Q[e];
+                all &= e_solved[e];
+            }
+            V[v] = any ? q : V0[v];
+            solved[v] = (n_edges[v] >= n_allowed[v]) && all;
+            int64_t p = parent_edge[v];
+            if (p >= 0 && !emark[p]) {
+                int64_t dp = depth[e_node[p]];
+                if (dp != d - 1) return -1;
+                emark[p] = 1; next[p] = head[dp]; head[dp] = p;
+            }
+        }
+    }
+    return 0;
+}
 """
 
 #: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
@@ -290,6 +526,12 @@ def _setup(lib: ctypes.CDLL) -> None:
     f.restype = _i64
     f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 3 + [_i64]
                   + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64, _i64] + [_ptr] * 18)
+    f = lib.bf_descend
+    f.restype = _i64
+    f.argtypes = [_i64] * 3 + [_ptr] * 3 + [_dbl] * 3 + [_ptr] * 11
+    f = lib.bf_backup
+    f.restype = _i64
+    f.argtypes = [_i64, _ptr, _i64, _i64, _ptr, _dbl] + [_ptr] * 5
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -456,3 +698,77 @@ def for_model(model: GenerativeModel) -> Optional[NodeKernel]:
         return None
     lib = load()
     return NodeKernel(model, lib) if lib is not None else None
+
+
+#: the :class:`~torchact.tree.AndOrTree` fields the best-first descent and backup read and write, in the order of
+#: the C source's ``T_*`` enum
+WALK_FIELDS = ("terminal", "solved", "n_edges", "n_allowed", "edge", "Q", "e_visits", "e_solved", "child_start",
+               "n_child", "prob", "visits", "ln_heuristic", "e_node", "G1", "parent_edge", "depth", "V", "V0")
+_WALK_DTYPES = {"terminal": torch.bool, "solved": torch.bool, "e_solved": torch.bool, "n_edges": torch.long,
+                "n_allowed": torch.long, "edge": torch.long, "child_start": torch.long, "n_child": torch.long,
+                "e_node": torch.long, "parent_edge": torch.long, "depth": torch.long}
+
+
+class TreeWalk:
+    """Best-first's per-iteration bookkeeping in C (any model): the descent of the ``K`` walkers with their
+    visits and expansion actions (:meth:`descend`, the numbers of ``_Search.select`` + ``visit`` +
+    :func:`~torchact.search_base.expansion_actions` ``"one"``: the same float operations in the same order, so
+    the same walkers, edges and actions) and the incremental backup of ``value="min"`` (:meth:`backup`, the
+    numbers of ``_Search.backup``). The tree's field addresses are taken once per growth of the tree."""
+
+    def __init__(self, lib: ctypes.CDLL, num_actions: int, max_depth: int):
+        self.lib, self.U, self.D = lib, num_actions, max_depth
+        self._held: Optional[list] = None
+        self._k = 0
+
+    def _fields(self, tree) -> ctypes.Array:
+        cur = [getattr(tree, f) for f in WALK_FIELDS]
+        if self._held is None or any(a is not b for a, b in zip(cur, self._held)):
+            for f, a in zip(WALK_FIELDS, cur):
+                if a.dtype != _WALK_DTYPES.get(f, torch.float64) or not a.is_contiguous():
+                    raise TypeError(f"tree field {f} is {a.dtype}, not contiguous {_WALK_DTYPES.get(f, torch.float64)}")
+            self._held = cur
+            self._F = (ctypes.c_void_p * len(cur))(*[a.data_ptr() for a in cur])
+            N, E = tree.node_capacity, tree.edge_capacity
+            self._emark, self._nmark = np.zeros(E, np.uint8), np.zeros(N, np.uint8)
+            self._next, self._nodes = np.empty(E, np.int64), np.empty(N, np.int64)
+            self._head = np.empty(self.D + 1, np.int64)
+            self._bk = [pointer(a) for a in (self._head, self._next, self._nodes, self._emark, self._nmark)]
+        return self._F
+
+    def descend(self, tree, noise: np.ndarray, ln_E: Optional[np.ndarray], kappa: float, gamma: float,
+                widen: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(exp_nodes, parents, actions)``: where the ``k = noise.shape[1]`` walkers stopped and the new edges'
+        ``(parent, action)`` pairs; the visits of the nodes and edges passed are added to the tree."""
+        levels, k, U = noise.shape
+        F = self._fields(tree)
+        if k > self._k or levels * k > self._kw[7].size:
+            self._k = k
+            # exp_nodes, n_exp, parents, acts, cur, live, e_of [k]; pn, pe [levels k]; lg, ex [U]
+            self._kw = [np.empty(k, np.int64) for _ in range(7)] + [np.empty(levels * k, np.int64) for _ in range(2)] \
+                + [np.empty(U), np.empty(U)]
+            self._kp = [pointer(a) for a in self._kw]
+        noise = np.ascontiguousarray(noise, dtype=np.float64)
+        lnE = None if ln_E is None else pointer(np.ascontiguousarray(ln_E, dtype=np.float64))
+        n = self.lib.bf_descend(k, U, levels, F, pointer(noise), lnE, float(kappa), float(gamma), float(widen),
+                                *self._kp)
+        if n < 0:
+            raise RuntimeError("a best-first walker passed the noise's levels (a bug: the tree is deeper than d_max)")
+        exp_nodes, n_exp, parents, acts = self._kw[:4]
+        return exp_nodes[:int(n_exp[0])].copy(), parents[:n].copy(), acts[:n].copy()
+
+    def backup(self, tree, new_edges: np.ndarray, delta: float) -> None:
+        """``value="min"``'s incremental backup of ``new_edges`` and their ancestors, in the tree."""
+        F = self._fields(tree)
+        fresh = np.ascontiguousarray(new_edges, dtype=np.int64)
+        if self.lib.bf_backup(fresh.size, pointer(fresh), self.U, self.D, F, float(delta), *self._bk) < 0:
+            raise RuntimeError("the compiled backup met a depth past d_max (a bug)")
+
+
+def walk_for(model: GenerativeModel, max_depth: int) -> Optional[TreeWalk]:
+    """The compiled best-first bookkeeping for a tree of ``model``, or ``None`` (no compiler, or
+    ``TORCHACT_NODE_KERNEL=0``): the numpy path."""
+    if os.environ.get("TORCHACT_NODE_KERNEL", "1") == "0":
+        return None
+    lib = load()
+    return TreeWalk(lib, model.num_actions, max_depth) if lib is not None else None

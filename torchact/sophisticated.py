@@ -71,7 +71,7 @@ from .efe import OutcomeBranches, is_terminal, observed_modalities, outcome_bran
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
-from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for
+from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for, walk_for
 from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
                           checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
                           walker_ranks)
@@ -164,6 +164,8 @@ class _Search:
         self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
         # the fused node kernel (torchact.node_kernel) for a gated model's expansions under the exact EFE
         self.kernel = node_kernel_for(model) if type(evaluator) is ExactEFE else None
+        # best-first's descent and backup in C (torchact.node_kernel.TreeWalk; any model), else numpy
+        self.walk = walk_for(model, self.dmax) if config.anytime == "best-first" else None
         self.space_memo: dict = {}  # check_outcome_space's bound per belief widths (it reads sizes alone)
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
         self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
@@ -585,6 +587,20 @@ class _Search:
         return tips[np.argsort(-score, kind="stable")[:k]]
 
     # -- stage 1 under best-first (the former rule) ----------------------------------------------------------
+    def descend(self, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One best-first iteration's stage 1: the ``noise.shape[1]`` walkers' descent (:meth:`select`), their
+        visits (:meth:`visit`) and the new edges' actions (:func:`expansion_actions`): ``(exp_nodes, parents,
+        actions)``. In one C call where the kernel is built (``expand="one"``; the same numbers), else numpy."""
+        t, cfg = self.tree, self.config
+        if self.walk is not None and cfg.expand == "one":
+            return self.walk.descend(t, noise, self.ln_E, cfg.kappa, cfg.gamma, cfg.widen)
+        exp_nodes, passed_nodes, passed_edges = self.select(noise.shape[1], noise)
+        self.visit(passed_nodes, passed_edges)
+        if not exp_nodes.size:
+            return exp_nodes, exp_nodes, exp_nodes
+        parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1], cfg.expand)
+        return exp_nodes, parents, acts
+
     def select(self, k: int, noise: np.ndarray) -> tuple[np.ndarray, list, list]:
         """Descend ``k`` walkers on ``softmax(kappa ln E - gamma Q + ln E_h)``; returns the nodes where they
         expand (one per walker) and, per level, the nodes and edges they passed (for the visit counts)."""
@@ -643,6 +659,9 @@ class _Search:
         V(child)`` over the edge's contiguous children, then ``V(b)`` of the edges' parents; a node is solved
         when it is fully expanded and all its edges are, an edge when all its children are."""
         t, cfg = self.tree, self.config
+        if self.walk is not None and cfg.value == "min":  # the same numbers in one C call
+            self.walk.backup(t, new_edges, cfg.delta)
+            return
         e_node, G1, Q = t.e_node.numpy(), t.G1.numpy(), t.Q.numpy()
         start, n_child, e_solved = t.child_start.numpy(), t.n_child.numpy(), t.e_solved.numpy()
         parent_edge, depth, prob = t.parent_edge.numpy(), t.depth.numpy(), t.prob.numpy()
@@ -765,12 +784,9 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                 s.backup_all(s.dmax)
             else:
                 noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
-                exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
-                s.visit(passed_nodes, passed_edges)
+                exp_nodes, parents, acts = s.descend(noise)
                 if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
                     break
-                parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1],
-                                                  config.expand)
                 new_edges = s.expand(parents[:cap], acts[:cap])
                 s.backup(new_edges)
         except TreeFull:  # the memory budget: decide with the tree built (nothing of this batch written)
