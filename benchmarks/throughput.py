@@ -2,7 +2,8 @@
 guard against another git revision.
 
 ``python -m benchmarks.throughput [--problems tmaze,rs78u,rs78f,rs1111u] [--searches paper,sophisticated]
-[--threads 1,2] [--batch 1,16] [--sims N] [--repeat R] [--compare REV] [--out FILE.json]``
+[--threads 1,2] [--batch 1,16] [--sims N] [--anytime best-first|deepening|bounds] [--repeat R] [--compare REV]
+[--out FILE.json]``
 
 Every measurement is one decision from the first belief of an episode (seed 0, the same generator seed in
 every arm), ``expand="one"``. The arms (thread counts, batch sizes ``K``; with ``--compare`` also the two
@@ -14,6 +15,10 @@ between medians. ``--batch`` defaults to ``1`` and the problem's own ``K`` (16 f
 into a temporary directory, removed afterwards): two worker processes, one importing each tree, take the
 same decisions in turn and the ratio current / REV is printed per row. Both workers also return the root's
 ``q`` and the action, so the table says whether the two revisions made the same decision bit for bit.
+
+``--anytime`` runs the sophisticated rows with that rule on both sides (default: each problem's own, as
+RockSample's best-first); with ``--compare`` a rule the old revision cannot run (9d697b6 has best-first alone) is
+refused in one line before any decision.
 
 ``--rss`` also measures the peak resident memory of one RS(11,11) decision at the paper's budget (3,200
 simulations, unfactorised), in a fresh subprocess. Results go to stdout and, with ``--out``, to JSON.
@@ -47,6 +52,8 @@ FIGURES = {("rs78f", "sophisticated"): 5.0, ("rs1111f", "sophisticated"): 5.0, (
 #: and RS(15,15)'s decision time at most this multiple of RS(11,11)'s at the same simulations
 RS15_OVER_RS11 = 2.0
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: the sophisticated search's ``anytime`` rules ``--anytime`` takes
+ANYTIME = ("best-first", "deepening", "bounds")
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -71,27 +78,53 @@ class Bench:
             self.cache[name] = (p, root, build)
         return self.cache[name]
 
-    def config(self, name: str, search_kind: str, batch: int | None, sims: int | None):
+    @staticmethod
+    def search_config():
         try:
             from torchact.search_base import SearchConfig
         except ImportError:  # a revision from before search_base (e.g. 9d697b6): the front door held it
             from torchact.search import SearchConfig
+        return SearchConfig
+
+    def anytimes(self) -> list:
+        """The ``anytime`` rules this tree's sophisticated search runs (a tree without the option: best-first,
+        its one rule)."""
+        SearchConfig = self.search_config()
+        if "anytime" not in SearchConfig.__dataclass_fields__:
+            return ["best-first"]
+        ok = []
+        for a in ANYTIME:
+            try:
+                SearchConfig(search="sophisticated", anytime=a)
+                ok.append(a)
+            except (ValueError, TypeError):
+                pass
+        return ok
+
+    def config(self, name: str, search_kind: str, batch: int | None, sims: int | None, anytime: str | None = None):
+        SearchConfig = self.search_config()
         p, _, _ = self.problem(name)
         kw = {k: v for k, v in p.defaults.items() if k in SearchConfig.__dataclass_fields__}
         default = 200 if PROBLEMS[name][0] == "tmaze" else kw.get("simulations", 200)
         if search_kind != "paper":
             kw.pop("absorbing", None)  # each search's own default
         kw.update(simulations=sims or default, search=search_kind, expand="one")
+        if anytime is not None and search_kind != "paper":
+            if "anytime" in SearchConfig.__dataclass_fields__:
+                kw["anytime"] = anytime
+            elif anytime != "best-first":  # main() refuses this before any decision
+                raise ValueError(f"this tree has no anytime {anytime!r}")
         if batch is not None:
             kw["batch"] = batch
         return SearchConfig(**kw)
 
-    def decision(self, name: str, search_kind: str, batch: int | None, sims: int | None, threads: int) -> dict:
+    def decision(self, name: str, search_kind: str, batch: int | None, sims: int | None, threads: int,
+                 anytime: str | None = None) -> dict:
         import torch
         from torchact.search import search
         torch.set_num_threads(threads)
         p, root, build = self.problem(name)
-        cfg = self.config(name, search_kind, batch, sims)
+        cfg = self.config(name, search_kind, batch, sims, anytime)
         g = torch.Generator().manual_seed(0)
         t0 = time.perf_counter()
         r = search(p.model, root, config=cfg, generator=g, prior=p.prior)
@@ -99,6 +132,7 @@ class Bench:
         return {"seconds": dt, "simulations": r.stats["simulations"], "evaluations": r.stats["evaluations"],
                 "iterations": r.stats["iterations"], "sims_per_s": r.stats["simulations"] / dt,
                 "batch": cfg.batch, "threads": torch.get_num_threads(), "action": int(r.action),
+                "anytime": getattr(cfg, "anytime", "best-first") if search_kind != "paper" else None,
                 "q": [float(x) for x in r.q], "build_s": build}
 
 
@@ -109,7 +143,7 @@ def _worker(root: str) -> None:
     for line in sys.stdin:
         req = json.loads(line)
         try:
-            out = b.decision(**req)
+            out = {"anytimes": b.anytimes()} if req.get("ask") == "anytimes" else b.decision(**req)
         except Exception as e:  # e.g. an older tree that refuses the problem: reported, not fatal
             out = {"error": f"{type(e).__name__}: {e}".splitlines()[0]}
         print(json.dumps(out), flush=True)
@@ -226,6 +260,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", default="1,2", help="comma-separated thread counts, interleaved (default 1,2)")
     ap.add_argument("--batch", default=None, help="comma-separated K (default: 1 and the problem's)")
     ap.add_argument("--sims", type=int, default=None, help="simulations per decision (default: the problem's)")
+    ap.add_argument("--anytime", default=None, choices=ANYTIME,
+                    help="the sophisticated search's anytime rule on both sides (default: each problem's)")
     ap.add_argument("--repeat", type=int, default=3, help="rounds per arm (median reported)")
     ap.add_argument("--compare", default=None, metavar="REV", help="also time git revision REV, interleaved")
     ap.add_argument("--rss", action="store_true", help="also measure the peak RSS of one RS(11,11) decision")
@@ -255,6 +291,12 @@ def main(argv=None) -> int:
         workers["current"] = Worker(HERE)
         if args.compare:
             workers[args.compare] = Worker(revs.enter_context(checkout(args.compare)))
+            if args.anytime and "sophisticated" in args.searches.split(","):
+                can = workers[args.compare](ask="anytimes").get("anytimes", [])
+                if args.anytime not in can:
+                    print(f"error: --compare {args.compare} cannot run --anytime {args.anytime} (that revision's "
+                          f"sophisticated search runs {', '.join(can) or 'no anytime rule'})", file=sys.stderr)
+                    return 2
         results = []
         for name in args.problems.split(","):
             for kind in args.searches.split(","):
@@ -262,13 +304,13 @@ def main(argv=None) -> int:
                 for K in batches:
                     arms = {(w, t): (lambda wk=workers[w], t=t, **req: wk(**req, threads=t))
                             for w in workers for t in threads}
-                    req = {"name": name, "search_kind": kind, "batch": K, "sims": args.sims}
+                    req = {"name": name, "search_kind": kind, "batch": K, "sims": args.sims, "anytime": args.anytime}
                     res = run_arms(arms, req, args.repeat)
                     if "error" in res[("current", threads[0])]:
                         print(f"{name:8s} {kind:13s}: {res[('current', threads[0])]['error']}", flush=True)
                         continue
                     first = res[("current", threads[0])]
-                    row = {"problem": name, "search": kind, "batch": first["batch"],
+                    row = {"problem": name, "search": kind, "batch": first["batch"], "anytime": first.get("anytime"),
                            "simulations": first["simulations"], "seconds": first["seconds"],
                            "arms": {f"{w}@{t}": v for (w, t), v in res.items()}}
                     cur = {t: res[("current", t)]["sims_per_s"] for t in threads}

@@ -313,7 +313,8 @@ static double np_sum(const double *a, int64_t n)
    node with an unexpanded action (within the widening, widen > 0) stopping its walker; at an edge the walker
    takes the unsolved child with the largest P(o) / (1 + N), the r-th walker at one edge the r-th of that order.
    Then every node and edge passed gets one visit, and each stopped walker its node's r-th unused action by
-   ln E_h + noise[levels - 1, slot] (search_base.expansion_actions, expand="one"). Writes exp_nodes [k]
+   ln E_h + noise[levels - 1, slot] (search_base.expansion_actions, expand="one"): the descent reads levels
+   0 .. levels - 2 (search_base.gumbel_rows). Writes exp_nodes [k]
    (*n_exp of them, in the order numpy's descent gives) and (parents, acts) [k]; returns how many pairs, or -1
    when a walker would pass the noise's levels. Scratch: cur, live, e_of [k], pn, pe [levels * k], lg [U]. */
 int64_t bf_descend(int64_t k, int64_t U, int64_t levels, void *const *F, const double *noise, const double *lnE,
@@ -354,7 +355,7 @@ int64_t bf_descend(int64_t k, int64_t U, int64_t levels, void *const *F, const d
         }
         nl = m;
         if (!nl) break;
-        if (level >= levels) return -1;
+        if (level >= levels - 1) return -1;          /* the last level is the expansion's */
         for (int64_t j = 0; j < nl; j++) {
             int64_t w = live[j], v = cur[w];
             const int64_t *ed = edge + v * U;
@@ -383,6 +384,7 @@ int64_t bf_descend(int64_t k, int64_t U, int64_t levels, void *const *F, const d
                 x = x + nz[a];
                 if (a == 0 || x > top) { top = x; best = a; }   /* np.argmax: the first maximum */
             }
+            if (ed[best] < 0) return -2;                /* no edge to take: a node with no allowed action */
             e_of[j] = ed[best];
             pe[npe++] = ed[best];
         }
@@ -753,7 +755,8 @@ class TreeWalk:
         n = self.lib.bf_descend(k, U, levels, F, pointer(noise), lnE, float(kappa), float(gamma), float(widen),
                                 *self._kp)
         if n < 0:
-            raise RuntimeError("a best-first walker passed the noise's levels (a bug: the tree is deeper than d_max)")
+            raise RuntimeError("a best-first walker passed the noise's levels or met a node without an edge to take"
+                               " (a bug)")
         exp_nodes, n_exp, parents, acts = self._kw[:4]
         return exp_nodes[:int(n_exp[0])].copy(), parents[:n].copy(), acts[:n].copy()
 

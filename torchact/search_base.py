@@ -24,7 +24,7 @@ from .tree import UNVISITED
 from .types import Evaluator, HeuristicPrior
 
 __all__ = ["SEARCHES", "SearchConfig", "SearchResult", "SearchStats", "max_depth", "check_root", "checked_prior",
-           "checked_values", "gumbel_noise", "walker_ranks", "expansion_actions", "default_threads",
+           "checked_values", "gumbel_noise", "gumbel_rows", "walker_ranks", "expansion_actions", "default_threads",
            "TWO_THREADS_FROM_BATCH", "search_memory_budget", "DEFAULT_MEMORY_FRACTION", "DEFAULT_MEMORY_CAP",
            "MEMORY_STOP", "MAX_WIDEN", "outcome_space", "check_outcome_space"]
 
@@ -418,6 +418,16 @@ def gumbel_noise(shape, generator: torch.Generator) -> torch.Tensor:
     """Standard Gumbel noise of ``shape`` (float64) from ``generator``: ``argmax(logits + noise)`` samples
     ``softmax(logits)`` (the Gumbel-max trick), so one draw per iteration serves every walker and level."""
     u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp_(LN_FLOOR, 1 - LN_FLOOR_OUTCOME)
+    return -torch.log(-torch.log(u))
+
+
+def gumbel_rows(shape, generator: torch.Generator, rows: int) -> torch.Tensor:
+    """:func:`gumbel_noise` of ``shape`` at its first ``rows`` levels and its last, ``[min(rows, L - 1) + 1, ...]``:
+    the generator draws every uniform of ``shape`` (its stream goes on as after :func:`gumbel_noise`), and
+    only the rows returned are transformed (each entry the same bits: clamp and log are element-wise)."""
+    u = torch.rand(shape, generator=generator, dtype=torch.float64)
+    rows = min(rows, shape[0] - 1)
+    u = torch.cat([u[:rows], u[-1:]]).clamp_(LN_FLOOR, 1 - LN_FLOOR_OUTCOME)
     return -torch.log(-torch.log(u))
 
 

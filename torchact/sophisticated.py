@@ -73,7 +73,8 @@ from .leaf import rollout_values
 from .model import Belief, GenerativeModel
 from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for, walk_for
 from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
-                          checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
+                          checked_prior, checked_values, expansion_actions, gumbel_noise, gumbel_rows,
+                          search_memory_budget,
                           walker_ranks)
 from .tree import ROOT, UNVISITED, AndOrTree, TreeFull
 from .types import Evaluator, HeuristicPrior
@@ -176,6 +177,7 @@ class _Search:
         self.level = 0  # deepening: the deepest complete depth; the next level's nodes to expand
         self.queue = np.zeros(0, dtype=np.int64)
         self.reused, self.rebuilt = 0, None
+        self.deepest = 0  # the deepest node's depth (the levels best-first's walkers can pass)
         self.root = root
         budget = min(config.simulations or 64, 64)  # the tree grows by doubling (a large store costs its zeroing)
         self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
@@ -225,6 +227,7 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), self.root)
         self.tree = t
         n, m = t.num_nodes, t.num_edges
+        self.deepest = int(t.depth[:n].max())
         absorbed = ~torch.isnan(t.rate[:n])
         t.terminal[:n] = absorbed | (t.depth[:n] >= self.dmax)
         t.solved[:n] = t.terminal[:n]
@@ -309,6 +312,8 @@ class _Search:
         np.add.at(t.n_edges.numpy(), parents_np, 1)
         # the outcome children
         depth = cdepth.numpy()[row_n]
+        if depth.size:
+            self.deepest = max(self.deepest, int(depth.max()))
         t.parent_edge.numpy()[ns], t.depth.numpy()[ns], t.prob.numpy()[ns] = eids[row_n], depth, prob_n
         if self.n_obs:
             t.outcome.numpy()[ns] = outcome.numpy()
@@ -783,7 +788,11 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                 new_edges = s.expand_nodes(tips, cap)
                 s.backup_all(s.dmax)
             else:
-                noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
+                shape = (s.dmax + 2, min(K, left or K), U)
+                # the compiled descent reads the levels the walkers can pass (the deepest node's depth) and the
+                # last (the expansion's): only those are transformed, the same draws and bits (gumbel_rows)
+                noise = (gumbel_rows(shape, generator, s.deepest) if s.walk is not None and config.expand == "one"
+                         else gumbel_noise(shape, generator)).numpy()
                 exp_nodes, parents, acts = s.descend(noise)
                 if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
                     break
