@@ -277,6 +277,45 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
     return C;
 }
 
+/* The kernel's edges and children (its output buffers after gk_expand: M edges, C children) written into the
+   sophisticated search's tree at edges e0.. and nodes n0.. (the capacity grown before): per edge e_node,
+   e_action, G1, n_child, child_start (contiguous children), dropped, e_visits = 1, edge[parent, action] and
+   n_edges[parent] + 1; per child parent_edge, depth (the parent's + 1), prob, outcome [n_obs], the gate's entry
+   in its sparse store (value and index in column 0, the padding's values zeroed) and each member's S entries.
+   E[f] in the order of COMMIT_FIELDS (torchact/node_kernel.py). */
+void gk_commit(int64_t M, int64_t C, int64_t k, int64_t S, int64_t n_obs, int64_t U, int64_t e0, int64_t n0,
+               const int64_t *parents, const int64_t *acts, const int64_t *gate_out, const double *gval_out,
+               const double *G1o, const int64_t *count, const double *dropo, const int64_t *crow, const double *cprob,
+               const int64_t *cout, const double *cX, void *const *E, double *gv_store, int64_t *gi_store, int64_t W,
+               void *const *mem)
+{
+    int64_t *e_node = (int64_t *)E[0], *e_action = (int64_t *)E[1], *n_child = (int64_t *)E[3];
+    int64_t *child_start = (int64_t *)E[4], *edge = (int64_t *)E[7], *n_edges = (int64_t *)E[8];
+    int64_t *parent_edge = (int64_t *)E[9], *depth = (int64_t *)E[10], *outcome = (int64_t *)E[12];
+    double *G1 = (double *)E[2], *dropped = (double *)E[5], *e_visits = (double *)E[6], *prob = (double *)E[11];
+    int64_t off = 0;
+    for (int64_t i = 0; i < M; i++) {
+        int64_t e = e0 + i;
+        e_node[e] = parents[i]; e_action[e] = acts[i]; G1[e] = G1o[i];
+        n_child[e] = count[i]; child_start[e] = n0 + off; off += count[i];
+        dropped[e] = dropo[i]; e_visits[e] = 1.0;
+        edge[parents[i] * U + acts[i]] = e;
+        n_edges[parents[i]] += 1;
+    }
+    for (int64_t c = 0; c < C; c++) {
+        int64_t v = n0 + c, i = crow[c];
+        parent_edge[v] = e0 + i;
+        depth[v] = depth[parents[i]] + 1;
+        prob[v] = cprob[c];
+        for (int64_t j = 0; j < n_obs; j++) outcome[v * n_obs + j] = cout[c * n_obs + j];
+        gv_store[v * W] = gval_out[i];
+        gi_store[v * W] = gate_out[i];
+        for (int64_t w = 1; w < W; w++) gv_store[v * W + w] = 0.0;
+        for (int64_t j = 0; j < k; j++)
+            memcpy((double *)mem[j] + v * S, cX + (c * k + j) * S, (size_t)S * sizeof(double));
+    }
+}
+
 /* ---- best-first's per-iteration bookkeeping (torchact.sophisticated._Search.descend / backup) -------------
    The tree's fields, F[f] in the order of WALK_FIELDS (torchact/node_kernel.py): */
 enum { T_TERMINAL, T_SOLVED, T_N_EDGES, T_N_ALLOWED, T_EDGE, T_Q, T_E_VISITS, T_E_SOLVED, T_START, T_N_CHILD,
@@ -528,6 +567,9 @@ def _setup(lib: ctypes.CDLL) -> None:
     f.restype = _i64
     f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 3 + [_i64]
                   + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64, _i64] + [_ptr] * 18)
+    f = lib.gk_commit
+    f.restype = None
+    f.argtypes = [_i64] * 8 + [_ptr] * 12 + [_ptr, _ptr, _i64, _ptr]
     f = lib.bf_descend
     f.restype = _i64
     f.argtypes = [_i64] * 3 + [_ptr] * 3 + [_dbl] * 3 + [_ptr] * 11
@@ -665,6 +707,13 @@ class NodeKernel:
                       merge: bool = False):
         """:meth:`expand` for the beliefs at rows ``parents`` of a belief store (a tree's ``belief_val`` /
         ``belief_idx``: the gate sparse, the members dense), read by the C function itself."""
+        C = self.run_stored(val, idx, parents, u, threshold, merge)
+        return None if C is None else self.outputs(parents.shape[0], C)
+
+    def run_stored(self, val: list, idx: list, parents: np.ndarray, u: np.ndarray, threshold: float,
+                   merge: bool = False) -> Optional[int]:
+        """The C call of :meth:`expand_stored` alone: the number of children in the kernel's buffers
+        (:meth:`outputs` reads them, :meth:`commit` writes them into a tree), or ``None`` (the numpy path)."""
         M, k = parents.shape[0], self.k
         gv, gi = val[0], idx[0]
         if gi is None or gv.dtype != torch.float64 or any(val[f].dtype != torch.float64 for f in range(1, k + 1)):
@@ -682,13 +731,60 @@ class NodeKernel:
             return None
         if C < 0:
             raise RuntimeError("the compiled node kernel ran out of its outcome rows (a bug: cap is an upper bound)")
-        gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout, cX, _ = out
+        return C
+
+    def outputs(self, M: int, C: int):
+        """``(G1, predicted, children)`` of the last call's ``M`` edges and ``C`` children (:meth:`expand`)."""
+        k = self.k
+        gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout, cX, _ = self._out
         t = torch.from_numpy
-        pred = Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(k)], [t(gate_out[:M, None])] + [None] * k)
+        pred = self.predicted(M)
         row = crow[:C]
         post = Belief([t(gval_out[row][:, None])] + [t(cX[:C, j]) for j in range(k)],
                       [t(gate_out[row][:, None])] + [None] * k)
         return t(G1[:M]), pred, (t(row), t(cprob[:C]), t(cout[:C]), post, t(count[:M]), t(dropped[:M]))
+
+    def g1(self, M: int) -> np.ndarray:
+        """The last call's ``G1`` ``[M]`` (the kernel's buffer: :meth:`commit` writes it into the tree)."""
+        return self._out[3][:M]
+
+    def predicted(self, M: int) -> Belief:
+        """The last call's predictions ``B(u) x`` ``[M]`` (views of the kernel's buffers)."""
+        t = torch.from_numpy
+        gate_out, gval_out, Xp = self._out[:3]
+        return Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(self.k)],
+                      [t(gate_out[:M, None])] + [None] * self.k)
+
+    def commit(self, tree, M: int, C: int, parents: np.ndarray, acts: np.ndarray, e0: int, n0: int) -> None:
+        """Write the last call's ``M`` edges and ``C`` children into ``tree`` (an
+        :class:`~torchact.tree.AndOrTree` with room for them) at edges ``e0..`` and nodes ``n0..``: the fields
+        ``expand`` writes before the children's values, and the children's beliefs (gk_commit)."""
+        k, U = self.k, tree.edge.shape[1]
+        fields = [getattr(tree, f) for f in COMMIT_FIELDS]
+        if getattr(self, "_commit_held", None) is None or any(a is not b for a, b in zip(fields, self._commit_held)):
+            for f, a in zip(COMMIT_FIELDS, fields):
+                if not a.is_contiguous() or a.dtype != (torch.float64 if f in _COMMIT_FLOAT else torch.long):
+                    raise TypeError(f"tree field {f} is not a contiguous {'float64' if f in _COMMIT_FLOAT else 'int64'}")
+            self._commit_held = fields
+            self._commit_F = (ctypes.c_void_p * len(fields))(*[a.data_ptr() for a in fields])
+        gv, gi = tree.belief_val[0], tree.belief_idx[0]
+        mem = tree.belief_val[1:k + 1]
+        if (gi is None or not gv.is_contiguous() or not gi.is_contiguous() or any(not m.is_contiguous() for m in mem)
+                or tree.outcome.shape[1] != self.n_obs):
+            raise TypeError("the tree's belief store is not the kernel's shape (a sparse gate, dense members)")
+        mem_p = (ctypes.c_void_p * k)(*[m.data_ptr() for m in mem])
+        o = self._out_ptrs
+        parents = np.ascontiguousarray(parents, dtype=np.int64)
+        acts = np.ascontiguousarray(acts, dtype=np.int64)
+        self.lib.gk_commit(M, C, k, self.S, self.n_obs, U, e0, n0, pointer(parents), pointer(acts), o[0], o[1], o[3],
+                           o[4], o[5], o[6], o[7], o[8], o[9], self._commit_F, gv.data_ptr(), gi.data_ptr(),
+                           gv.shape[1], mem_p)
+
+
+#: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.commit` writes, in the C source's order
+COMMIT_FIELDS = ("e_node", "e_action", "G1", "n_child", "child_start", "dropped", "e_visits", "edge", "n_edges",
+                 "parent_edge", "depth", "prob", "outcome")
+_COMMIT_FLOAT = ("G1", "dropped", "e_visits", "prob")
 
 
 def for_model(model: GenerativeModel) -> Optional[NodeKernel]:

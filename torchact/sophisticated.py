@@ -67,7 +67,7 @@ import numpy as np
 import torch
 
 from .action_selection import choose, ln_action_prior, selection_logits
-from .efe import OutcomeBranches, is_terminal, observed_modalities, outcome_branches, propagate
+from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
@@ -271,29 +271,24 @@ class _Search:
         children's leaf values. Returns the new edge ids."""
         t, cfg, model = self.tree, self.config, self.model
         M = parents_np.size
+        if self.kernel is not None and t.outcome.shape[1] == self.kernel.n_obs:
+            # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5), the merge; None: numpy
+            C = self.kernel.run_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold,
+                                       merge=self.compare)
+            if C is not None:
+                return self.expand_fused(parents_np, acts_np, C)
         parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
         cdepth = t.depth[parents] + 1
-        fused = None if self.kernel is None else \
-            self.kernel.expand_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold,
-                                      merge=self.compare)
-        if fused is not None:  # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5)
-            g1, x, branches = fused
-            ob = OutcomeBranches(*branches)
-        else:
-            pb = t.read_beliefs(parents)
-            x = propagate(model, pb, acts)                                   # x' = B(a) b
+        pb = t.read_beliefs(parents)
+        x = propagate(model, pb, acts)                                       # x' = B(a) b
         if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
             g1 = self.root_g1[acts]
         else:
-            if fused is None:
-                g1 = self.evaluator(model, pb, acts, x, cdepth)              # eq. (8)-(9)
-            g1 = checked_values(self.evaluator, g1, M)
+            g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
             self.evaluations += M
         check_outcome_space(model, x, t.memory_limit, self.space_memo)       # before enumerating
-        if fused is None:
-            ob = outcome_branches(model, x, acts, cfg.outcome_threshold)     # P(o | b, a) and eq. (5)
-        row, prob, outcome, post, count = self.merged(ob, M) if fused is None else \
-            (ob.row, ob.prob, ob.outcome, ob.posterior, ob.count)      # the kernel merged (``merge``)
+        ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
+        row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M, post)  # TreeFull (nothing written): the memory budget
@@ -322,12 +317,48 @@ class _Search:
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
-        V0, L0, leaf = self.child_values(n0, R, post, depth)
-        # the new edges' values from their children's leaf values (backup_all / backup revise them)
-        t.Q.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * V0, offs)
-        t.QL.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * L0, offs)
-        t.e_solved.numpy()[es] = np.logical_and.reduceat(~leaf, offs)
+        self.edge_values(n0, R, post, depth, es, g1n, prob_n, offs)
         return eids
+
+    def expand_fused(self, parents_np: np.ndarray, acts_np: np.ndarray, R: int) -> np.ndarray:
+        """:meth:`expand` after the node kernel's call (``R`` children in its buffers): the root's ``G1`` and
+        the checks as there, the tree grown, then the kernel writes the edges, children and their beliefs into
+        it (``NodeKernel.commit``: the same values as the numpy writes) and the children's values follow."""
+        t, cfg, model, kern = self.tree, self.config, self.model, self.kernel
+        M = parents_np.size
+        g1n = kern.g1(M)
+        if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
+            g1n[:] = self.root_g1.numpy()[acts_np]
+        else:
+            checked_values(self.evaluator, torch.from_numpy(g1n), M)
+            self.evaluations += M
+        check_outcome_space(model, kern.predicted(M), t.memory_limit, self.space_memo)
+        e0, n0 = t.num_edges, t.num_nodes
+        t.ensure_capacity(n0 + R, e0 + M)  # TreeFull (nothing written); the kernel's gate is one entry wide
+        kern.commit(t, M, R, parents_np, acts_np, e0, n0)
+        t.num_edges, t.num_nodes = e0 + M, n0 + R
+        es, ns = slice(e0, e0 + M), slice(n0, n0 + R)
+        depth, prob_n = t.depth.numpy()[ns], t.prob.numpy()[ns]
+        if R:
+            self.deepest = max(self.deepest, int(depth.max()))
+        post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+        if self.prior is not None:
+            lp = checked_prior(self.prior, model, post)
+            t.ln_heuristic[ns] = lp
+            t.n_allowed[ns] = (lp > -math.inf).sum(1)
+        cnt = t.n_child.numpy()[es]
+        self.edge_values(n0, R, post, depth, es, g1n, prob_n, np.cumsum(cnt) - cnt)
+        return np.arange(e0, e0 + M)
+
+    def edge_values(self, n0: int, R: int, post: Belief, depth: np.ndarray, es: slice, g1n: np.ndarray,
+                    prob_n: np.ndarray, offs: np.ndarray) -> None:
+        """The new children's values (:meth:`child_values`) and the new edges' ``Q``, ``QL`` and ``e_solved`` from
+        them (``backup_all`` / ``backup`` revise them)."""
+        t = self.tree
+        V0, L0, leaf = self.child_values(n0, R, post, depth)
+        t.Q.numpy()[es] = g1n + self.config.delta * np.add.reduceat(prob_n * V0, offs)
+        t.QL.numpy()[es] = g1n + self.config.delta * np.add.reduceat(prob_n * L0, offs)
+        t.e_solved.numpy()[es] = np.logical_and.reduceat(~leaf, offs)
 
     def merged(self, ob, M: int) -> tuple:
         """``(row, prob, outcome, posterior, count)`` of :func:`outcome_branches`' children, those of one edge
