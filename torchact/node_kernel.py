@@ -347,6 +347,35 @@ static double np_sum(const double *a, int64_t n)
     return np_sum(a, n2) + np_sum(a + n2, n - n2);
 }
 
+/* np.add.reduceat's sum of one segment of the products p[i] V[i]: the first, plus numpy's pairwise sum of the
+   rest (np_sum's blocks, the products formed as numpy forms them) */
+static double pv_sum(const double *p, const double *V, int64_t n)
+{
+    if (n < 8) {
+        double r = 0.0;
+        for (int64_t i = 0; i < n; i++) r += p[i] * V[i];
+        return r;
+    }
+    if (n <= 128) {
+        double r[8];
+        int64_t i;
+        for (int64_t j = 0; j < 8; j++) r[j] = p[j] * V[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int64_t j = 0; j < 8; j++) r[j] += p[i + j] * V[i + j];
+        double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) s += p[i] * V[i];
+        return s;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pv_sum(p, V, n2) + pv_sum(p + n2, V + n2, n - n2);
+}
+
+static double segment_sum(const double *p, const double *V, int64_t n)
+{
+    return n > 0 ? p[0] * V[0] + pv_sum(p + 1, V + 1, n - 1) : 0.0;
+}
+
 /* k walkers descend from the root (node 0) on softmax(kappa ln E(v') - gamma Q + ln E_h [+ ln E]) + Gumbel
    noise[level, walker] among the unsolved edges (eq. 5, second line; action_selection.selection_logits), a
    node with an unexpanded action (within the widening, widen > 0) stopping its walker; at an edge the walker
@@ -516,9 +545,8 @@ int64_t bf_backup(int64_t n_new, const int64_t *fresh, int64_t U, int64_t D, voi
         int64_t nn = 0;
         for (int64_t e = head[d]; e >= 0; e = next[e]) {
             int64_t s = start[e], n = n_child[e];
-            double acc = n > 0 ? prob[s] * V[s] : 0.0;   /* np.add.reduceat: the segment's first, then in order */
+            double acc = segment_sum(prob + s, V + s, n);  /* np.add.reduceat's order */
             uint8_t ok = 1;
-            for (int64_t c = 1; c < n; c++) acc += prob[s + c] * V[s + c];
             for (int64_t c = 0; c < n; c++) ok &= solved[s + c];
             Q[e] = G1[e] + delta * acc;
             e_solved[e] = ok;
@@ -719,19 +747,28 @@ class NodeKernel:
         if gi is None or gv.dtype != torch.float64 or any(val[f].dtype != torch.float64 for f in range(1, k + 1)):
             return None
         gv, gi = gv.contiguous(), gi.contiguous()
-        mem = [val[f].contiguous() for f in range(1, k + 1)]
-        mem_p = (ctypes.c_void_p * k)(*[m.data_ptr() for m in mem])
+        mem_p = self._members(val)
         parents = np.ascontiguousarray(parents, dtype=np.int64)
         u = np.ascontiguousarray(u, dtype=np.int64)
+        self._edges_held, self._edges = (parents, u), (pointer(parents), pointer(u))  # commit writes these edges
         out, ptrs = self._buffers(M)
-        C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, pointer(parents), gv.data_ptr(),
-                               gi.data_ptr(), gv.shape[1], mem_p, pointer(u), self.eps, float(threshold),
+        C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, self._edges[0], gv.data_ptr(),
+                               gi.data_ptr(), gv.shape[1], mem_p, self._edges[1], self.eps, float(threshold),
                                out[6].shape[0], self.max_o, self.max_e, int(merge), *ptrs, *self.scratch_ptrs)
         if C == -2:
             return None
         if C < 0:
             raise RuntimeError("the compiled node kernel ran out of its outcome rows (a bug: cap is an upper bound)")
         return C
+
+    def _members(self, val: list) -> ctypes.Array:
+        """The members' store addresses (contiguous tensors; kept while the store's tensors are the same)."""
+        mem = val[1:self.k + 1]
+        held = getattr(self, "_mem_held", None)
+        if held is None or any(a is not b for a, b in zip(mem, held)):
+            mem = [m.contiguous() for m in mem]
+            self._mem_held, self._mem_p = mem, (ctypes.c_void_p * self.k)(*[m.data_ptr() for m in mem])
+        return self._mem_p
 
     def outputs(self, M: int, C: int):
         """``(G1, predicted, children)`` of the last call's ``M`` edges and ``C`` children (:meth:`expand`)."""
@@ -755,8 +792,8 @@ class NodeKernel:
         return Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(self.k)],
                       [t(gate_out[:M, None])] + [None] * self.k)
 
-    def commit(self, tree, M: int, C: int, parents: np.ndarray, acts: np.ndarray, e0: int, n0: int) -> None:
-        """Write the last call's ``M`` edges and ``C`` children into ``tree`` (an
+    def commit(self, tree, M: int, C: int, e0: int, n0: int) -> None:
+        """Write the last call's ``M`` edges (its parents and actions) and ``C`` children into ``tree`` (an
         :class:`~torchact.tree.AndOrTree` with room for them) at edges ``e0..`` and nodes ``n0..``: the fields
         ``expand`` writes before the children's values, and the children's beliefs (gk_commit)."""
         k, U = self.k, tree.edge.shape[1]
@@ -768,15 +805,12 @@ class NodeKernel:
             self._commit_held = fields
             self._commit_F = (ctypes.c_void_p * len(fields))(*[a.data_ptr() for a in fields])
         gv, gi = tree.belief_val[0], tree.belief_idx[0]
-        mem = tree.belief_val[1:k + 1]
-        if (gi is None or not gv.is_contiguous() or not gi.is_contiguous() or any(not m.is_contiguous() for m in mem)
-                or tree.outcome.shape[1] != self.n_obs):
+        if (gi is None or not gv.is_contiguous() or not gi.is_contiguous() or tree.outcome.shape[1] != self.n_obs
+                or any(not m.is_contiguous() for m in tree.belief_val[1:k + 1])):
             raise TypeError("the tree's belief store is not the kernel's shape (a sparse gate, dense members)")
-        mem_p = (ctypes.c_void_p * k)(*[m.data_ptr() for m in mem])
+        mem_p = self._members(tree.belief_val)
         o = self._out_ptrs
-        parents = np.ascontiguousarray(parents, dtype=np.int64)
-        acts = np.ascontiguousarray(acts, dtype=np.int64)
-        self.lib.gk_commit(M, C, k, self.S, self.n_obs, U, e0, n0, pointer(parents), pointer(acts), o[0], o[1], o[3],
+        self.lib.gk_commit(M, C, k, self.S, self.n_obs, U, e0, n0, *self._edges, o[0], o[1], o[3],
                            o[4], o[5], o[6], o[7], o[8], o[9], self._commit_F, gv.data_ptr(), gi.data_ptr(),
                            gv.shape[1], mem_p)
 
@@ -840,15 +874,22 @@ class TreeWalk:
         ``(parent, action)`` pairs; the visits of the nodes and edges passed are added to the tree."""
         levels, k, U = noise.shape
         F = self._fields(tree)
+        if isinstance(noise, torch.Tensor):  # its address without a numpy view (a contiguous float64 tensor)
+            if noise.dtype != torch.float64 or not noise.is_contiguous():
+                raise TypeError("the walkers' noise is not a contiguous float64 tensor")
+            noise_p = noise.data_ptr()
+        else:
+            noise_p = pointer(np.ascontiguousarray(noise, dtype=np.float64))
+        if ln_E is not None and ln_E is not getattr(self, "_lnE_held", None):
+            self._lnE_held, self._lnE = ln_E, np.ascontiguousarray(ln_E, dtype=np.float64)
+        lnE = None if ln_E is None else pointer(self._lnE)
         if k > self._k or levels * k > self._kw[7].size:
             self._k = k
             # exp_nodes, n_exp, parents, acts, cur, live, e_of [k]; pn, pe [levels k]; lg, ex [U]
             self._kw = [np.empty(k, np.int64) for _ in range(7)] + [np.empty(levels * k, np.int64) for _ in range(2)] \
                 + [np.empty(U), np.empty(U)]
             self._kp = [pointer(a) for a in self._kw]
-        noise = np.ascontiguousarray(noise, dtype=np.float64)
-        lnE = None if ln_E is None else pointer(np.ascontiguousarray(ln_E, dtype=np.float64))
-        n = self.lib.bf_descend(k, U, levels, F, pointer(noise), lnE, float(kappa), float(gamma), float(widen),
+        n = self.lib.bf_descend(k, U, levels, F, noise_p, lnE, float(kappa), float(gamma), float(widen),
                                 *self._kp)
         if n < 0:
             raise RuntimeError("a best-first walker passed the noise's levels or met a node without an edge to take"

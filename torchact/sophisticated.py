@@ -335,7 +335,7 @@ class _Search:
         check_outcome_space(model, kern.predicted(M), t.memory_limit, self.space_memo)
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M)  # TreeFull (nothing written); the kernel's gate is one entry wide
-        kern.commit(t, M, R, parents_np, acts_np, e0, n0)
+        kern.commit(t, M, R, e0, n0)
         t.num_edges, t.num_nodes = e0 + M, n0 + R
         es, ns = slice(e0, e0 + M), slice(n0, n0 + R)
         depth, prob_n = t.depth.numpy()[ns], t.prob.numpy()[ns]
@@ -623,10 +623,10 @@ class _Search:
         return tips[np.argsort(-score, kind="stable")[:k]]
 
     # -- stage 1 under best-first (the former rule) ----------------------------------------------------------
-    def descend(self, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def descend(self, noise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One best-first iteration's stage 1: the ``noise.shape[1]`` walkers' descent (:meth:`select`), their
         visits (:meth:`visit`) and the new edges' actions (:func:`expansion_actions`): ``(exp_nodes, parents,
-        actions)``. In one C call where the kernel is built (``expand="one"``; the same numbers), else numpy."""
+        actions)``; ``noise`` numpy ``[d_max + 2, k, U]``, or for the C call :func:`gumbel_rows`' tensor. In one C call where the kernel is built (``expand="one"``; the same numbers), else numpy."""
         t, cfg = self.tree, self.config
         if self.walk is not None and cfg.expand == "one":
             return self.walk.descend(t, noise, self.ln_E, cfg.kappa, cfg.gamma, cfg.widen)
@@ -822,8 +822,8 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                 shape = (s.dmax + 2, min(K, left or K), U)
                 # the compiled descent reads the levels the walkers can pass (the deepest node's depth) and the
                 # last (the expansion's): only those are transformed, the same draws and bits (gumbel_rows)
-                noise = (gumbel_rows(shape, generator, s.deepest) if s.walk is not None and config.expand == "one"
-                         else gumbel_noise(shape, generator)).numpy()
+                noise = gumbel_rows(shape, generator, s.deepest) if s.walk is not None and config.expand == "one" \
+                    else gumbel_noise(shape, generator).numpy()
                 exp_nodes, parents, acts = s.descend(noise)
                 if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
                     break
