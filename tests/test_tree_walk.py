@@ -13,7 +13,7 @@ from torchact.search import search
 from torchact.search_base import SearchConfig, gumbel_noise, gumbel_rows
 
 FIELDS = ("V", "Q", "visits", "e_visits", "solved", "e_solved", "e_action", "e_node", "n_child", "child_start",
-          "parent_edge", "depth", "prob", "G1", "terminal", "n_edges", "edge")
+          "parent_edge", "depth", "prob", "G1", "terminal", "n_edges", "edge", "V0", "L0", "L", "QL", "rate")
 
 
 def _decide(p, root, cfg):
@@ -68,20 +68,22 @@ def test_the_compiled_descent_and_backup_give_the_numpy_paths_bits(name, opts, e
 
 
 @pytest.mark.parametrize("name,opts", CASES[:2])
-def test_the_kernels_writes_into_the_tree_are_the_numpy_paths(name, opts, monkeypatch):
-    """TORCHACT_NODE_KERNEL=0: the whole search on numpy (expansion, tree writes, descent, backup)."""
+@pytest.mark.parametrize("extra", [{}, {"anytime": "deepening", "leaf": "zero"}, {"anytime": "bounds"}])
+def test_the_kernels_writes_into_the_tree_are_the_numpy_paths(name, opts, extra, monkeypatch):
+    """TORCHACT_NODE_KERNEL=0: the whole search on numpy (expansion, tree writes, the children's values with
+    the horizon / zero leaf or the task's rollout, descent, backup)."""
     if node_kernel.load() is None:
         pytest.skip(node_kernel.REASON)
     p, root = _start(name, **opts)
-    cfg = _config(p)
+    cfg = _config(p, **extra)
     fast = _decide(p, root, cfg)
     monkeypatch.setenv("TORCHACT_NODE_KERNEL", "0")
     slow = _decide(p, root, cfg)
     for k in ("action", "e_action", "e_node", "n_child", "child_start", "parent_edge", "depth", "edge", "n_edges",
               "visits", "e_visits", "solved", "terminal"):
         assert np.array_equal(fast[k], slow[k]), k
-    for k in ("q", "V", "Q", "prob", "G1"):                            # the kernel's numbers: to 1e-12
-        np.testing.assert_allclose(fast[k], slow[k], rtol=0, atol=1e-12)
+    for k in ("q", "V", "Q", "prob", "G1", "V0", "L0", "L", "QL", "rate"):                            # the kernel's numbers: to 1e-12
+        np.testing.assert_allclose(fast[k], slow[k], rtol=0, atol=1e-12, equal_nan=True)
     for a, b in zip(fast["beliefs"], slow["beliefs"]):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 

@@ -580,6 +580,55 @@ int64_t bf_backup(int64_t n_new, const int64_t *fresh, int64_t U, int64_t D, voi
     }
     return 0;
 }
+
+/* The values of the C children just committed (nodes n0..) and of their M edges (e0..), for a leaf rule known
+   without an evaluation (sophisticated._Search.child_values + edge_values: leaf "horizon", V0 = floor h[d], or
+   "zero", absorbing "terminal"): a child at d_max, or on absorbing states of some factor (sum over its store's
+   entries of x * absorbing >= 1 - tol, at most 4 terms: numpy's order), is terminal and solved with V0 = L0 = 0
+   (rate 0 where absorbing); the others leaves with L0 = min(0, V0). Then Q = G1 + delta sum_o P(o) V0 and
+   QL with L0 (np.add.reduceat's order), e_solved = no child a leaf. T[f] in the order of VALUE_FIELDS. */
+void gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const double *h, double floor_,
+               int64_t horizon, double delta, double tol, int64_t nf, void *const *mask, void *const *val,
+               void *const *idx, const int64_t *width, void *const *T)
+{
+    const int64_t *depth = (const int64_t *)T[0], *child_start = (const int64_t *)T[12];
+    const int64_t *n_child = (const int64_t *)T[13];
+    uint8_t *terminal = (uint8_t *)T[1], *solved = (uint8_t *)T[2], *e_solved = (uint8_t *)T[11];
+    double *V0 = (double *)T[3], *V = (double *)T[4], *L0 = (double *)T[5], *L = (double *)T[6];
+    double *rate = (double *)T[7], *Q = (double *)T[9], *QL = (double *)T[10];
+    const double *G1 = (const double *)T[8], *prob = (const double *)T[14];
+    for (int64_t c = 0; c < R; c++) {
+        int64_t v = n0 + c, d = depth[v];
+        int64_t at_h = d >= dmax, absorbed = 0;
+        for (int64_t f = 0; f < nf && !at_h; f++) {
+            if (!mask[f]) continue;
+            const uint8_t *mk = (const uint8_t *)mask[f];
+            const double *x = (const double *)val[f] + v * width[f];
+            const int64_t *ix = idx[f] ? (const int64_t *)idx[f] + v * width[f] : NULL;
+            double on = 0.0;
+            for (int64_t j = 0; j < width[f]; j++) on += x[j] * (mk[ix ? ix[j] : j] ? 1.0 : 0.0);
+            if (on >= 1 - tol) absorbed = 1;
+        }
+        int64_t leaf = !(at_h || absorbed);
+        double v0 = 0.0, l0 = 0.0;
+        if (absorbed) rate[v] = 0.0;
+        if (leaf) {
+            v0 = horizon ? floor_ * h[d < dmax ? d : dmax] : 0.0;
+            l0 = (0.0 < v0) ? 0.0 : v0;                  /* np.minimum(0.0, V0) */
+        }
+        terminal[v] = solved[v] = !leaf;
+        V0[v] = V[v] = v0;
+        L0[v] = L[v] = l0;
+    }
+    for (int64_t i = 0; i < M; i++) {
+        int64_t e = e0 + i, s = child_start[e], n = n_child[e];
+        uint8_t ok = 1;
+        for (int64_t c = 0; c < n; c++) ok &= terminal[s + c];
+        Q[e] = G1[e] + delta * segment_sum(prob + s, V0 + s, n);
+        QL[e] = G1[e] + delta * segment_sum(prob + s, L0 + s, n);
+        e_solved[e] = ok;
+    }
+}
 """
 
 #: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
@@ -598,6 +647,9 @@ def _setup(lib: ctypes.CDLL) -> None:
     f = lib.gk_commit
     f.restype = None
     f.argtypes = [_i64] * 8 + [_ptr] * 12 + [_ptr, _ptr, _i64, _ptr]
+    f = lib.gk_values
+    f.restype = None
+    f.argtypes = [_i64] * 5 + [_ptr, _dbl, _i64, _dbl, _dbl, _i64] + [_ptr] * 5
     f = lib.bf_descend
     f.restype = _i64
     f.argtypes = [_i64] * 3 + [_ptr] * 3 + [_dbl] * 3 + [_ptr] * 11
@@ -814,6 +866,45 @@ class NodeKernel:
                            o[4], o[5], o[6], o[7], o[8], o[9], self._commit_F, gv.data_ptr(), gi.data_ptr(),
                            gv.shape[1], mem_p)
 
+    def values(self, tree, M: int, R: int, e0: int, n0: int, h: np.ndarray, floor: float, horizon: bool,
+               delta: float, tol: float = 1e-9) -> bool:
+        """The committed children's and edges' values for the ``horizon`` (``floor * h[d]``) or ``zero`` leaf
+        with ``absorbing="terminal"`` (gk_values: the numbers of ``_Search.child_values`` / ``edge_values``);
+        ``False`` (nothing written) where an absorbing factor's store is wider than :data:`VALUE_MAX_WIDTH`."""
+        model = self.model
+        val, idx = tree.belief_val, tree.belief_idx
+        width = [v.shape[1] for v in val]
+        if any(m is not None and w > VALUE_MAX_WIDTH for m, w in zip(model.absorbing, width)):
+            return False
+        fields = [getattr(tree, f) for f in VALUE_FIELDS]
+        key = fields + list(val) + [i for i in idx if i is not None]
+        if getattr(self, "_value_held", None) is None or len(key) != len(self._value_held) or any(
+                a is not b for a, b in zip(key, self._value_held)):
+            if not all(a.is_contiguous() for a in key):
+                raise TypeError("a tree field is not contiguous")
+            if getattr(self, "_masks", None) is None:
+                self._masks = [None if m is None else np.ascontiguousarray(m.numpy(), dtype=np.uint8)
+                               for m in model.absorbing]
+            P = lambda xs: (ctypes.c_void_p * len(xs))(*xs)  # noqa: E731
+            self._value_held = key
+            self._value_args = (len(val), P([None if m is None else pointer(m) for m in self._masks]),
+                                P([v.data_ptr() for v in val]), P([None if i is None else i.data_ptr() for i in idx]),
+                                np.array(width, dtype=np.int64), P([a.data_ptr() for a in fields]))
+            self._width_p = pointer(self._value_args[4])
+        nf, mk, vp, ip, _, T = self._value_args
+        if not hasattr(self, "_h") or self._h is not h:
+            self._h, self._h_c = h, np.ascontiguousarray(h, dtype=np.float64)
+        self.lib.gk_values(M, R, e0, n0, len(h) - 1, pointer(self._h_c), float(floor), int(horizon), float(delta),
+                           float(tol), nf, mk, vp, ip, self._width_p, T)
+        return True
+
+
+#: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.values` reads and writes, in the C source's order
+VALUE_FIELDS = ("depth", "terminal", "solved", "V0", "V", "L0", "L", "rate", "G1", "Q", "QL", "e_solved",
+                "child_start", "n_child", "prob")
+#: the widest absorbing factor :meth:`NodeKernel.values` sums in C (numpy's order up to 4 terms:
+#: :data:`torchact.efe.SMALL_REDUCE`)
+VALUE_MAX_WIDTH = 4
 
 #: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.commit` writes, in the C source's order
 COMMIT_FIELDS = ("e_node", "e_action", "G1", "n_child", "child_start", "dropped", "e_visits", "edge", "n_edges",

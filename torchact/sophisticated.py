@@ -167,6 +167,10 @@ class _Search:
         self.kernel = node_kernel_for(model) if type(evaluator) is ExactEFE else None
         # best-first's descent and backup in C (torchact.node_kernel.TreeWalk; any model), else numpy
         self.walk = walk_for(model, self.dmax) if config.anytime == "best-first" else None
+        # the fused path's children's values in C (NodeKernel.values): a leaf known without an evaluation
+        self.kernel_values = (self.kernel is not None and self.leaf_fn is None and config.leaf in ("horizon", "zero")
+                              and config.absorbing == "terminal"
+                              and not (self.lower_fn is not None and config.anytime == "bounds"))
         self.space_memo: dict = {}  # check_outcome_space's bound per belief widths (it reads sizes alone)
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
         self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
@@ -341,11 +345,16 @@ class _Search:
         depth, prob_n = t.depth.numpy()[ns], t.prob.numpy()[ns]
         if R:
             self.deepest = max(self.deepest, int(depth.max()))
-        post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+        post = None
         if self.prior is not None:
+            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
+        if self.kernel_values and kern.values(t, M, R, e0, n0, self.h, self.floor, cfg.leaf == "horizon", cfg.delta):
+            return np.arange(e0, e0 + M)
+        if post is None:
+            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
         cnt = t.n_child.numpy()[es]
         self.edge_values(n0, R, post, depth, es, g1n, prob_n, np.cumsum(cnt) - cnt)
         return np.arange(e0, e0 + M)
