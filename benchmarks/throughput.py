@@ -49,6 +49,8 @@ PROBLEMS = {
 #: issue 23's figures: (problem, search) -> the current/REV ratio of simulations per second to reach
 FIGURES = {("rs78f", "sophisticated"): 5.0, ("rs1111f", "sophisticated"): 5.0, ("rs1111u", "sophisticated"): 5.0,
            ("rs78f", "paper"): 3.0, ("rs1111u", "paper"): 3.0}
+#: the revision issue 23's figures are measured against (``--compare`` with another prints no targets)
+FIGURES_REV = "9d697b6"
 #: and RS(15,15)'s decision time at most this multiple of RS(11,11)'s at the same simulations
 RS15_OVER_RS11 = 2.0
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -228,7 +230,7 @@ def _figures(results: list, rev, threads: int) -> list:
     load = os.getloadavg()[0]
     for row in results:
         target = FIGURES.get((row["problem"], row["search"]))
-        if rev and target and "compare" in row:
+        if rev and target and "compare" in row and _commit(rev) == _commit(FIGURES_REV):
             r = row["compare"][str(threads)]
             out.append({"figure": f"{row['problem']} {row['search']} current/{rev}", "value": r, "target": target,
                         "reached": r >= target})
@@ -246,6 +248,13 @@ def _figures(results: list, rev, threads: int) -> list:
             print(f"  {f['figure']}: {f['value']:.2f} (target {'>=' if 'current/' in f['figure'] else '<='} "
                   f"{f['target']:g}: {'reached' if f['reached'] else 'not reached'})")
     return out
+
+
+def _commit(rev: str):
+    """The commit ``rev`` names in this clone (``None`` when it names none)."""
+    r = subprocess.run(["git", "-C", HERE, "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"],
+                       capture_output=True, text=True)
+    return r.stdout.strip() or None
 
 
 def _ints(s: str) -> list:

@@ -58,3 +58,13 @@ def test_compare_with_a_revision_that_cannot_run_the_rule_is_refused_in_one_line
     assert rc == 2 and len(err) == 1
     assert err[0] == ("error: --compare 9d697b6 cannot run --anytime deepening (that revision's sophisticated "
                       "search runs best-first)")
+
+
+def test_the_issue_figures_are_printed_against_their_revision_alone():
+    from benchmarks.throughput import FIGURES_REV, _commit, _figures
+    if _commit(FIGURES_REV) is None:
+        pytest.skip(f"revision {FIGURES_REV} is not in this clone's history")
+    rows = [{"problem": "rs78f", "search": "sophisticated", "compare": {"1": 6.0}, "simulations": 10, "seconds": 1.0}]
+    assert _figures(rows, "HEAD", 1) == []                      # another revision: no target to reach
+    (f,) = _figures(rows, FIGURES_REV, 1)
+    assert f["value"] == 6.0 and f["target"] == 5.0 and f["reached"]
