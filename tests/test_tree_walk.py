@@ -1,6 +1,8 @@
 """Best-first's bookkeeping in C (``torchact.node_kernel.TreeWalk``: the walkers' descent, their visits and
 expansion actions, the incremental backup) and the node kernel's writes into the tree (``NodeKernel.commit``)
 give the numpy path's numbers to the bit (issue 23, ninth landing)."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -14,6 +16,14 @@ from torchact.search_base import SearchConfig, gumbel_noise, gumbel_rows
 
 FIELDS = ("V", "Q", "visits", "e_visits", "solved", "e_solved", "e_action", "e_node", "n_child", "child_start",
           "parent_edge", "depth", "prob", "G1", "terminal", "n_edges", "edge", "V0", "L0", "L", "QL", "rate")
+
+
+def _libm_is_numpys() -> bool:
+    """The C functions call libm's ``log`` / ``exp``; numpy's float64 ones are libm's but on machines where numpy
+    has its own SIMD forms (AVX-512), which may differ in the last bit: there the numbers are held to 1e-12."""
+    x = np.random.default_rng(0).uniform(1e-3, 60.0, 4000)
+    return (all(np.log(x) == [math.log(v) for v in x])
+            and all(np.exp(-x) == [math.exp(-v) for v in x]))
 
 
 def _decide(p, root, cfg):
@@ -58,12 +68,13 @@ def test_the_compiled_descent_and_backup_give_the_numpy_paths_bits(name, opts, e
     fast = _decide(p, root, cfg)
     monkeypatch.setattr(so, "walk_for", lambda *a, **k: None)        # select / visit / expansion_actions / backup
     slow = _decide(p, root, cfg)
+    exact = _libm_is_numpys()
     for k in fast:
-        a, b = fast[k], slow[k]
-        if k == "beliefs":
-            assert all(np.array_equal(x, y) for x, y in zip(a, b))
-        else:
-            assert np.array_equal(a, b, equal_nan=True), k
+        for a, b in (zip(fast[k], slow[k]) if k == "beliefs" else [(fast[k], slow[k])]):
+            if exact or a.dtype != np.float64:
+                assert np.array_equal(a, b, equal_nan=True), k
+            else:
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)
     assert fast["e_visits"].sum() > 300                             # the walkers passed edges (visits counted)
 
 

@@ -937,7 +937,9 @@ class TreeWalk:
     visits and expansion actions (:meth:`descend`, the numbers of ``_Search.select`` + ``visit`` +
     :func:`~torchact.search_base.expansion_actions` ``"one"``: the same float operations in the same order, so
     the same walkers, edges and actions) and the incremental backup of ``value="min"`` (:meth:`backup`, the
-    numbers of ``_Search.backup``). The tree's field addresses are taken once per growth of the tree."""
+    numbers of ``_Search.backup``). The tree's field addresses are taken once per growth of the tree. The
+    sums are numpy's (its pairwise blocks, ``np.add.reduceat``'s segments), ``log`` / ``exp`` libm's: numpy's
+    float64 ones on a machine without AVX-512 (there numpy has SIMD forms that may differ in the last bit)."""
 
     def __init__(self, lib: ctypes.CDLL, num_actions: int, max_depth: int):
         self.lib, self.U, self.D = lib, num_actions, max_depth
