@@ -132,3 +132,24 @@ def test_without_a_compiler_best_first_runs_on_numpy(no_compiler):
     assert node_kernel.walk_for(p.model, 8) is None and "not available" in node_kernel.REASON
     r = search(p.model, root, config=_config(p, simulations=40), generator=torch.Generator().manual_seed(0))
     assert r.stats["simulations"] == 40
+
+
+def test_the_kernels_values_with_absorbing_continue_are_the_numpy_paths(monkeypatch):
+    """The children on absorbing beliefs (the exit) valued ``min_a G1`` to the horizon after the C values."""
+    if node_kernel.load() is None:
+        pytest.skip(node_kernel.REASON)
+    p, root = _start("rocksample", n=5, k=3, layout="random", model="factorised")
+    for _ in range(3):                                                 # three steps east: the exit is near
+        root = perceive(p.model, root, 2, p.env.step(2).observation)
+    cfg = _config(p, absorbing="continue", simulations=600)
+    seen = []
+    real = so._Search.absorbed_values
+    monkeypatch.setattr(so._Search, "absorbed_values", lambda self, n0, a, *r: seen.append(a.size) or real(self, n0, a, *r))
+    fast = _decide(p, root, cfg)
+    assert sum(seen) > 0                                               # the exit was reached on the C path
+    monkeypatch.setenv("TORCHACT_NODE_KERNEL", "0")
+    slow = _decide(p, root, cfg)
+    for k in ("action", "e_action", "n_child", "edge", "solved", "terminal"):
+        assert np.array_equal(fast[k], slow[k]), k
+    for k in ("q", "V", "Q", "V0", "L0", "QL", "rate"):
+        np.testing.assert_allclose(fast[k], slow[k], rtol=0, atol=1e-12, equal_nan=True)

@@ -583,20 +583,41 @@ int64_t bf_backup(int64_t n_new, const int64_t *fresh, int64_t U, int64_t D, voi
 
 /* The values of the C children just committed (nodes n0..) and of their M edges (e0..), for a leaf rule known
    without an evaluation (sophisticated._Search.child_values + edge_values: leaf "horizon", V0 = floor h[d], or
-   "zero", absorbing "terminal"): a child at d_max, or on absorbing states of some factor (sum over its store's
-   entries of x * absorbing >= 1 - tol, at most 4 terms: numpy's order), is terminal and solved with V0 = L0 = 0
-   (rate 0 where absorbing); the others leaves with L0 = min(0, V0). Then Q = G1 + delta sum_o P(o) V0 and
-   QL with L0 (np.add.reduceat's order), e_solved = no child a leaf. T[f] in the order of VALUE_FIELDS. */
-void gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const double *h, double floor_,
-               int64_t horizon, double delta, double tol, int64_t nf, void *const *mask, void *const *val,
-               void *const *idx, const int64_t *width, void *const *T)
+   "zero"): a child at d_max, or on absorbing states of some factor (sum over its store's entries of
+   x * absorbing >= 1 - tol, at most 4 terms: numpy's order), is terminal and solved with V0 = L0 = 0; the others
+   leaves with L0 = min(0, V0). Absorbing "terminal" (cont = 0): rate 0 on absorbing beliefs. "continue"
+   (cont = 1): the absorbing children's offsets go to absorbed [R] and their count is returned; their values
+   (min_a G1 repeated to the horizon) are the caller's, and then gk_edges. With none, gk_edges is done here.
+   T[f] in the order of VALUE_FIELDS. */
+static void edges_from_children(int64_t M, int64_t e0, double delta, void *const *T)
 {
-    const int64_t *depth = (const int64_t *)T[0], *child_start = (const int64_t *)T[12];
-    const int64_t *n_child = (const int64_t *)T[13];
-    uint8_t *terminal = (uint8_t *)T[1], *solved = (uint8_t *)T[2], *e_solved = (uint8_t *)T[11];
-    double *V0 = (double *)T[3], *V = (double *)T[4], *L0 = (double *)T[5], *L = (double *)T[6];
-    double *rate = (double *)T[7], *Q = (double *)T[9], *QL = (double *)T[10];
+    const int64_t *child_start = (const int64_t *)T[12], *n_child = (const int64_t *)T[13];
+    const uint8_t *terminal = (const uint8_t *)T[1];
+    const double *V0 = (const double *)T[3], *L0 = (const double *)T[5];
     const double *G1 = (const double *)T[8], *prob = (const double *)T[14];
+    double *Q = (double *)T[9], *QL = (double *)T[10];
+    uint8_t *e_solved = (uint8_t *)T[11];
+    for (int64_t i = 0; i < M; i++) {      /* Q = G1 + delta sum_o P(o) V0, QL with L0: np.add.reduceat's order */
+        int64_t e = e0 + i, s = child_start[e], n = n_child[e];
+        uint8_t ok = 1;
+        for (int64_t c = 0; c < n; c++) ok &= terminal[s + c];
+        Q[e] = G1[e] + delta * segment_sum(prob + s, V0 + s, n);
+        QL[e] = G1[e] + delta * segment_sum(prob + s, L0 + s, n);
+        e_solved[e] = ok;
+    }
+}
+
+void gk_edges(int64_t M, int64_t e0, double delta, void *const *T) { edges_from_children(M, e0, delta, T); }
+
+int64_t gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const double *h, double floor_,
+                  int64_t horizon, double delta, double tol, int64_t nf, void *const *mask, void *const *val,
+                  void *const *idx, const int64_t *width, void *const *T, int64_t cont, int64_t *absorbed_out)
+{
+    const int64_t *depth = (const int64_t *)T[0];
+    uint8_t *terminal = (uint8_t *)T[1], *solved = (uint8_t *)T[2];
+    double *V0 = (double *)T[3], *V = (double *)T[4], *L0 = (double *)T[5], *L = (double *)T[6];
+    double *rate = (double *)T[7];
+    int64_t na = 0;
     for (int64_t c = 0; c < R; c++) {
         int64_t v = n0 + c, d = depth[v];
         int64_t at_h = d >= dmax, absorbed = 0;
@@ -611,7 +632,10 @@ void gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const
         }
         int64_t leaf = !(at_h || absorbed);
         double v0 = 0.0, l0 = 0.0;
-        if (absorbed) rate[v] = 0.0;
+        if (absorbed) {
+            if (cont) absorbed_out[na++] = c;
+            else rate[v] = 0.0;
+        }
         if (leaf) {
             v0 = horizon ? floor_ * h[d < dmax ? d : dmax] : 0.0;
             l0 = (0.0 < v0) ? 0.0 : v0;                  /* np.minimum(0.0, V0) */
@@ -620,14 +644,8 @@ void gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const
         V0[v] = V[v] = v0;
         L0[v] = L[v] = l0;
     }
-    for (int64_t i = 0; i < M; i++) {
-        int64_t e = e0 + i, s = child_start[e], n = n_child[e];
-        uint8_t ok = 1;
-        for (int64_t c = 0; c < n; c++) ok &= terminal[s + c];
-        Q[e] = G1[e] + delta * segment_sum(prob + s, V0 + s, n);
-        QL[e] = G1[e] + delta * segment_sum(prob + s, L0 + s, n);
-        e_solved[e] = ok;
-    }
+    if (!na) edges_from_children(M, e0, delta, T);
+    return na;
 }
 """
 
@@ -648,8 +666,11 @@ def _setup(lib: ctypes.CDLL) -> None:
     f.restype = None
     f.argtypes = [_i64] * 8 + [_ptr] * 12 + [_ptr, _ptr, _i64, _ptr]
     f = lib.gk_values
+    f.restype = _i64
+    f.argtypes = [_i64] * 5 + [_ptr, _dbl, _i64, _dbl, _dbl, _i64] + [_ptr] * 5 + [_i64, _ptr]
+    f = lib.gk_edges
     f.restype = None
-    f.argtypes = [_i64] * 5 + [_ptr, _dbl, _i64, _dbl, _dbl, _i64] + [_ptr] * 5
+    f.argtypes = [_i64, _i64, _dbl, _ptr]
     f = lib.bf_descend
     f.restype = _i64
     f.argtypes = [_i64] * 3 + [_ptr] * 3 + [_dbl] * 3 + [_ptr] * 11
@@ -867,15 +888,17 @@ class NodeKernel:
                            gv.shape[1], mem_p)
 
     def values(self, tree, M: int, R: int, e0: int, n0: int, h: np.ndarray, floor: float, horizon: bool,
-               delta: float, tol: float = 1e-9) -> bool:
-        """The committed children's and edges' values for the ``horizon`` (``floor * h[d]``) or ``zero`` leaf
-        with ``absorbing="terminal"`` (gk_values: the numbers of ``_Search.child_values`` / ``edge_values``);
-        ``False`` (nothing written) where an absorbing factor's store is wider than :data:`VALUE_MAX_WIDTH`."""
+               delta: float, absorbing: str, tol: float = 1e-9) -> Optional[np.ndarray]:
+        """The committed children's values for the ``horizon`` (``floor * h[d]``) or ``zero`` leaf (gk_values:
+        the numbers of ``_Search.child_values``), and with ``absorbing="terminal"`` the edges' (``edge_values``);
+        with ``"continue"`` the offsets of the children on absorbing beliefs, whose values the caller writes
+        before :meth:`edges` (none: the edges are done). ``None`` (nothing written) where an absorbing factor's
+        store is wider than :data:`VALUE_MAX_WIDTH`."""
         model = self.model
         val, idx = tree.belief_val, tree.belief_idx
         width = [v.shape[1] for v in val]
         if any(m is not None and w > VALUE_MAX_WIDTH for m, w in zip(model.absorbing, width)):
-            return False
+            return None
         fields = [getattr(tree, f) for f in VALUE_FIELDS]
         key = fields + list(val) + [i for i in idx if i is not None]
         if getattr(self, "_value_held", None) is None or len(key) != len(self._value_held) or any(
@@ -892,11 +915,19 @@ class NodeKernel:
                                 np.array(width, dtype=np.int64), P([a.data_ptr() for a in fields]))
             self._width_p = pointer(self._value_args[4])
         nf, mk, vp, ip, _, T = self._value_args
-        if not hasattr(self, "_h") or self._h is not h:
+        if getattr(self, "_h", None) is not h:
             self._h, self._h_c = h, np.ascontiguousarray(h, dtype=np.float64)
-        self.lib.gk_values(M, R, e0, n0, len(h) - 1, pointer(self._h_c), float(floor), int(horizon), float(delta),
-                           float(tol), nf, mk, vp, ip, self._width_p, T)
-        return True
+        if getattr(self, "_absorbed", np.empty(0)).size < R:
+            self._absorbed = np.empty(max(R, 64), np.int64)
+        na = self.lib.gk_values(M, R, e0, n0, len(h) - 1, pointer(self._h_c), float(floor), int(horizon),
+                                float(delta), float(tol), nf, mk, vp, ip, self._width_p, T, int(absorbing == "continue"),
+                                pointer(self._absorbed))
+        return self._absorbed[:na].copy()
+
+    def edges(self, tree, M: int, e0: int, delta: float) -> None:
+        """The new edges' ``Q``, ``QL`` and ``e_solved`` from their children's ``V0`` / ``L0`` (after
+        :meth:`values` and the absorbing children's values)."""
+        self.lib.gk_edges(M, e0, float(delta), self._value_args[5])
 
 
 #: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.values` reads and writes, in the C source's order

@@ -169,7 +169,6 @@ class _Search:
         self.walk = walk_for(model, self.dmax) if config.anytime == "best-first" else None
         # the fused path's children's values in C (NodeKernel.values): a leaf known without an evaluation
         self.kernel_values = (self.kernel is not None and self.leaf_fn is None and config.leaf in ("horizon", "zero")
-                              and config.absorbing == "terminal"
                               and not (self.lower_fn is not None and config.anytime == "bounds"))
         self.space_memo: dict = {}  # check_outcome_space's bound per belief widths (it reads sizes alone)
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
@@ -351,8 +350,14 @@ class _Search:
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
-        if self.kernel_values and kern.values(t, M, R, e0, n0, self.h, self.floor, cfg.leaf == "horizon", cfg.delta):
-            return np.arange(e0, e0 + M)
+        if self.kernel_values:
+            a = kern.values(t, M, R, e0, n0, self.h, self.floor, cfg.leaf == "horizon", cfg.delta, cfg.absorbing)
+            if a is not None:
+                if a.size:  # absorbing "continue": min_a G1(b, a) repeated to the horizon, as child_values
+                    self.absorbed_values(n0, a, Belief([v[ns] for v in t.belief_val],
+                                                       [None if i is None else i[ns] for i in t.belief_idx]), depth)
+                    kern.edges(t, M, e0, cfg.delta)
+                return np.arange(e0, e0 + M)
         if post is None:
             post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
         cnt = t.n_child.numpy()[es]
@@ -397,11 +402,7 @@ class _Search:
         rate = t.rate.numpy()
         if self.config.absorbing == "continue" and absorbed.any():
             a = np.flatnonzero(absorbed)
-            g = _all_actions_g1(model, self.evaluator, post.select(torch.from_numpy(a)), torch.from_numpy(depth[a]))
-            self.evaluations += g.numel()
-            g = np.where(t.ln_heuristic.numpy()[n0 + a] > -math.inf, g.numpy(), math.inf)
-            rate[n0 + a] = g.min(1)
-            V0[a] = L0[a] = g.min(1) * self.h[np.minimum(depth[a], self.dmax)]
+            V0[a] = L0[a] = self.absorbed_values(n0, a, post, depth)
         elif absorbed.any():
             rate[n0 + np.flatnonzero(absorbed)] = 0.0
         leaf = ~(at_horizon | absorbed)
@@ -414,6 +415,20 @@ class _Search:
         t.solved.numpy()[ns] = ~leaf
         t.V0.numpy()[ns], t.V.numpy()[ns], t.L0.numpy()[ns], t.L.numpy()[ns] = V0, V0, L0, L0
         return V0, L0, leaf
+
+    def absorbed_values(self, n0: int, a: np.ndarray, post: Belief, depth: np.ndarray) -> np.ndarray:
+        """``absorbing="continue"``: the children ``n0 + a`` (on absorbing beliefs, ``post`` the new children's)
+        get ``rate = min_a G1(b, a)`` over their allowed actions and the value ``rate * h[d]`` (``V0``, ``V``,
+        ``L0``, ``L`` written; returned)."""
+        t = self.tree
+        g = _all_actions_g1(self.model, self.evaluator, post.select(torch.from_numpy(a)), torch.from_numpy(depth[a]))
+        self.evaluations += g.numel()
+        g = np.where(t.ln_heuristic.numpy()[n0 + a] > -math.inf, g.numpy(), math.inf)
+        t.rate.numpy()[n0 + a] = g.min(1)
+        v = g.min(1) * self.h[np.minimum(depth[a], self.dmax)]
+        for f in (t.V0, t.V, t.L0, t.L):
+            f.numpy()[n0 + a] = v
+        return v
 
     def expand_nodes(self, nodes: np.ndarray, cap: int) -> np.ndarray:
         """Every unexpanded allowed action of ``nodes`` (in the heuristic prior's order), at most ``cap`` of
