@@ -37,7 +37,8 @@ import torch
 from .ckernel import load_once, pointer
 from .model import LN_FLOOR_OUTCOME, Belief, GenerativeModel
 
-__all__ = ["NodeKernel", "for_model", "load", "REASON", "SOURCE", "MERGE_DECIMALS"]
+__all__ = ["NodeKernel", "TreeWalk", "for_model", "walk_for", "load", "REASON", "SOURCE", "MERGE_DECIMALS",
+           "WALK_FIELDS"]
 
 #: decimals to which posteriors are rounded before children of one edge are compared (the C source's 1e12;
 #: :data:`torchact.sophisticated.MERGE_DECIMALS` is this number)
@@ -275,6 +276,377 @@ int64_t gk_expand(int64_t M, int64_t k, int64_t S, int64_t G, int64_t n_mod, con
     }
     return C;
 }
+
+/* The kernel's edges and children (its output buffers after gk_expand: M edges, C children) written into the
+   sophisticated search's tree at edges e0.. and nodes n0.. (the capacity grown before): per edge e_node,
+   e_action, G1, n_child, child_start (contiguous children), dropped, e_visits = 1, edge[parent, action] and
+   n_edges[parent] + 1; per child parent_edge, depth (the parent's + 1), prob, outcome [n_obs], the gate's entry
+   in its sparse store (value and index in column 0, the padding's values zeroed) and each member's S entries.
+   E[f] in the order of COMMIT_FIELDS (torchact/node_kernel.py). */
+void gk_commit(int64_t M, int64_t C, int64_t k, int64_t S, int64_t n_obs, int64_t U, int64_t e0, int64_t n0,
+               const int64_t *parents, const int64_t *acts, const int64_t *gate_out, const double *gval_out,
+               const double *G1o, const int64_t *count, const double *dropo, const int64_t *crow, const double *cprob,
+               const int64_t *cout, const double *cX, void *const *E, double *gv_store, int64_t *gi_store, int64_t W,
+               void *const *mem)
+{
+    int64_t *e_node = (int64_t *)E[0], *e_action = (int64_t *)E[1], *n_child = (int64_t *)E[3];
+    int64_t *child_start = (int64_t *)E[4], *edge = (int64_t *)E[7], *n_edges = (int64_t *)E[8];
+    int64_t *parent_edge = (int64_t *)E[9], *depth = (int64_t *)E[10], *outcome = (int64_t *)E[12];
+    double *G1 = (double *)E[2], *dropped = (double *)E[5], *e_visits = (double *)E[6], *prob = (double *)E[11];
+    int64_t off = 0;
+    for (int64_t i = 0; i < M; i++) {
+        int64_t e = e0 + i;
+        e_node[e] = parents[i]; e_action[e] = acts[i]; G1[e] = G1o[i];
+        n_child[e] = count[i]; child_start[e] = n0 + off; off += count[i];
+        dropped[e] = dropo[i]; e_visits[e] = 1.0;
+        edge[parents[i] * U + acts[i]] = e;
+        n_edges[parents[i]] += 1;
+    }
+    for (int64_t c = 0; c < C; c++) {
+        int64_t v = n0 + c, i = crow[c];
+        parent_edge[v] = e0 + i;
+        depth[v] = depth[parents[i]] + 1;
+        prob[v] = cprob[c];
+        for (int64_t j = 0; j < n_obs; j++) outcome[v * n_obs + j] = cout[c * n_obs + j];
+        gv_store[v * W] = gval_out[i];
+        gi_store[v * W] = gate_out[i];
+        for (int64_t w = 1; w < W; w++) gv_store[v * W + w] = 0.0;
+        for (int64_t j = 0; j < k; j++)
+            memcpy((double *)mem[j] + v * S, cX + (c * k + j) * S, (size_t)S * sizeof(double));
+    }
+}
+
+/* ---- best-first's per-iteration bookkeeping (torchact.sophisticated._Search.descend / backup) -------------
+   The tree's fields, F[f] in the order of WALK_FIELDS (torchact/node_kernel.py): */
+enum { T_TERMINAL, T_SOLVED, T_N_EDGES, T_N_ALLOWED, T_EDGE, T_Q, T_E_VISITS, T_E_SOLVED, T_START, T_N_CHILD,
+       T_PROB, T_VISITS, T_LNEH, T_E_NODE, T_G1, T_PARENT_EDGE, T_DEPTH, T_V, T_V0 };
+#define FU8(f) ((uint8_t *)F[f])
+#define FI64(f) ((int64_t *)F[f])
+#define FDBL(f) ((double *)F[f])
+
+/* numpy's pairwise sum of n doubles (its add.reduce over a contiguous row): the same bits */
+static double np_sum(const double *a, int64_t n)
+{
+    if (n < 8) {
+        double r = 0.0;
+        for (int64_t i = 0; i < n; i++) r += a[i];
+        return r;
+    }
+    if (n <= 128) {
+        double r[8];
+        int64_t i;
+        for (int64_t j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int64_t j = 0; j < 8; j++) r[j] += a[i + j];
+        double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) s += a[i];
+        return s;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return np_sum(a, n2) + np_sum(a + n2, n - n2);
+}
+
+/* np.add.reduceat's sum of one segment of the products p[i] V[i]: the first, plus numpy's pairwise sum of the
+   rest (np_sum's blocks, the products formed as numpy forms them) */
+static double pv_sum(const double *p, const double *V, int64_t n)
+{
+    if (n < 8) {
+        double r = 0.0;
+        for (int64_t i = 0; i < n; i++) r += p[i] * V[i];
+        return r;
+    }
+    if (n <= 128) {
+        double r[8];
+        int64_t i;
+        for (int64_t j = 0; j < 8; j++) r[j] = p[j] * V[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int64_t j = 0; j < 8; j++) r[j] += p[i + j] * V[i + j];
+        double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) s += p[i] * V[i];
+        return s;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pv_sum(p, V, n2) + pv_sum(p + n2, V + n2, n - n2);
+}
+
+static double segment_sum(const double *p, const double *V, int64_t n)
+{
+    return n > 0 ? p[0] * V[0] + pv_sum(p + 1, V + 1, n - 1) : 0.0;
+}
+
+/* k walkers descend from the root (node 0) on softmax(kappa ln E(v') - gamma Q + ln E_h [+ ln E]) + Gumbel
+   noise[level, walker] among the unsolved edges (eq. 5, second line; action_selection.selection_logits), a
+   node with an unexpanded action (within the widening, widen > 0) stopping its walker; at an edge the walker
+   takes the unsolved child with the largest P(o) / (1 + N), the r-th walker at one edge the r-th of that order.
+   Then every node and edge passed gets one visit, and each stopped walker its node's r-th unused action by
+   ln E_h + noise[levels - 1, slot] (search_base.expansion_actions, expand="one"): the descent reads levels
+   0 .. levels - 2 (search_base.gumbel_rows). Writes exp_nodes [k]
+   (*n_exp of them, in the order numpy's descent gives) and (parents, acts) [k]; returns how many pairs, or -1
+   when a walker would pass the noise's levels. Scratch: cur, live, e_of [k], pn, pe [levels * k], lg [U]. */
+int64_t bf_descend(int64_t k, int64_t U, int64_t levels, void *const *F, const double *noise, const double *lnE,
+                   double kappa, double gamma, double widen, int64_t *exp_nodes, int64_t *n_exp, int64_t *parents,
+                   int64_t *acts, int64_t *cur, int64_t *live, int64_t *e_of, int64_t *pn, int64_t *pe, double *lg,
+                   double *ex)
+{
+    const uint8_t *terminal = FU8(T_TERMINAL), *solved = FU8(T_SOLVED), *e_solved = FU8(T_E_SOLVED);
+    const int64_t *n_edges = FI64(T_N_EDGES), *n_allowed = FI64(T_N_ALLOWED), *edge = FI64(T_EDGE);
+    const int64_t *start = FI64(T_START), *n_child = FI64(T_N_CHILD);
+    const double *Q = FDBL(T_Q), *prob = FDBL(T_PROB), *lnEh = FDBL(T_LNEH);
+    double *visits = FDBL(T_VISITS), *e_visits = FDBL(T_E_VISITS);
+    int64_t nl = k, npn = 0, npe = 0, ne = 0;
+    for (int64_t i = 0; i < k; i++) { live[i] = i; cur[i] = 0; }
+    for (int64_t level = 0; nl > 0; level++) {
+        int64_t m = 0;
+        for (int64_t j = 0; j < nl; j++) {              /* only a solved root can stop a walker here */
+            int64_t v = cur[live[j]];
+            if (!(terminal[v] | solved[v])) live[m++] = live[j];
+        }
+        nl = m;
+        m = 0;
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t v = cur[live[j]];
+            pn[npn++] = v;
+            int64_t can = n_edges[v] < n_allowed[v];    /* unexpanded actions first */
+            if (widen != 0.0) {                         /* progressive widening, unless every edge is solved */
+                int64_t all_solved = 1;
+                for (int64_t a = 0; a < U; a++) {
+                    int64_t e = edge[v * U + a];
+                    if (e != -1 && !e_solved[e]) all_solved = 0;
+                }
+                int64_t room = (double)n_edges[v] < 1 + floor(widen * sqrt(visits[v]));
+                can = can && (room || all_solved);
+            }
+            if (can) exp_nodes[ne++] = v;
+            else live[m++] = live[j];
+        }
+        nl = m;
+        if (!nl) break;
+        if (level >= levels - 1) return -1;          /* the last level is the expansion's */
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t w = live[j], v = cur[w];
+            const int64_t *ed = edge + v * U;
+            const double *nz = noise + (level * k + w) * U;
+            /* selection_logits: (-gamma Q + ln E_h) + kappa ln E(v') [+ ln E], -inf where no unsolved edge */
+            double amax = -INFINITY;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                int64_t has = e != -1 && !e_solved[e < 0 ? 0 : e];
+                lg[a] = has ? -0.5 * log(e_visits[e]) : -INFINITY;
+                if (lg[a] > amax) amax = lg[a];
+            }
+            for (int64_t a = 0; a < U; a++) ex[a] = exp(lg[a] - amax);
+            double lse = log(np_sum(ex, U));
+            int64_t best = 0;
+            double top = -INFINITY;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                int64_t has = e != -1 && !e_solved[e < 0 ? 0 : e];
+                double x = -INFINITY;
+                if (has) {
+                    x = -gamma * Q[e] + lnEh[v * U + a];
+                    if (kappa != 0.0) x = x + kappa * (lg[a] - amax - lse);
+                    if (lnE) x = x + lnE[a];
+                }
+                x = x + nz[a];
+                if (a == 0 || x > top) { top = x; best = a; }   /* np.argmax: the first maximum */
+            }
+            if (ed[best] < 0) return -2;                /* no edge to take: a node with no allowed action */
+            e_of[j] = ed[best];
+            pe[npe++] = ed[best];
+        }
+        for (int64_t j = 0; j < nl; j++) {
+            int64_t w = live[j], e = e_of[j], rank = 0;
+            for (int64_t i = 0; i < j; i++) rank += e_of[i] == e;
+            int64_t s = start[e], n = n_child[e], nv = 0;
+            for (int64_t c = 0; c < n; c++) nv += !solved[s + c];
+            rank %= nv > 0 ? nv : 1;
+            int64_t pick = 0;                           /* the rank-th by descending score, ties in order */
+            if (nv > 0)
+                for (int64_t c = 0; c < n; c++) {
+                    if (solved[s + c]) continue;
+                    double sc = prob[s + c] / (1.0 + visits[s + c]);
+                    int64_t pos = 0;
+                    for (int64_t d = 0; d < n; d++) {
+                        if (solved[s + d] || d == c) continue;
+                        double sd = prob[s + d] / (1.0 + visits[s + d]);
+                        pos += -sd < -sc || (-sd == -sc && d < c);
+                    }
+                    if (pos == rank) { pick = c; break; }
+                }
+            cur[w] = s + pick;
+        }
+    }
+    for (int64_t i = 0; i < npn; i++) visits[pn[i]] += 1.0;
+    for (int64_t i = 0; i < npe; i++) e_visits[pe[i]] += 1.0;
+    *n_exp = ne;
+    /* expansion_actions(exp_nodes, ..., noise[-1], "one"): the unique nodes in increasing order (their slot
+       reads the noise's last level), each walker its node's rank-th unused action by descending score */
+    const double *last = noise + (levels - 1) * k * U;
+    int64_t np_ = 0;
+    for (int64_t i = 0; i < ne; i++) {
+        int64_t v = exp_nodes[i], slot = 0, rank = 0;
+        for (int64_t j = 0; j < ne; j++) {
+            if (exp_nodes[j] < v) {                     /* count the distinct smaller nodes */
+                int64_t dup = 0;
+                for (int64_t h = 0; h < j && !dup; h++) dup = exp_nodes[h] == exp_nodes[j];
+                slot += !dup;
+            }
+        }
+        for (int64_t j = 0; j < i; j++) rank += exp_nodes[j] == v;
+        const int64_t *ed = edge + v * U;
+        const double *lh = lnEh + v * U, *nz = last + slot * U;
+        int64_t nu = 0;
+        for (int64_t a = 0; a < U; a++) {
+            int64_t un = ed[a] == -1 && lh[a] > -INFINITY;
+            lg[a] = un ? lh[a] + nz[a] : -INFINITY;
+            nu += un;
+        }
+        if (rank >= nu) continue;                       /* a walker left without an action is dropped */
+        for (int64_t a = 0; a < U; a++) {
+            if (!(ed[a] == -1 && lh[a] > -INFINITY)) continue;
+            int64_t pos = 0;
+            for (int64_t b = 0; b < U; b++) {
+                if (b == a || !(ed[b] == -1 && lh[b] > -INFINITY)) continue;
+                pos += -lg[b] < -lg[a] || (-lg[b] == -lg[a] && b < a);
+            }
+            if (pos == rank) { parents[np_] = v; acts[np_] = a; np_++; break; }
+        }
+    }
+    return np_;
+}
+
+/* best-first's incremental backup (value "min") of the edges new[0..n_new): per depth, the deepest first,
+   Q = G1 + delta sum_o P(o) V(child) of the pending edges (their children contiguous), then V(b) = min_a Q(b, a)
+   of their parents (V0 when none is expanded), solved = fully expanded and every edge solved, e_solved = every
+   child solved, and the parents' own edges pending one level up. head [D + 1], next [E], nodes [N] and the
+   marks emark [E], nmark [N] are scratch (the marks zero on entry, zeroed again on return). Returns 0, or -1
+   when a depth passes D. */
+int64_t bf_backup(int64_t n_new, const int64_t *fresh, int64_t U, int64_t D, void *const *F, double delta,
+                  int64_t *head, int64_t *next, int64_t *nodes, uint8_t *emark, uint8_t *nmark)
+{
+    const int64_t *e_node = FI64(T_E_NODE), *start = FI64(T_START), *n_child = FI64(T_N_CHILD);
+    const int64_t *parent_edge = FI64(T_PARENT_EDGE), *depth = FI64(T_DEPTH), *edge = FI64(T_EDGE);
+    const int64_t *n_edges = FI64(T_N_EDGES), *n_allowed = FI64(T_N_ALLOWED);
+    const double *G1 = FDBL(T_G1), *prob = FDBL(T_PROB), *V0 = FDBL(T_V0);
+    double *Q = FDBL(T_Q), *V = FDBL(T_V);
+    uint8_t *e_solved = FU8(T_E_SOLVED), *solved = FU8(T_SOLVED);
+    for (int64_t d = 0; d <= D; d++) head[d] = -1;
+    int64_t top = -1;
+    for (int64_t i = 0; i < n_new; i++) {
+        int64_t e = fresh[i], d = depth[e_node[e]];
+        if (emark[e]) continue;
+        if (d < 0 || d > D) return -1;
+        emark[e] = 1; next[e] = head[d]; head[d] = e;
+        if (d > top) top = d;
+    }
+    for (int64_t d = top; d >= 0; d--) {
+        int64_t nn = 0;
+        for (int64_t e = head[d]; e >= 0; e = next[e]) {
+            int64_t s = start[e], n = n_child[e];
+            double acc = segment_sum(prob + s, V + s, n);  /* np.add.reduceat's order */
+            uint8_t ok = 1;
+            for (int64_t c = 0; c < n; c++) ok &= solved[s + c];
+            Q[e] = G1[e] + delta * acc;
+            e_solved[e] = ok;
+            int64_t v = e_node[e];
+            if (!nmark[v]) { nmark[v] = 1; nodes[nn++] = v; }
+        }
+        for (int64_t e = head[d]; e >= 0; e = next[e]) emark[e] = 0;
+        for (int64_t i = 0; i < nn; i++) {
+            int64_t v = nodes[i];
+            nmark[v] = 0;
+            const int64_t *ed = edge + v * U;
+            double q = INFINITY;
+            int64_t any = 0;
+            uint8_t all = 1;
+            for (int64_t a = 0; a < U; a++) {
+                int64_t e = ed[a];
+                if (e == -1) continue;
+                any = 1;
+                if (Q[e] < q) q = Q[e];
+                all &= e_solved[e];
+            }
+            V[v] = any ? q : V0[v];
+            solved[v] = (n_edges[v] >= n_allowed[v]) && all;
+            int64_t p = parent_edge[v];
+            if (p >= 0 && !emark[p]) {
+                int64_t dp = depth[e_node[p]];
+                if (dp != d - 1) return -1;
+                emark[p] = 1; next[p] = head[dp]; head[dp] = p;
+            }
+        }
+    }
+    return 0;
+}
+
+/* The values of the C children just committed (nodes n0..) and of their M edges (e0..), for a leaf rule known
+   without an evaluation (sophisticated._Search.child_values + edge_values: leaf "horizon", V0 = floor h[d], or
+   "zero"): a child at d_max, or on absorbing states of some factor (sum over its store's entries of
+   x * absorbing >= 1 - tol, at most 4 terms: numpy's order), is terminal and solved with V0 = L0 = 0; the others
+   leaves with L0 = min(0, V0). Absorbing "terminal" (cont = 0): rate 0 on absorbing beliefs. "continue"
+   (cont = 1): the absorbing children's offsets go to absorbed [R] and their count is returned; their values
+   (min_a G1 repeated to the horizon) are the caller's, and then gk_edges. With none, gk_edges is done here.
+   T[f] in the order of VALUE_FIELDS. */
+static void edges_from_children(int64_t M, int64_t e0, double delta, void *const *T)
+{
+    const int64_t *child_start = (const int64_t *)T[12], *n_child = (const int64_t *)T[13];
+    const uint8_t *terminal = (const uint8_t *)T[1];
+    const double *V0 = (const double *)T[3], *L0 = (const double *)T[5];
+    const double *G1 = (const double *)T[8], *prob = (const double *)T[14];
+    double *Q = (double *)T[9], *QL = (double *)T[10];
+    uint8_t *e_solved = (uint8_t *)T[11];
+    for (int64_t i = 0; i < M; i++) {      /* Q = G1 + delta sum_o P(o) V0, QL with L0: np.add.reduceat's order */
+        int64_t e = e0 + i, s = child_start[e], n = n_child[e];
+        uint8_t ok = 1;
+        for (int64_t c = 0; c < n; c++) ok &= terminal[s + c];
+        Q[e] = G1[e] + delta * segment_sum(prob + s, V0 + s, n);
+        QL[e] = G1[e] + delta * segment_sum(prob + s, L0 + s, n);
+        e_solved[e] = ok;
+    }
+}
+
+void gk_edges(int64_t M, int64_t e0, double delta, void *const *T) { edges_from_children(M, e0, delta, T); }
+
+int64_t gk_values(int64_t M, int64_t R, int64_t e0, int64_t n0, int64_t dmax, const double *h, double floor_,
+                  int64_t horizon, double delta, double tol, int64_t nf, void *const *mask, void *const *val,
+                  void *const *idx, const int64_t *width, void *const *T, int64_t cont, int64_t *absorbed_out)
+{
+    const int64_t *depth = (const int64_t *)T[0];
+    uint8_t *terminal = (uint8_t *)T[1], *solved = (uint8_t *)T[2];
+    double *V0 = (double *)T[3], *V = (double *)T[4], *L0 = (double *)T[5], *L = (double *)T[6];
+    double *rate = (double *)T[7];
+    int64_t na = 0;
+    for (int64_t c = 0; c < R; c++) {
+        int64_t v = n0 + c, d = depth[v];
+        int64_t at_h = d >= dmax, absorbed = 0;
+        for (int64_t f = 0; f < nf && !at_h; f++) {
+            if (!mask[f]) continue;
+            const uint8_t *mk = (const uint8_t *)mask[f];
+            const double *x = (const double *)val[f] + v * width[f];
+            const int64_t *ix = idx[f] ? (const int64_t *)idx[f] + v * width[f] : NULL;
+            double on = 0.0;
+            for (int64_t j = 0; j < width[f]; j++) on += x[j] * (mk[ix ? ix[j] : j] ? 1.0 : 0.0);
+            if (on >= 1 - tol) absorbed = 1;
+        }
+        int64_t leaf = !(at_h || absorbed);
+        double v0 = 0.0, l0 = 0.0;
+        if (absorbed) {
+            if (cont) absorbed_out[na++] = c;
+            else rate[v] = 0.0;
+        }
+        if (leaf) {
+            v0 = horizon ? floor_ * h[d < dmax ? d : dmax] : 0.0;
+            l0 = (0.0 < v0) ? 0.0 : v0;                  /* np.minimum(0.0, V0) */
+        }
+        terminal[v] = solved[v] = !leaf;
+        V0[v] = V[v] = v0;
+        L0[v] = L[v] = l0;
+    }
+    if (!na) edges_from_children(M, e0, delta, T);
+    return na;
+}
 """
 
 #: why :func:`load` returned ``None`` (empty while it has not, or when it loaded)
@@ -290,6 +662,21 @@ def _setup(lib: ctypes.CDLL) -> None:
     f.restype = _i64
     f.argtypes = ([_i64] * 5 + [_ptr, _ptr] + [_ptr, _ptr, _i64] + [_ptr, _ptr, _i64, _i64] + [_ptr] * 3 + [_i64]
                   + [_ptr] * 2 + [_dbl, _dbl, _i64, _i64, _i64, _i64] + [_ptr] * 18)
+    f = lib.gk_commit
+    f.restype = None
+    f.argtypes = [_i64] * 8 + [_ptr] * 12 + [_ptr, _ptr, _i64, _ptr]
+    f = lib.gk_values
+    f.restype = _i64
+    f.argtypes = [_i64] * 5 + [_ptr, _dbl, _i64, _dbl, _dbl, _i64] + [_ptr] * 5 + [_i64, _ptr]
+    f = lib.gk_edges
+    f.restype = None
+    f.argtypes = [_i64, _i64, _dbl, _ptr]
+    f = lib.bf_descend
+    f.restype = _i64
+    f.argtypes = [_i64] * 3 + [_ptr] * 3 + [_dbl] * 3 + [_ptr] * 11
+    f = lib.bf_backup
+    f.restype = _i64
+    f.argtypes = [_i64, _ptr, _i64, _i64, _ptr, _dbl] + [_ptr] * 5
 
 
 def load() -> Optional[ctypes.CDLL]:
@@ -421,30 +808,139 @@ class NodeKernel:
                       merge: bool = False):
         """:meth:`expand` for the beliefs at rows ``parents`` of a belief store (a tree's ``belief_val`` /
         ``belief_idx``: the gate sparse, the members dense), read by the C function itself."""
+        C = self.run_stored(val, idx, parents, u, threshold, merge)
+        return None if C is None else self.outputs(parents.shape[0], C)
+
+    def run_stored(self, val: list, idx: list, parents: np.ndarray, u: np.ndarray, threshold: float,
+                   merge: bool = False) -> Optional[int]:
+        """The C call of :meth:`expand_stored` alone: the number of children in the kernel's buffers
+        (:meth:`outputs` reads them, :meth:`commit` writes them into a tree), or ``None`` (the numpy path)."""
         M, k = parents.shape[0], self.k
         gv, gi = val[0], idx[0]
         if gi is None or gv.dtype != torch.float64 or any(val[f].dtype != torch.float64 for f in range(1, k + 1)):
             return None
         gv, gi = gv.contiguous(), gi.contiguous()
-        mem = [val[f].contiguous() for f in range(1, k + 1)]
-        mem_p = (ctypes.c_void_p * k)(*[m.data_ptr() for m in mem])
+        mem_p = self._members(val)
         parents = np.ascontiguousarray(parents, dtype=np.int64)
         u = np.ascontiguousarray(u, dtype=np.int64)
+        self._edges_held, self._edges = (parents, u), (pointer(parents), pointer(u))  # commit writes these edges
         out, ptrs = self._buffers(M)
-        C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, pointer(parents), gv.data_ptr(),
-                               gi.data_ptr(), gv.shape[1], mem_p, pointer(u), self.eps, float(threshold),
+        C = self.lib.gk_expand(M, k, self.S, self.G, self.n_mod, *self.tables, self._edges[0], gv.data_ptr(),
+                               gi.data_ptr(), gv.shape[1], mem_p, self._edges[1], self.eps, float(threshold),
                                out[6].shape[0], self.max_o, self.max_e, int(merge), *ptrs, *self.scratch_ptrs)
         if C == -2:
             return None
         if C < 0:
             raise RuntimeError("the compiled node kernel ran out of its outcome rows (a bug: cap is an upper bound)")
-        gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout, cX, _ = out
+        return C
+
+    def _members(self, val: list) -> ctypes.Array:
+        """The members' store addresses (contiguous tensors; kept while the store's tensors are the same)."""
+        mem = val[1:self.k + 1]
+        held = getattr(self, "_mem_held", None)
+        if held is None or any(a is not b for a, b in zip(mem, held)):
+            mem = [m.contiguous() for m in mem]
+            self._mem_held, self._mem_p = mem, (ctypes.c_void_p * self.k)(*[m.data_ptr() for m in mem])
+        return self._mem_p
+
+    def outputs(self, M: int, C: int):
+        """``(G1, predicted, children)`` of the last call's ``M`` edges and ``C`` children (:meth:`expand`)."""
+        k = self.k
+        gate_out, gval_out, Xp, G1, count, dropped, crow, cprob, cout, cX, _ = self._out
         t = torch.from_numpy
-        pred = Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(k)], [t(gate_out[:M, None])] + [None] * k)
+        pred = self.predicted(M)
         row = crow[:C]
         post = Belief([t(gval_out[row][:, None])] + [t(cX[:C, j]) for j in range(k)],
                       [t(gate_out[row][:, None])] + [None] * k)
         return t(G1[:M]), pred, (t(row), t(cprob[:C]), t(cout[:C]), post, t(count[:M]), t(dropped[:M]))
+
+    def g1(self, M: int) -> np.ndarray:
+        """The last call's ``G1`` ``[M]`` (the kernel's buffer: :meth:`commit` writes it into the tree)."""
+        return self._out[3][:M]
+
+    def predicted(self, M: int) -> Belief:
+        """The last call's predictions ``B(u) x`` ``[M]`` (views of the kernel's buffers)."""
+        t = torch.from_numpy
+        gate_out, gval_out, Xp = self._out[:3]
+        return Belief([t(gval_out[:M, None])] + [t(Xp[:M, j]) for j in range(self.k)],
+                      [t(gate_out[:M, None])] + [None] * self.k)
+
+    def commit(self, tree, M: int, C: int, e0: int, n0: int) -> None:
+        """Write the last call's ``M`` edges (its parents and actions) and ``C`` children into ``tree`` (an
+        :class:`~torchact.tree.AndOrTree` with room for them) at edges ``e0..`` and nodes ``n0..``: the fields
+        ``expand`` writes before the children's values, and the children's beliefs (gk_commit)."""
+        k, U = self.k, tree.edge.shape[1]
+        fields = [getattr(tree, f) for f in COMMIT_FIELDS]
+        if getattr(self, "_commit_held", None) is None or any(a is not b for a, b in zip(fields, self._commit_held)):
+            for f, a in zip(COMMIT_FIELDS, fields):
+                if not a.is_contiguous() or a.dtype != (torch.float64 if f in _COMMIT_FLOAT else torch.long):
+                    raise TypeError(f"tree field {f} is not a contiguous {'float64' if f in _COMMIT_FLOAT else 'int64'}")
+            self._commit_held = fields
+            self._commit_F = (ctypes.c_void_p * len(fields))(*[a.data_ptr() for a in fields])
+        gv, gi = tree.belief_val[0], tree.belief_idx[0]
+        if (gi is None or not gv.is_contiguous() or not gi.is_contiguous() or tree.outcome.shape[1] != self.n_obs
+                or any(not m.is_contiguous() for m in tree.belief_val[1:k + 1])):
+            raise TypeError("the tree's belief store is not the kernel's shape (a sparse gate, dense members)")
+        mem_p = self._members(tree.belief_val)
+        o = self._out_ptrs
+        self.lib.gk_commit(M, C, k, self.S, self.n_obs, U, e0, n0, *self._edges, o[0], o[1], o[3],
+                           o[4], o[5], o[6], o[7], o[8], o[9], self._commit_F, gv.data_ptr(), gi.data_ptr(),
+                           gv.shape[1], mem_p)
+
+    def values(self, tree, M: int, R: int, e0: int, n0: int, h: np.ndarray, floor: float, horizon: bool,
+               delta: float, absorbing: str, tol: float = 1e-9) -> Optional[np.ndarray]:
+        """The committed children's values for the ``horizon`` (``floor * h[d]``) or ``zero`` leaf (gk_values:
+        the numbers of ``_Search.child_values``), and with ``absorbing="terminal"`` the edges' (``edge_values``);
+        with ``"continue"`` the offsets of the children on absorbing beliefs, whose values the caller writes
+        before :meth:`edges` (none: the edges are done). ``None`` (nothing written) where an absorbing factor's
+        store is wider than :data:`VALUE_MAX_WIDTH`."""
+        model = self.model
+        val, idx = tree.belief_val, tree.belief_idx
+        width = [v.shape[1] for v in val]
+        if any(m is not None and w > VALUE_MAX_WIDTH for m, w in zip(model.absorbing, width)):
+            return None
+        fields = [getattr(tree, f) for f in VALUE_FIELDS]
+        key = fields + list(val) + [i for i in idx if i is not None]
+        if getattr(self, "_value_held", None) is None or len(key) != len(self._value_held) or any(
+                a is not b for a, b in zip(key, self._value_held)):
+            if not all(a.is_contiguous() for a in key):
+                raise TypeError("a tree field is not contiguous")
+            if getattr(self, "_masks", None) is None:
+                self._masks = [None if m is None else np.ascontiguousarray(m.numpy(), dtype=np.uint8)
+                               for m in model.absorbing]
+            P = lambda xs: (ctypes.c_void_p * len(xs))(*xs)  # noqa: E731
+            self._value_held = key
+            self._value_args = (len(val), P([None if m is None else pointer(m) for m in self._masks]),
+                                P([v.data_ptr() for v in val]), P([None if i is None else i.data_ptr() for i in idx]),
+                                np.array(width, dtype=np.int64), P([a.data_ptr() for a in fields]))
+            self._width_p = pointer(self._value_args[4])
+        nf, mk, vp, ip, _, T = self._value_args
+        if getattr(self, "_h", None) is not h:
+            self._h, self._h_c = h, np.ascontiguousarray(h, dtype=np.float64)
+        if getattr(self, "_absorbed", np.empty(0)).size < R:
+            self._absorbed = np.empty(max(R, 64), np.int64)
+        na = self.lib.gk_values(M, R, e0, n0, len(h) - 1, pointer(self._h_c), float(floor), int(horizon),
+                                float(delta), float(tol), nf, mk, vp, ip, self._width_p, T, int(absorbing == "continue"),
+                                pointer(self._absorbed))
+        return self._absorbed[:na].copy()
+
+    def edges(self, tree, M: int, e0: int, delta: float) -> None:
+        """The new edges' ``Q``, ``QL`` and ``e_solved`` from their children's ``V0`` / ``L0`` (after
+        :meth:`values` and the absorbing children's values)."""
+        self.lib.gk_edges(M, e0, float(delta), self._value_args[5])
+
+
+#: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.values` reads and writes, in the C source's order
+VALUE_FIELDS = ("depth", "terminal", "solved", "V0", "V", "L0", "L", "rate", "G1", "Q", "QL", "e_solved",
+                "child_start", "n_child", "prob")
+#: the widest absorbing factor :meth:`NodeKernel.values` sums in C (numpy's order up to 4 terms:
+#: :data:`torchact.efe.SMALL_REDUCE`)
+VALUE_MAX_WIDTH = 4
+
+#: the :class:`~torchact.tree.AndOrTree` fields :meth:`NodeKernel.commit` writes, in the C source's order
+COMMIT_FIELDS = ("e_node", "e_action", "G1", "n_child", "child_start", "dropped", "e_visits", "edge", "n_edges",
+                 "parent_edge", "depth", "prob", "outcome")
+_COMMIT_FLOAT = ("G1", "dropped", "e_visits", "prob")
 
 
 def for_model(model: GenerativeModel) -> Optional[NodeKernel]:
@@ -456,3 +952,87 @@ def for_model(model: GenerativeModel) -> Optional[NodeKernel]:
         return None
     lib = load()
     return NodeKernel(model, lib) if lib is not None else None
+
+
+#: the :class:`~torchact.tree.AndOrTree` fields the best-first descent and backup read and write, in the order of
+#: the C source's ``T_*`` enum
+WALK_FIELDS = ("terminal", "solved", "n_edges", "n_allowed", "edge", "Q", "e_visits", "e_solved", "child_start",
+               "n_child", "prob", "visits", "ln_heuristic", "e_node", "G1", "parent_edge", "depth", "V", "V0")
+_WALK_DTYPES = {"terminal": torch.bool, "solved": torch.bool, "e_solved": torch.bool, "n_edges": torch.long,
+                "n_allowed": torch.long, "edge": torch.long, "child_start": torch.long, "n_child": torch.long,
+                "e_node": torch.long, "parent_edge": torch.long, "depth": torch.long}
+
+
+class TreeWalk:
+    """Best-first's per-iteration bookkeeping in C (any model): the descent of the ``K`` walkers with their
+    visits and expansion actions (:meth:`descend`, the numbers of ``_Search.select`` + ``visit`` +
+    :func:`~torchact.search_base.expansion_actions` ``"one"``: the same float operations in the same order, so
+    the same walkers, edges and actions) and the incremental backup of ``value="min"`` (:meth:`backup`, the
+    numbers of ``_Search.backup``). The tree's field addresses are taken once per growth of the tree. The
+    sums are numpy's (its pairwise blocks, ``np.add.reduceat``'s segments), ``log`` / ``exp`` libm's: numpy's
+    float64 ones on a machine without AVX-512 (there numpy has SIMD forms that may differ in the last bit)."""
+
+    def __init__(self, lib: ctypes.CDLL, num_actions: int, max_depth: int):
+        self.lib, self.U, self.D = lib, num_actions, max_depth
+        self._held: Optional[list] = None
+        self._k = 0
+
+    def _fields(self, tree) -> ctypes.Array:
+        cur = [getattr(tree, f) for f in WALK_FIELDS]
+        if self._held is None or any(a is not b for a, b in zip(cur, self._held)):
+            for f, a in zip(WALK_FIELDS, cur):
+                if a.dtype != _WALK_DTYPES.get(f, torch.float64) or not a.is_contiguous():
+                    raise TypeError(f"tree field {f} is {a.dtype}, not contiguous {_WALK_DTYPES.get(f, torch.float64)}")
+            self._held = cur
+            self._F = (ctypes.c_void_p * len(cur))(*[a.data_ptr() for a in cur])
+            N, E = tree.node_capacity, tree.edge_capacity
+            self._emark, self._nmark = np.zeros(E, np.uint8), np.zeros(N, np.uint8)
+            self._next, self._nodes = np.empty(E, np.int64), np.empty(N, np.int64)
+            self._head = np.empty(self.D + 1, np.int64)
+            self._bk = [pointer(a) for a in (self._head, self._next, self._nodes, self._emark, self._nmark)]
+        return self._F
+
+    def descend(self, tree, noise: np.ndarray, ln_E: Optional[np.ndarray], kappa: float, gamma: float,
+                widen: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(exp_nodes, parents, actions)``: where the ``k = noise.shape[1]`` walkers stopped and the new edges'
+        ``(parent, action)`` pairs; the visits of the nodes and edges passed are added to the tree."""
+        levels, k, U = noise.shape
+        F = self._fields(tree)
+        if isinstance(noise, torch.Tensor):  # its address without a numpy view (a contiguous float64 tensor)
+            if noise.dtype != torch.float64 or not noise.is_contiguous():
+                raise TypeError("the walkers' noise is not a contiguous float64 tensor")
+            noise_p = noise.data_ptr()
+        else:
+            noise_p = pointer(np.ascontiguousarray(noise, dtype=np.float64))
+        if ln_E is not None and ln_E is not getattr(self, "_lnE_held", None):
+            self._lnE_held, self._lnE = ln_E, np.ascontiguousarray(ln_E, dtype=np.float64)
+        lnE = None if ln_E is None else pointer(self._lnE)
+        if k > self._k or levels * k > self._kw[7].size:
+            self._k = k
+            # exp_nodes, n_exp, parents, acts, cur, live, e_of [k]; pn, pe [levels k]; lg, ex [U]
+            self._kw = [np.empty(k, np.int64) for _ in range(7)] + [np.empty(levels * k, np.int64) for _ in range(2)] \
+                + [np.empty(U), np.empty(U)]
+            self._kp = [pointer(a) for a in self._kw]
+        n = self.lib.bf_descend(k, U, levels, F, noise_p, lnE, float(kappa), float(gamma), float(widen),
+                                *self._kp)
+        if n < 0:
+            raise RuntimeError("a best-first walker passed the noise's levels or met a node without an edge to take"
+                               " (a bug)")
+        exp_nodes, n_exp, parents, acts = self._kw[:4]
+        return exp_nodes[:int(n_exp[0])].copy(), parents[:n].copy(), acts[:n].copy()
+
+    def backup(self, tree, new_edges: np.ndarray, delta: float) -> None:
+        """``value="min"``'s incremental backup of ``new_edges`` and their ancestors, in the tree."""
+        F = self._fields(tree)
+        fresh = np.ascontiguousarray(new_edges, dtype=np.int64)
+        if self.lib.bf_backup(fresh.size, pointer(fresh), self.U, self.D, F, float(delta), *self._bk) < 0:
+            raise RuntimeError("the compiled backup met a depth past d_max (a bug)")
+
+
+def walk_for(model: GenerativeModel, max_depth: int) -> Optional[TreeWalk]:
+    """The compiled best-first bookkeeping for a tree of ``model``, or ``None`` (no compiler, or
+    ``TORCHACT_NODE_KERNEL=0``): the numpy path."""
+    if os.environ.get("TORCHACT_NODE_KERNEL", "1") == "0":
+        return None
+    lib = load()
+    return TreeWalk(lib, model.num_actions, max_depth) if lib is not None else None

@@ -67,13 +67,14 @@ import numpy as np
 import torch
 
 from .action_selection import choose, ln_action_prior, selection_logits
-from .efe import OutcomeBranches, is_terminal, observed_modalities, outcome_branches, propagate
+from .efe import is_terminal, observed_modalities, outcome_branches, propagate
 from .evaluators import ExactEFE
 from .leaf import rollout_values
 from .model import Belief, GenerativeModel
-from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for
+from .node_kernel import MERGE_DECIMALS as NODE_KERNEL_DECIMALS, for_model as node_kernel_for, walk_for
 from .search_base import (MEMORY_STOP, SearchConfig, SearchResult, SearchStats, check_outcome_space, check_root,
-                          checked_prior, checked_values, expansion_actions, gumbel_noise, search_memory_budget,
+                          checked_prior, checked_values, expansion_actions, gumbel_noise, gumbel_rows,
+                          search_memory_budget,
                           walker_ranks)
 from .tree import ROOT, UNVISITED, AndOrTree, TreeFull
 from .types import Evaluator, HeuristicPrior
@@ -164,6 +165,11 @@ class _Search:
         self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
         # the fused node kernel (torchact.node_kernel) for a gated model's expansions under the exact EFE
         self.kernel = node_kernel_for(model) if type(evaluator) is ExactEFE else None
+        # best-first's descent and backup in C (torchact.node_kernel.TreeWalk; any model), else numpy
+        self.walk = walk_for(model, self.dmax) if config.anytime == "best-first" else None
+        # the fused path's children's values in C (NodeKernel.values): a leaf known without an evaluation
+        self.kernel_values = (self.kernel is not None and self.leaf_fn is None and config.leaf in ("horizon", "zero")
+                              and not (self.lower_fn is not None and config.anytime == "bounds"))
         self.space_memo: dict = {}  # check_outcome_space's bound per belief widths (it reads sizes alone)
         # leaf "zero" under deepening: the tree of depth D is the exact D-step problem (absorbing values too)
         self.d_step = config.anytime == "deepening" and config.leaf == "zero" and self.leaf_fn is None
@@ -174,6 +180,7 @@ class _Search:
         self.level = 0  # deepening: the deepest complete depth; the next level's nodes to expand
         self.queue = np.zeros(0, dtype=np.int64)
         self.reused, self.rebuilt = 0, None
+        self.deepest = 0  # the deepest node's depth (the levels best-first's walkers can pass)
         self.root = root
         budget = min(config.simulations or 64, 64)  # the tree grows by doubling (a large store costs its zeroing)
         self.tree = AndOrTree.empty(model, 4 * budget + 16, budget + model.num_actions + 1, self.n_obs)
@@ -223,6 +230,7 @@ class _Search:
         t.write_beliefs(torch.tensor([ROOT]), self.root)
         self.tree = t
         n, m = t.num_nodes, t.num_edges
+        self.deepest = int(t.depth[:n].max())
         absorbed = ~torch.isnan(t.rate[:n])
         t.terminal[:n] = absorbed | (t.depth[:n] >= self.dmax)
         t.solved[:n] = t.terminal[:n]
@@ -266,29 +274,24 @@ class _Search:
         children's leaf values. Returns the new edge ids."""
         t, cfg, model = self.tree, self.config, self.model
         M = parents_np.size
+        if self.kernel is not None and t.outcome.shape[1] == self.kernel.n_obs:
+            # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5), the merge; None: numpy
+            C = self.kernel.run_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold,
+                                       merge=self.compare)
+            if C is not None:
+                return self.expand_fused(parents_np, acts_np, C)
         parents, acts = torch.from_numpy(parents_np), torch.from_numpy(acts_np)
         cdepth = t.depth[parents] + 1
-        fused = None if self.kernel is None else \
-            self.kernel.expand_stored(t.belief_val, t.belief_idx, parents_np, acts_np, cfg.outcome_threshold,
-                                      merge=self.compare)
-        if fused is not None:  # one C call: x' = B(a) b, G1 (eq. 8-9), the outcome branches (eq. 5)
-            g1, x, branches = fused
-            ob = OutcomeBranches(*branches)
-        else:
-            pb = t.read_beliefs(parents)
-            x = propagate(model, pb, acts)                                   # x' = B(a) b
+        pb = t.read_beliefs(parents)
+        x = propagate(model, pb, acts)                                       # x' = B(a) b
         if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
             g1 = self.root_g1[acts]
         else:
-            if fused is None:
-                g1 = self.evaluator(model, pb, acts, x, cdepth)              # eq. (8)-(9)
-            g1 = checked_values(self.evaluator, g1, M)
+            g1 = checked_values(self.evaluator, self.evaluator(model, pb, acts, x, cdepth), M)  # eq. (8)-(9)
             self.evaluations += M
         check_outcome_space(model, x, t.memory_limit, self.space_memo)       # before enumerating
-        if fused is None:
-            ob = outcome_branches(model, x, acts, cfg.outcome_threshold)     # P(o | b, a) and eq. (5)
-        row, prob, outcome, post, count = self.merged(ob, M) if fused is None else \
-            (ob.row, ob.prob, ob.outcome, ob.posterior, ob.count)      # the kernel merged (``merge``)
+        ob = outcome_branches(model, x, acts, cfg.outcome_threshold)         # P(o | b, a) and eq. (5)
+        row, prob, outcome, post, count = self.merged(ob, M)
         R = row.numel()
         e0, n0 = t.num_edges, t.num_nodes
         t.ensure_capacity(n0 + R, e0 + M, post)  # TreeFull (nothing written): the memory budget
@@ -307,6 +310,8 @@ class _Search:
         np.add.at(t.n_edges.numpy(), parents_np, 1)
         # the outcome children
         depth = cdepth.numpy()[row_n]
+        if depth.size:
+            self.deepest = max(self.deepest, int(depth.max()))
         t.parent_edge.numpy()[ns], t.depth.numpy()[ns], t.prob.numpy()[ns] = eids[row_n], depth, prob_n
         if self.n_obs:
             t.outcome.numpy()[ns] = outcome.numpy()
@@ -315,12 +320,59 @@ class _Search:
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
-        V0, L0, leaf = self.child_values(n0, R, post, depth)
-        # the new edges' values from their children's leaf values (backup_all / backup revise them)
-        t.Q.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * V0, offs)
-        t.QL.numpy()[es] = g1n + cfg.delta * np.add.reduceat(prob_n * L0, offs)
-        t.e_solved.numpy()[es] = np.logical_and.reduceat(~leaf, offs)
+        self.edge_values(n0, R, post, depth, es, g1n, prob_n, offs)
         return eids
+
+    def expand_fused(self, parents_np: np.ndarray, acts_np: np.ndarray, R: int) -> np.ndarray:
+        """:meth:`expand` after the node kernel's call (``R`` children in its buffers): the root's ``G1`` and
+        the checks as there, the tree grown, then the kernel writes the edges, children and their beliefs into
+        it (``NodeKernel.commit``: the same values as the numpy writes) and the children's values follow."""
+        t, cfg, model, kern = self.tree, self.config, self.model, self.kernel
+        M = parents_np.size
+        g1n = kern.g1(M)
+        if self.root_g1 is not None and not parents_np.any():  # the root's: scored already (the floor)
+            g1n[:] = self.root_g1.numpy()[acts_np]
+        else:
+            checked_values(self.evaluator, torch.from_numpy(g1n), M)
+            self.evaluations += M
+        check_outcome_space(model, kern.predicted(M), t.memory_limit, self.space_memo)
+        e0, n0 = t.num_edges, t.num_nodes
+        t.ensure_capacity(n0 + R, e0 + M)  # TreeFull (nothing written); the kernel's gate is one entry wide
+        kern.commit(t, M, R, e0, n0)
+        t.num_edges, t.num_nodes = e0 + M, n0 + R
+        es, ns = slice(e0, e0 + M), slice(n0, n0 + R)
+        depth, prob_n = t.depth.numpy()[ns], t.prob.numpy()[ns]
+        if R:
+            self.deepest = max(self.deepest, int(depth.max()))
+        post = None
+        if self.prior is not None:
+            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+            lp = checked_prior(self.prior, model, post)
+            t.ln_heuristic[ns] = lp
+            t.n_allowed[ns] = (lp > -math.inf).sum(1)
+        if self.kernel_values:
+            a = kern.values(t, M, R, e0, n0, self.h, self.floor, cfg.leaf == "horizon", cfg.delta, cfg.absorbing)
+            if a is not None:
+                if a.size:  # absorbing "continue": min_a G1(b, a) repeated to the horizon, as child_values
+                    self.absorbed_values(n0, a, Belief([v[ns] for v in t.belief_val],
+                                                       [None if i is None else i[ns] for i in t.belief_idx]), depth)
+                    kern.edges(t, M, e0, cfg.delta)
+                return np.arange(e0, e0 + M)
+        if post is None:
+            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+        cnt = t.n_child.numpy()[es]
+        self.edge_values(n0, R, post, depth, es, g1n, prob_n, np.cumsum(cnt) - cnt)
+        return np.arange(e0, e0 + M)
+
+    def edge_values(self, n0: int, R: int, post: Belief, depth: np.ndarray, es: slice, g1n: np.ndarray,
+                    prob_n: np.ndarray, offs: np.ndarray) -> None:
+        """The new children's values (:meth:`child_values`) and the new edges' ``Q``, ``QL`` and ``e_solved`` from
+        them (``backup_all`` / ``backup`` revise them)."""
+        t = self.tree
+        V0, L0, leaf = self.child_values(n0, R, post, depth)
+        t.Q.numpy()[es] = g1n + self.config.delta * np.add.reduceat(prob_n * V0, offs)
+        t.QL.numpy()[es] = g1n + self.config.delta * np.add.reduceat(prob_n * L0, offs)
+        t.e_solved.numpy()[es] = np.logical_and.reduceat(~leaf, offs)
 
     def merged(self, ob, M: int) -> tuple:
         """``(row, prob, outcome, posterior, count)`` of :func:`outcome_branches`' children, those of one edge
@@ -350,11 +402,7 @@ class _Search:
         rate = t.rate.numpy()
         if self.config.absorbing == "continue" and absorbed.any():
             a = np.flatnonzero(absorbed)
-            g = _all_actions_g1(model, self.evaluator, post.select(torch.from_numpy(a)), torch.from_numpy(depth[a]))
-            self.evaluations += g.numel()
-            g = np.where(t.ln_heuristic.numpy()[n0 + a] > -math.inf, g.numpy(), math.inf)
-            rate[n0 + a] = g.min(1)
-            V0[a] = L0[a] = g.min(1) * self.h[np.minimum(depth[a], self.dmax)]
+            V0[a] = L0[a] = self.absorbed_values(n0, a, post, depth)
         elif absorbed.any():
             rate[n0 + np.flatnonzero(absorbed)] = 0.0
         leaf = ~(at_horizon | absorbed)
@@ -367,6 +415,20 @@ class _Search:
         t.solved.numpy()[ns] = ~leaf
         t.V0.numpy()[ns], t.V.numpy()[ns], t.L0.numpy()[ns], t.L.numpy()[ns] = V0, V0, L0, L0
         return V0, L0, leaf
+
+    def absorbed_values(self, n0: int, a: np.ndarray, post: Belief, depth: np.ndarray) -> np.ndarray:
+        """``absorbing="continue"``: the children ``n0 + a`` (on absorbing beliefs, ``post`` the new children's)
+        get ``rate = min_a G1(b, a)`` over their allowed actions and the value ``rate * h[d]`` (``V0``, ``V``,
+        ``L0``, ``L`` written; returned)."""
+        t = self.tree
+        g = _all_actions_g1(self.model, self.evaluator, post.select(torch.from_numpy(a)), torch.from_numpy(depth[a]))
+        self.evaluations += g.numel()
+        g = np.where(t.ln_heuristic.numpy()[n0 + a] > -math.inf, g.numpy(), math.inf)
+        t.rate.numpy()[n0 + a] = g.min(1)
+        v = g.min(1) * self.h[np.minimum(depth[a], self.dmax)]
+        for f in (t.V0, t.V, t.L0, t.L):
+            f.numpy()[n0 + a] = v
+        return v
 
     def expand_nodes(self, nodes: np.ndarray, cap: int) -> np.ndarray:
         """Every unexpanded allowed action of ``nodes`` (in the heuristic prior's order), at most ``cap`` of
@@ -585,6 +647,20 @@ class _Search:
         return tips[np.argsort(-score, kind="stable")[:k]]
 
     # -- stage 1 under best-first (the former rule) ----------------------------------------------------------
+    def descend(self, noise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One best-first iteration's stage 1: the ``noise.shape[1]`` walkers' descent (:meth:`select`), their
+        visits (:meth:`visit`) and the new edges' actions (:func:`expansion_actions`): ``(exp_nodes, parents,
+        actions)``; ``noise`` numpy ``[d_max + 2, k, U]``, or for the C call :func:`gumbel_rows`' tensor. In one C call where the kernel is built (``expand="one"``; the same numbers), else numpy."""
+        t, cfg = self.tree, self.config
+        if self.walk is not None and cfg.expand == "one":
+            return self.walk.descend(t, noise, self.ln_E, cfg.kappa, cfg.gamma, cfg.widen)
+        exp_nodes, passed_nodes, passed_edges = self.select(noise.shape[1], noise)
+        self.visit(passed_nodes, passed_edges)
+        if not exp_nodes.size:
+            return exp_nodes, exp_nodes, exp_nodes
+        parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1], cfg.expand)
+        return exp_nodes, parents, acts
+
     def select(self, k: int, noise: np.ndarray) -> tuple[np.ndarray, list, list]:
         """Descend ``k`` walkers on ``softmax(kappa ln E - gamma Q + ln E_h)``; returns the nodes where they
         expand (one per walker) and, per level, the nodes and edges they passed (for the visit counts)."""
@@ -643,6 +719,9 @@ class _Search:
         V(child)`` over the edge's contiguous children, then ``V(b)`` of the edges' parents; a node is solved
         when it is fully expanded and all its edges are, an edge when all its children are."""
         t, cfg = self.tree, self.config
+        if self.walk is not None and cfg.value == "min":  # the same numbers in one C call
+            self.walk.backup(t, new_edges, cfg.delta)
+            return
         e_node, G1, Q = t.e_node.numpy(), t.G1.numpy(), t.Q.numpy()
         start, n_child, e_solved = t.child_start.numpy(), t.n_child.numpy(), t.e_solved.numpy()
         parent_edge, depth, prob = t.parent_edge.numpy(), t.depth.numpy(), t.prob.numpy()
@@ -764,13 +843,14 @@ def search_sophisticated(model: GenerativeModel, root: Belief, *, config: Search
                 new_edges = s.expand_nodes(tips, cap)
                 s.backup_all(s.dmax)
             else:
-                noise = gumbel_noise((s.dmax + 2, min(K, left or K), U), generator).numpy()
-                exp_nodes, passed_nodes, passed_edges = s.select(noise.shape[1], noise)
-                s.visit(passed_nodes, passed_edges)
+                shape = (s.dmax + 2, min(K, left or K), U)
+                # the compiled descent reads the levels the walkers can pass (the deepest node's depth) and the
+                # last (the expansion's): only those are transformed, the same draws and bits (gumbel_rows)
+                noise = gumbel_rows(shape, generator, s.deepest) if s.walk is not None and config.expand == "one" \
+                    else gumbel_noise(shape, generator).numpy()
+                exp_nodes, parents, acts = s.descend(noise)
                 if not exp_nodes.size:  # cannot happen while the root is unsolved; never spin
                     break
-                parents, acts = expansion_actions(exp_nodes, t.edge.numpy(), t.ln_heuristic.numpy(), noise[-1],
-                                                  config.expand)
                 new_edges = s.expand(parents[:cap], acts[:cap])
                 s.backup(new_edges)
         except TreeFull:  # the memory budget: decide with the tree built (nothing of this batch written)
