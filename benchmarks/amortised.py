@@ -145,7 +145,9 @@ def leaf_rows(records: Sequence[dict]) -> list[dict]:
             row["search_us_per_simulation"] = 1e6 * sum(r["seconds"] for r in recs) / max(sims, 1)
             if arm == "amortised":
                 row["net_us_per_simulation"] = 1e6 * sum(r["leaf_seconds"] for r in recs) / sims
-                row["efe_us_per_simulation"] = 1e6 * sum(r["g1_seconds"] for r in recs) / sims
+                g1 = sum(r["g1_seconds"] for r in recs)
+                if g1 > 0:  # 0 where the fused node kernel expanded the edges (not timed apart)
+                    row["efe_us_per_simulation"] = 1e6 * g1 / sims
                 ex = {r["episode"]: r for r in by["exact"]}
                 pairs = [(ex[r["episode"]]["discounted_return"], r["discounted_return"]) for r in recs
                          if r["episode"] in ex]
@@ -359,6 +361,9 @@ def cost_main(argv: Sequence[str]) -> int:
         except (ValueError, TypeError) as e:
             p.error(str(e))
         before.fast = False
+        # the edges through the evaluator's own (timed) exact G1, not the fused node kernel: this benchmark's
+        # per-simulation ratio is the leaf against that G1 (the kernel's edges are not timed apart)
+        leaf.exact_edges = before.exact_edges = False
         learned = {"learned": leaf, "learned-before": before}
         b0 = problem.model.initial_belief()
         res = search(problem.model, b0, config=cfg, generator=torch.Generator().manual_seed(lay), prior=problem.prior)

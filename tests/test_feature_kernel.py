@@ -201,3 +201,29 @@ def test_cost_benchmark_times_every_arm(tmp_path, capsys):
     with pytest.raises(SystemExit):
         bench_main(["cost", "--checkpoint", str(tmp_path / "a.pt"), "--rounds", "0"])
     capsys.readouterr()
+
+
+def test_learned_leaf_edges_on_the_node_kernel(tmp_path):
+    """The learned leaf's edges are ExactEFE's G1 (``exact_edges``), so the sophisticated search expands them with
+    the fused node kernel where it serves the model: the same root q (to the kernel's 1e-12 against numpy) and
+    action as every edge through the evaluator's own G1 (``exact_edges = False``, which the cost benchmark
+    uses to time them), and the G1 counters then read the numpy path's edges only."""
+    from torchact import node_kernel
+
+    p, cfg, _, _ = _tree_leaves(5, 3, 1, sims=10)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    torch.manual_seed(3)
+    save_leaf_checkpoint(tmp_path / "n.pt", leaf_net_for(feats, (8,), activation="ReLU"), feats, problem=p, config=cfg)
+    cfg = SearchOptions(search="sophisticated", simulations=120).resolve({**p.defaults, "seconds": None})
+    out = {}
+    for flag in (True, False):
+        leaf = load_leaf_checkpoint(tmp_path / "n.pt", p, config=cfg)
+        leaf.exact_edges = flag
+        out[flag] = (search(p.model, p.model.initial_belief(), config=cfg, generator=torch.Generator().manual_seed(5),
+                            prior=p.prior, evaluator=leaf), leaf.timing["g1_rows"])
+    (fused, g1_fused), (plain, g1_plain) = out[True], out[False]
+    assert g1_plain > 0
+    if node_kernel.for_model(p.model) is not None:
+        assert g1_fused == 0                       # every edge in the kernel
+    assert fused.action == plain.action
+    assert torch.allclose(fused.q, plain.q, rtol=0, atol=1e-9, equal_nan=True)

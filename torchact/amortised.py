@@ -754,6 +754,9 @@ class AmortisedLeaf:
         self.generator = torch.Generator().manual_seed(0)  # the rollout's tie-breaks (seeded at check_search)
         # issue 27 item 3: the fast features and forward (False: the former path, for the cost benchmark)
         self.fast = True
+        # the edges are ExactEFE's G1 (__call__), so the search may expand them with its fused node kernel
+        # (sophisticated.py); the G1 timing counters then stay 0. False: every edge through __call__ (timed)
+        self.exact_edges = True
         self.compiled = None  # the compiled leaf (feature_kernel.LeafKernel), False where it does not apply
         self.reset_timing()
 

@@ -163,8 +163,10 @@ class _Search:
         self.leaf_fn = getattr(evaluator, "leaf_value", None)
         self.lower_fn = getattr(evaluator, "leaf_lower", None)
         self.compare = config.merge and sum(model.sizes) <= MERGE_WIDTH
-        # the fused node kernel (torchact.node_kernel) for a gated model's expansions under the exact EFE
-        self.kernel = node_kernel_for(model) if type(evaluator) is ExactEFE else None
+        # the fused node kernel (torchact.node_kernel) for a gated model's expansions under the exact EFE: the
+        # exact evaluator, or one whose edges are the exact G1 and says so (`exact_edges`: the learned leaf)
+        exact_edges = type(evaluator) is ExactEFE or getattr(evaluator, "exact_edges", False) is True
+        self.kernel = node_kernel_for(model) if exact_edges else None
         # best-first's descent and backup in C (torchact.node_kernel.TreeWalk; any model), else numpy
         self.walk = walk_for(model, self.dmax) if config.anytime == "best-first" else None
         # the fused path's children's values in C (NodeKernel.values): a leaf known without an evaluation
