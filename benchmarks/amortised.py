@@ -337,6 +337,9 @@ def cost_main(argv: Sequence[str]) -> int:
     p.add_argument("--search-rounds", type=int, default=3, help="searches per layout and arm (default 3)")
     p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
                    help="the search's horizon eps (default: the problem's)")
+    p.add_argument("--c", type=float_in("--c", 0, float("inf")), default=None,
+                   help="the task preferences' scale (default: the problem's, 3; 1 for the checkpoints made before "
+                        "the ninth landing)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     for name in ("layouts", "batch", "rounds", "search_rounds"):
@@ -352,7 +355,7 @@ def cost_main(argv: Sequence[str]) -> int:
     load0 = os.getloadavg()
     for lay in range(args.layouts):
         problem = problem_registry.make("rocksample", n=args.n, k=args.k, heuristic=True, preferences="task",
-                                        layout="random", layout_seed=lay)
+                                        layout="random", layout_seed=lay, c=args.c)
         cfg = SearchOptions(search="sophisticated", simulations=600,
                             epsilon=args.epsilon).resolve({**problem.defaults, "seconds": None})
         try:

@@ -118,6 +118,23 @@ def test_selfplay_leaves_pads_sizes(sp_file):
         selfplay_leaves(path, max_depth=10, delta=0.95)
 
 
+def test_selfplay_rows_carry_their_preference_scale(sp_file, tmp_path):
+    """Each row records the task preferences' scale it was made at (the default 3); a reader told another scale
+    refuses the file by name (a label is a value under one C = c * r), and rows written before the scale was
+    recorded read as c = 1 (the default then)."""
+    path, _ = sp_file
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    assert {r["c"] for r in rows} == {3.0}
+    assert len(selfplay_leaves(path, max_depth=32, delta=0.95, c=3.0).y) > 0
+    with pytest.raises(ValueError, match="preference scale c = \\[3.0\\].*--c 3"):
+        selfplay_leaves(path, max_depth=32, delta=0.95, c=1.0)
+    old = tmp_path / "old.jsonl"
+    old.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "c"}) + "\n" for r in rows))
+    assert len(selfplay_leaves(old, max_depth=32, delta=0.95, c=1.0).y) > 0
+    with pytest.raises(ValueError, match="c = \\[1.0\\]"):
+        selfplay_leaves(old, max_depth=32, delta=0.95, c=3.0)
+
+
 def test_train_resume_and_size_free_checkpoint(sp_file, tmp_path):
     path, _ = sp_file
     out = tmp_path / "sp.pt"

@@ -523,7 +523,8 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     config = search_config(problem, args, search="sophisticated")
     try:
         data = selfplay_leaves(args.selfplay, max_depth=config.max_depth, delta=config.delta, kinds=kinds,
-                               min_visits=args.min_visits, residual_config=config if args.residual else None)
+                               min_visits=args.min_visits, residual_config=config if args.residual else None,
+                               c=problem.params.get("c"))
     except FileNotFoundError:
         parser.error(f"--selfplay {args.selfplay!r} does not exist")
     except (ValueError, KeyError, json.JSONDecodeError) as e:

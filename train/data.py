@@ -375,6 +375,12 @@ def selfplay_beliefs(problem, rows: list) -> Belief:
                   [None] * (1 + good.shape[1]))
 
 
+def label_scale(row: dict) -> float:
+    """The task preferences' scale ``c`` a self-play row was made at: recorded since the ninth landing, whose
+    default is 3; every row written before it was made at the then default, 1."""
+    return float(row.get("c", 1.0))
+
+
 def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
     """The rollout leaf's value (the task rows' default leaf, :func:`torchact.leaf.rollout_values`) of each
     self-play row, on its episode's layout: the base of the residual target."""
@@ -388,7 +394,7 @@ def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
         by_seed.setdefault((r["seed"], r["n"], r["k"]), []).append(j)
     for (s, n, k), js in by_seed.items():
         problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random",
-                                        layout_seed=s)
+                                        layout_seed=s, c=label_scale(rows[js[0]]))
         b = selfplay_beliefs(problem, [rows[j] for j in js])
         depth = torch.tensor([config.max_depth - rows[j]["r"] for j in js], dtype=torch.long)
         v, _ = rollout_values(problem.model, ExactEFE(), problem.prior, b, depth, dmax=config.max_depth,
@@ -399,7 +405,7 @@ def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
 
 
 def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root", "node", "child"), min_visits: float = 0.0,
-                    residual_config=None) -> LeafData:
+                    residual_config=None, c: Optional[float] = None) -> LeafData:
     """The labels of ``python -m train.selfplay`` (JSONL) as :class:`LeafData` on the size-free RockSample
     features (:func:`torchact.amortised.rock_step_features`); the held-out unit is the episode (its seed).
     Rows of another horizon than ``max_depth`` are refused (the label is the value of the remaining steps at
@@ -425,6 +431,10 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
     bad = {r["dmax"] for r in rows} - {max_depth}
     if bad:
         raise ValueError(f"{path}: rows with d_max {sorted(bad)}, the search has {max_depth} (another delta or epsilon)")
+    scales = {label_scale(r) for r in rows}
+    if c is not None and scales != {float(c)}:  # a label is a value under one preference scale (C = c * r)
+        raise ValueError(f"{path}: rows made at the preference scale c = {sorted(scales)}, the problem has c = {c} "
+                         f"(pass --c {sorted(scales)[0]:g}, or label at this scale)")
     h = torch.from_numpy(horizon_weights(delta, max_depth))
     sets: dict = {}
     for r in rows:  # the children of one node: one sibling set per (episode, decision, parent)

@@ -116,7 +116,7 @@ def report(argv: Sequence[str]) -> int:
     from torchact.amortised import load_leaf_checkpoint
     from torchact.sophisticated import horizon_weights
 
-    from .data import selfplay_leaves
+    from .data import label_scale, selfplay_leaves
 
     p = argparse.ArgumentParser(prog="python -m train.selfplay report")
     p.add_argument("--data", required=True)
@@ -124,6 +124,8 @@ def report(argv: Sequence[str]) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
                    help="the search's horizon eps (default: the problem's; 0.4 for labels made before the eighth landing)")
+    p.add_argument("--c", type=float_in("--c", 0, float("inf")), default=None,
+                   help="the task preferences' scale (default: the labels' own, 1 for labels made before the ninth landing)")
     args = p.parse_args(argv)
     with open(args.data) as f:
         rows = [json.loads(line) for line in f if line.strip()]
@@ -132,7 +134,8 @@ def report(argv: Sequence[str]) -> int:
     if args.checkpoint:
         first = rows[0]
         problem = problem_registry.make("rocksample", n=first["n"], k=first["k"], heuristic=True, preferences="task",
-                                        layout="random", layout_seed=first["seed"])
+                                        layout="random", layout_seed=first["seed"],
+                                        c=args.c if args.c is not None else label_scale(first))
         cfg = _config(problem, first["sims"], args.epsilon)
         leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
         held = set(leaf.meta["training"]["heldout_group_ids"])
@@ -147,7 +150,7 @@ def report(argv: Sequence[str]) -> int:
                 tmp.write_text("".join(json.dumps(r) + "\n" for r in sub))
                 try:
                     d = selfplay_leaves(tmp, max_depth=cfg.max_depth, delta=cfg.delta, kinds=(kind,),
-                                        residual_config=cfg if leaf.residual else None)
+                                        residual_config=cfg if leaf.residual else None, c=problem.params["c"])
                 finally:
                     tmp.unlink()
                 te = torch.isin(d.group, torch.tensor(sorted(held)))
@@ -201,6 +204,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--epsilon", type=float_in("--epsilon", 0, 1), default=None,
                    help="the search's horizon eps (default: the problem's)")
+    p.add_argument("--c", type=float_in("--c", 0, float("inf")), default=None,
+                   help="the task preferences' scale (default: the problem's, 3; each row records it)")
     args = p.parse_args(argv)
     try:
         sizes = parse_sizes(args.sizes)
@@ -228,7 +233,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 continue
             n, k = sizes[i % len(sizes)]
             problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task",
-                                            layout="random", layout_seed=seed)
+                                            layout="random", layout_seed=seed, c=args.c)
             rocks = [list(map(int, r)) for r in problem.params["layout_cells"]["rocks"]]
             cfg = _config(problem, args.sims, args.epsilon)
             dmax = cfg.max_depth
@@ -281,7 +286,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
             rec = run_episode(problem.env, problem.model, Agent(), seed=seed, max_steps=args.max_steps)
             for r in rows:
-                r.update(rocks=rocks, dmax=dmax, sims=args.sims, episode_return=rec.to_dict()["discounted_return"])
+                r.update(rocks=rocks, dmax=dmax, sims=args.sims, c=problem.params["c"],
+                         episode_return=rec.to_dict()["discounted_return"])
                 fh.write(json.dumps(r) + "\n")
             fh.flush()
             if not args.quiet:
