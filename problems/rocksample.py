@@ -1355,7 +1355,8 @@ def _check_factored(n: int, k: int) -> None:
     Option("heuristic_rule", str, "paper", "heuristic rule: section 4.3 as written (paper) or the first rule "
            "(legacy: trusts one distant reading, never checks on a rock's cell)", HEURISTIC_RULES),
     Option("c", float, None, "preference scale: C = [c, -c] over (reward, penalty), default 1 (paper), or "
-           "C = c * r with --preferences task, default 3 (chosen at equal simulations; docs/rocksample.md §8)"),
+           "C = c * r with --preferences task, default 3 with --heuristic and 1 without (chosen at equal "
+           "simulations; docs/rocksample.md §8)"),
     Option("preferences", str, "paper", "reward modality: the appendix's A^3 (paper) or the environment's "
            "rewards -10/0/+10 with C = c * r and the exit going on with reward 0 (task; docs/rocksample.md)",
            PREFERENCES),
@@ -1389,9 +1390,10 @@ def make_rocksample(n: int = 7, k: int = 8, layout: str = "standard", layout_see
         raise ValueError(f"preferences must be one of {PREFERENCES}, got {preferences!r}")
     if rollout_backend not in ROLLOUT_BACKENDS:
         raise ValueError(f"rollout_backend must be one of {ROLLOUT_BACKENDS}, got {rollout_backend!r}")
-    if c is None:  # the preference scale: the paper's c = 1; the task's 3, measured at equal simulations on seeds
-        # 100-299 (RS(7,8) +0.26 +- 0.16 over 200 paired, RS(11,11) +0.93 +- 0.34 over 100; docs/rocksample.md §8)
-        c = 3.0 if preferences == "task" else 1.0
+    if c is None:  # the preference scale: the paper's c = 1; the task's 3 with the heuristic, measured at equal
+        # simulations on seeds 100-299 (RS(7,8) +0.26 +- 0.16 over 200 paired, RS(11,11) +0.93 +- 0.34 over 100), and
+        # 1 without it (uniform rollouts: c = 3 -1.55 +- 0.84 over 50 paired; docs/rocksample.md §8)
+        c = 3.0 if preferences == "task" and heuristic else 1.0
     if model == "auto":
         model = "factorised" if preferences == "task" else "unfactorised"
     if model == "unfactorised" or joint_tables:

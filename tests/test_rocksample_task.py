@@ -158,3 +158,22 @@ def test_task_rows_passes_runner_flags_after_the_separator():
     assert a.extra == ["--leaf", "horizon", "--rollout-policy", "target"]
     assert parse_args(["speed", "--rounds", "2"]).extra == []
 
+
+
+def test_preference_scale_defaults():
+    """The `c` option's default is the preferences' own (docs/rocksample.md §8, "The preference scale"): the
+    paper's 1; the task's 3 with the heuristic and 1 without (each chosen at equal simulations); a given c wins.
+    The model's task C is c times the rewards -10 / 0 / +10."""
+    import problems as registry
+    from problems.rocksample import REWARD_VALUES
+
+    cases = {("paper", True): 1.0, ("paper", False): 1.0, ("task", True): 3.0, ("task", False): 1.0}
+    for (prefs, heur), want in cases.items():
+        p = registry.make("rocksample", n=5, k=3, layout="random", preferences=prefs, heuristic=heur)
+        assert p.params["c"] == want, (prefs, heur)
+        if prefs == "task":
+            C = [m.C for m in p.model.modalities if m.name == "reward"][0]
+            got = torch.as_tensor(np.asarray(C), dtype=torch.float64).flatten()
+            ref = want * torch.tensor(REWARD_VALUES, dtype=torch.float64)   # up to its normaliser
+            assert torch.allclose(torch.log_softmax(got, 0), torch.log_softmax(ref, 0))
+    assert registry.make("rocksample", n=5, k=3, layout="random", preferences="task", heuristic=True, c=1.0).params["c"] == 1.0
