@@ -30,10 +30,12 @@ SETTINGS = {
     "sophisticated-d2-greedy": ["--search", "sophisticated", "--epsilon", "0.85", "--greedy"],
     "sophisticated-d2-greedy-terminal": ["--search", "sophisticated", "--epsilon", "0.85", "--greedy",
                                          "--absorbing", "terminal"],
-    "sophisticated-d2": ["--search", "sophisticated", "--epsilon", "0.85"],
-    "paper-d2": ["--search", "paper", "--epsilon", "0.85"],
-    "paper-d9": ["--search", "paper", "--epsilon", "0.4"],
+    "sophisticated-d2": ["--search", "sophisticated", "--epsilon", "0.85", "--no-greedy"],
+    "paper-d2": ["--search", "paper", "--epsilon", "0.85", "--no-greedy"],
+    "paper-d9": ["--search", "paper", "--epsilon", "0.4", "--no-greedy"],
 }
+# (the sampled settings name --no-greedy: a .pomdp file's default is greedy since the ninth landing, the native
+# and pymdp problems' is not, and every encoding must run the same rule)
 COMMON = ["--delta", "0.9", "--sims", "50", "--max-steps", "4", "--seed", "0", "--quiet"]
 
 
