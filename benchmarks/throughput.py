@@ -139,7 +139,11 @@ class Bench:
 
 
 def _worker(root: str) -> None:
-    """Serve decisions over stdin/stdout (one JSON request per line) from the tree at ``root``."""
+    """Serve decisions over stdin/stdout (one JSON request per line) from the tree at ``root``, and from it alone:
+    an editable install's import finder (setuptools' ``__editable__`` finders on ``sys.meta_path``) would serve a
+    module the other tree lacks (9d697b6 has no ``torchact.search_base``) from the installed tree, a hybrid of two
+    revisions, so it is dropped first."""
+    sys.meta_path[:] = [f for f in sys.meta_path if not str(getattr(f, "__module__", "")).startswith("__editable__")]
     sys.path.insert(0, root)
     b = Bench()
     for line in sys.stdin:
