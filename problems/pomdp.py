@@ -56,7 +56,7 @@ def make_pomdp(file: Optional[str] = None, reward_scale: float = 1.0, absorbing_
             [x.strip() for x in absorbing_states.split(",") if x.strip()]
     model = build_model(spec, reward_scale=reward_scale, absorbing=absorbing)
     # Tiger at these defaults: docs/pomdp.md §8; greedy (the root's argmin, not a softmax(-gamma q) draw) since the
-    # ninth landing: Tiger's exact policy value 11.64 against 10.78, the Cheese maze +1.34 +- 0.06 (100 paired)
+    # ninth landing: Tiger's exact policy value 11.64 against 10.78, the Cheese maze +1.37 +- 0.06 (100 paired)
     defaults = {"simulations": 100, "search": "sophisticated", "greedy": True}
     if 0 < spec.discount < 1:
         defaults["delta"] = spec.discount
