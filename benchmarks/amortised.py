@@ -209,6 +209,8 @@ def leaf_main(argv: Sequence[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.amortised leaf", description=leaf_main.__doc__.splitlines()[0])
     p.add_argument("--problem", default="rocksample")
     p.add_argument("--checkpoint", required=True, help="leaf checkpoint (python -m train.amortised --target leaf)")
+    p.add_argument("--mix", type=float, default=1.0,
+                   help="the learned arm's leaf: mix * net + (1 - mix) * the rollout leaf (default 1: the net alone)")
     p.add_argument("--seconds", dest="budget_seconds", default=None,
                    help="wall seconds per decision, comma-separated (e.g. 0.05,0.1,0.25,1)")
     # dest budget_sims: search_options reads every search flag's dest ("sims"), which took this list as a budget
@@ -248,7 +250,7 @@ def leaf_main(argv: Sequence[str]) -> int:
         base = make_problem(0)
         base_cfg = dataclasses.replace(search_options(args), search="sophisticated").resolve(
             {**base.defaults, "seconds": None})
-        leaf = load_leaf_checkpoint(args.checkpoint, base, config=base_cfg)
+        leaf = load_leaf_checkpoint(args.checkpoint, base, config=base_cfg).set_mix(args.mix)
     except (ValueError, TypeError) as e:
         p.error(str(e))
     trained = (leaf.meta.get("data") or {}).get("layout_seeds")
@@ -280,7 +282,8 @@ def leaf_main(argv: Sequence[str]) -> int:
                     row = {"budget": b, "budget_kind": kind, "arm": arm, "episode": i, "seed": args.seed + i,
                            "layout_seed": args.first_layout + i if args.random_layouts else None,
                            **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")},
-                           "leaf_rule": "learned" if arm == "amortised" else cfg.leaf, "loadavg": os.getloadavg()[0]}
+                           "leaf_rule": "learned" if arm == "amortised" else cfg.leaf, "loadavg": os.getloadavg()[0],
+                           **({"mix": args.mix} if arm == "amortised" else {})}
                     if arm == "amortised":
                         row.update({k: ev.timing[k] for k in ("leaf_seconds", "leaf_calls", "leaf_rows", "g1_seconds")})
                     fh.write(json.dumps(row) + "\n")
@@ -293,7 +296,7 @@ def leaf_main(argv: Sequence[str]) -> int:
     print(leaf_table(rows))
     rec = {"problem": args.problem, "params": popts, "random_layouts": args.random_layouts,
            "layout_seeds": [args.first_layout, args.first_layout + args.episodes - 1] if args.random_layouts else None,
-           "checkpoint": args.checkpoint, "training": leaf.meta.get("training"), "data": leaf.meta.get("data"),
+           "checkpoint": args.checkpoint, "mix": args.mix, "training": leaf.meta.get("training"), "data": leaf.meta.get("data"),
            "config": dataclasses.asdict(base_cfg), "episodes": args.episodes, "seed": args.seed,
            "threads": torch.get_num_threads(), "jsonl": args.jsonl, "wall_seconds": time.perf_counter() - t0,
            "rows": rows}

@@ -299,3 +299,76 @@ def test_selfplay_epsilon_sets_the_labels_horizon(sp_file, tmp_path):
     assert {json.loads(x)["dmax"] for x in old.read_text().splitlines()} == {18}
     with pytest.raises(ValueError, match="d_max"):
         selfplay_leaves(old, max_depth=32, delta=0.95)
+
+
+def test_mixed_leaf_averages_the_net_and_the_rollout(sp_file, tmp_path):
+    """set_mix(w): V = w * h(r) * net + (1 - w) * rollout_values (w = 1 the value form, w = 0 the rollout leaf
+    itself; the search's own rollout leaf draws its tie-breaks from the search's generator, so trees part there);
+    amortised:PATH@mix=W builds it; a bad weight and a residual checkpoint are refused by name."""
+    from torchact.evaluators import ExactEFE, make_evaluator
+    from torchact.leaf import rollout_values
+    from train.data import selfplay_beliefs
+
+    path, _ = sp_file
+    out = tmp_path / "val.pt"
+    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+                       "--selfplay", str(path), "--hidden", "8,8", "--epochs", "2", "--threads", "1",
+                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb"), "--out", str(out)]) == 0
+    rows = [json.loads(x) for x in path.read_text().splitlines() if json.loads(x)["seed"] == 70]
+    p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=70)
+    cfg = _cfg(p)
+    b = selfplay_beliefs(p, rows)
+    depth = torch.tensor([cfg.max_depth - r["r"] for r in rows])
+    ref, _ = rollout_values(p.model, ExactEFE(), p.prior, b, depth, dmax=cfg.max_depth, delta=cfg.delta,
+                            rollout_depth=cfg.rollout_depth, rollout=cfg.rollout,
+                            generator=torch.Generator().manual_seed(0), threshold=cfg.outcome_threshold)
+    net_only = load_leaf_checkpoint(out, p, config=cfg).leaf_value(p.model, b, depth)
+    assert not torch.allclose(net_only, ref, atol=1e-3)   # the net is not the rollout
+    for w in (0.0, 0.3, 1.0):
+        leaf = load_leaf_checkpoint(out, p, config=cfg).set_mix(w)
+        assert torch.allclose(leaf.leaf_value(p.model, b, depth), w * net_only + (1 - w) * ref, atol=1e-9)
+    spec = make_evaluator(f"amortised:{out}@mix=0.25", p)
+    assert spec.mix == 0.25 and spec.for_problem(p).mix == 0.25
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="@mix=W applies to a leaf-value checkpoint"):
+        make_evaluator(f"amortised:{junk}@mix=0.5", p)
+    for bad in (-0.1, 1.5, "x"):
+        with pytest.raises(CheckpointError, match="mix"):
+            load_leaf_checkpoint(out, p, config=cfg).set_mix(bad)
+    res = tmp_path / "res.pt"
+    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+                       "--selfplay", str(path), "--residual", "--hidden", "8,8", "--epochs", "1", "--threads", "1",
+                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb2"), "--out", str(res)]) == 0
+    with pytest.raises(CheckpointError, match="residual"):
+        load_leaf_checkpoint(res, p, config=cfg).set_mix(0.5)
+
+
+def test_selfplay_with_a_learned_leaf_labels_its_own_search(sp_file, tmp_path):
+    """train.selfplay --checkpoint: the agent's search uses the learned (or mixed) leaf; every row names it,
+    and the root's label is that search's root value."""
+    import dataclasses
+
+    from torchact.agent import first_belief
+
+    path, _ = sp_file
+    out = tmp_path / "val.pt"
+    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+                       "--selfplay", str(path), "--hidden", "8,8", "--epochs", "1", "--threads", "1",
+                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb"), "--out", str(out)]) == 0
+    sp2 = tmp_path / "sp2.jsonl"
+    assert selfplay_main(["--out", str(sp2), "--episodes", "1", "--sizes", "5x3", "--sims", "60", "--seed", "90",
+                          "--max-steps", "2", "--twin-every", "0", "--per-decision", "2", "--min-visits", "2",
+                          "--quiet", "--checkpoint", str(out), "--mix", "0.5"]) == 0
+    rows = [json.loads(x) for x in sp2.read_text().splitlines()]
+    assert rows and all(r["leaf"] == {"checkpoint": str(out), "mix": 0.5} for r in rows)
+    p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=90)
+    cfg = dataclasses.replace(_cfg(p, 60), reuse=False)
+    leaf = load_leaf_checkpoint(out, p, config=cfg).set_mix(0.5)
+    _, b0 = first_belief(p.env, p.model, 90)   # run_episode's first belief and generator
+    first = search(p.model, b0, config=cfg, generator=torch.Generator().manual_seed(90), prior=p.prior,
+                   evaluator=leaf)
+    plain = search(p.model, b0, config=cfg, generator=torch.Generator().manual_seed(90), prior=p.prior)
+    assert rows[0]["kind"] == "root"
+    assert rows[0]["V"] == pytest.approx(float(first.stats["root_G"]), abs=1e-9)
+    assert float(first.stats["root_G"]) != pytest.approx(float(plain.stats["root_G"]), abs=1e-6)

@@ -404,9 +404,16 @@ def _format_of(path: Union[str, Path]) -> Optional[str]:
 @register_evaluator("amortised")
 def _build(problem, arg: Optional[str]):
     """``--evaluator amortised:PATH`` (a checkpoint written by ``python -m train.amortised``): an
-    :class:`AmortisedEFE`, or an :class:`AmortisedLeaf` for a leaf-value checkpoint (``--target leaf``)."""
+    :class:`AmortisedEFE`, or an :class:`AmortisedLeaf` for a leaf-value checkpoint (``--target leaf``);
+    ``amortised:PATH@mix=W`` the leaf averaged with the rollout leaf (:meth:`AmortisedLeaf.set_mix`)."""
     if not arg:
         raise ValueError("--evaluator amortised needs a checkpoint: amortised:PATH")
+    path, sep, opt = arg.rpartition("@mix=")
+    if sep:  # amortised:PATH@mix=W: the mixed leaf (AmortisedLeaf.set_mix), a leaf checkpoint's option only
+        if _format_of(path) != LEAF_FORMAT and Path(path).is_file():
+            raise ValueError(f"--evaluator amortised:{arg}: @mix=W applies to a leaf-value checkpoint "
+                             f"(train.amortised --target leaf); {path!r} is not one")
+        return load_leaf_checkpoint(path, problem).set_mix(opt)
     if _format_of(arg) == LEAF_FORMAT:
         return load_leaf_checkpoint(arg, problem)  # bound to the search by the runner's check_search
     # the search's delta is not known here (it is a search flag); the metadata records the training delta
@@ -750,6 +757,10 @@ class AmortisedLeaf:
         self.h: Optional[torch.Tensor] = None
         # the residual form (issue 27): V = the rollout leaf's value + h(r) * net, the rollout as the search's
         self.residual = meta.get("form") == "residual-rollout"
+        # the mixed leaf (issue 27, session 10): V = mix * h(r) * net + (1 - mix) * the rollout leaf's value, the
+        # value-form network averaged with the search's own rollout (AlphaGo's lambda, Silver et al. 2016); 1: the
+        # network alone (the value form), 0: the rollout leaf itself. Set with set_mix (or amortised:PATH@mix=W)
+        self.mix = 1.0
         self.prior, self.search_config = prior, None
         self.generator = torch.Generator().manual_seed(0)  # the rollout's tie-breaks (seeded at check_search)
         # issue 27 item 3: the fast features and forward (False: the former path, for the cost benchmark)
@@ -759,6 +770,21 @@ class AmortisedLeaf:
         self.exact_edges = True
         self.compiled = None  # the compiled leaf (feature_kernel.LeafKernel), False where it does not apply
         self.reset_timing()
+
+    def set_mix(self, mix: float) -> "AmortisedLeaf":
+        """Average the value-form network with the rollout leaf: ``V = mix * net + (1 - mix) * rollout``
+        (``mix`` in ``[0, 1]``; the residual form already adds the rollout, so it refuses a mix)."""
+        try:
+            mix = float(mix)
+        except (TypeError, ValueError):
+            raise CheckpointError(f"leaf mix must be a number in [0, 1], got {mix!r}") from None
+        if not 0.0 <= mix <= 1.0:
+            raise CheckpointError(f"leaf mix must be in [0, 1], got {mix}")
+        if self.residual and mix != 1.0:
+            raise CheckpointError(f"checkpoint {self.path!r} is the residual form (the rollout plus a correction); "
+                                  f"a mix applies to a value-form network")
+        self.mix = mix
+        return self
 
     def reset_timing(self) -> None:
         self.timing = {"g1_calls": 0, "g1_rows": 0, "g1_seconds": 0.0,
@@ -823,14 +849,14 @@ class AmortisedLeaf:
                     feats = getattr(self.features, "reference", self.features)
                     y = self.net.reference_forward(*feats(belief, r)).to(torch.float64)
             v = y * self.h[dmax - r]
-        if self.residual:  # the rollout leaf's value (torchact.leaf, the compiled walk where the model has one)
+        if self.residual or self.mix < 1.0:  # the rollout leaf's value (torchact.leaf, the compiled walk)
             from .evaluators import ExactEFE
             from .leaf import rollout_values
             c = self.search_config
             base, _ = rollout_values(model, ExactEFE(), self.prior, belief, depth, dmax=dmax, delta=c.delta,
                                      rollout_depth=c.rollout_depth, rollout=c.rollout, generator=self.generator,
                                      threshold=c.outcome_threshold)
-            v = v + base
+            v = v + base if self.residual else self.mix * v + (1.0 - self.mix) * base
         tm = self.timing
         tm["leaf_calls"] += 1
         tm["leaf_rows"] += int(depth.numel())
@@ -846,6 +872,7 @@ class AmortisedLeaf:
                             getattr(problem, "prior", None))
         out.config, out.h, out.timing, out.search_config = self.config, self.h, self.timing, self.search_config
         out.fast = self.fast  # its own compiled leaf (the layout's rocks), built at its first call
+        out.mix, out.exact_edges = self.mix, self.exact_edges
         return out
 
     def __repr__(self) -> str:

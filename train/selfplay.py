@@ -206,6 +206,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="the search's horizon eps (default: the problem's)")
     p.add_argument("--c", type=float_in("--c", 0, float("inf")), default=None,
                    help="the task preferences' scale (default: the problem's, 3; each row records it)")
+    p.add_argument("--checkpoint", default=None,
+                   help="the agent's leaf: a leaf checkpoint (the learned search labels itself: AlphaZero's loop; "
+                        "default the rollout leaf)")
+    p.add_argument("--mix", type=float, default=1.0, help="with --checkpoint: the mixed leaf's weight on the net")
     args = p.parse_args(argv)
     try:
         sizes = parse_sizes(args.sizes)
@@ -219,6 +223,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.twin_every < 0 or not 0 <= args.explore <= 1:
         p.error("--twin-every must be >= 0 and --explore in [0, 1]")
     torch.set_num_threads(args.threads)
+    leaf = None
+    if args.checkpoint:
+        from torchact.amortised import load_leaf_checkpoint
+        first = problem_registry.make("rocksample", n=sizes[0][0], k=sizes[0][1], heuristic=True, preferences="task",
+                                      layout="random", layout_seed=args.seed, c=args.c)
+        try:
+            leaf = load_leaf_checkpoint(args.checkpoint, first,
+                                        config=_config(first, args.sims, args.epsilon)).set_mix(args.mix)
+        except ValueError as e:
+            p.error(str(e))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     done = set()
@@ -237,7 +251,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             rocks = [list(map(int, r)) for r in problem.params["layout_cells"]["rocks"]]
             cfg = _config(problem, args.sims, args.epsilon)
             dmax = cfg.max_depth
-            planner = make_planner("act", problem, cfg, None)
+            ev = None if leaf is None else leaf.for_problem(problem)
+            planner = make_planner("act", problem, cfg, ev)
             gen = torch.Generator().manual_seed(seed * 7919 + 1)
             rows: list[dict] = []
             step = [0]
@@ -269,7 +284,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     twin = None
                     if args.twin_every and step[0] % args.twin_every == 0:
                         g2 = torch.Generator().manual_seed(seed * 7919 + 2 + step[0])
-                        twin = float(search(problem.model, belief, config=cfg, generator=g2,
+                        twin = float(search(problem.model, belief, config=cfg, generator=g2, evaluator=ev,
                                             prior=problem.prior).stats["root_G"])
                     for j, node in enumerate(ids.tolist()):
                         rows.append({"seed": seed, "n": n, "k": k, "t": step[0], "kind": kinds[j],
@@ -287,6 +302,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             rec = run_episode(problem.env, problem.model, Agent(), seed=seed, max_steps=args.max_steps)
             for r in rows:
                 r.update(rocks=rocks, dmax=dmax, sims=args.sims, c=problem.params["c"],
+                         leaf=None if leaf is None else {"checkpoint": args.checkpoint, "mix": args.mix},
                          episode_return=rec.to_dict()["discounted_return"])
                 fh.write(json.dumps(r) + "\n")
             fh.flush()
