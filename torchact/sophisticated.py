@@ -348,7 +348,7 @@ class _Search:
             self.deepest = max(self.deepest, int(depth.max()))
         post = None
         if self.prior is not None:
-            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+            post = t.stored_beliefs(ns)
             lp = checked_prior(self.prior, model, post)
             t.ln_heuristic[ns] = lp
             t.n_allowed[ns] = (lp > -math.inf).sum(1)
@@ -356,12 +356,11 @@ class _Search:
             a = kern.values(t, M, R, e0, n0, self.h, self.floor, cfg.leaf == "horizon", cfg.delta, cfg.absorbing)
             if a is not None:
                 if a.size:  # absorbing "continue": min_a G1(b, a) repeated to the horizon, as child_values
-                    self.absorbed_values(n0, a, Belief([v[ns] for v in t.belief_val],
-                                                       [None if i is None else i[ns] for i in t.belief_idx]), depth)
+                    self.absorbed_values(n0, a, t.stored_beliefs(ns) if post is None else post, depth)
                     kern.edges(t, M, e0, cfg.delta)
                 return np.arange(e0, e0 + M)
         if post is None:
-            post = Belief([v[ns] for v in t.belief_val], [None if i is None else i[ns] for i in t.belief_idx])
+            post = t.stored_beliefs(ns)
         cnt = t.n_child.numpy()[es]
         self.edge_values(n0, R, post, depth, es, g1n, prob_n, np.cumsum(cnt) - cnt)
         return np.arange(e0, e0 + M)

@@ -184,6 +184,11 @@ class _BeliefStore:
         """The beliefs at ``nodes`` as a :class:`Belief` batch."""
         return read_beliefs(self.belief_val, self.belief_idx, nodes)
 
+    def stored_beliefs(self, rows: slice) -> Belief:
+        """The beliefs at a contiguous range of node ids as views of the store (no copy), e.g. the children just
+        written; :meth:`read_beliefs` gathers (copies) arbitrary ids."""
+        return Belief(self.belief_val, self.belief_idx).select(rows)
+
 
 @dataclass
 class Tree(_BeliefStore):
