@@ -301,7 +301,18 @@ def test_selfplay_epsilon_sets_the_labels_horizon(sp_file, tmp_path):
         selfplay_leaves(old, max_depth=32, delta=0.95)
 
 
-def test_mixed_leaf_averages_the_net_and_the_rollout(sp_file, tmp_path):
+@pytest.fixture(scope="module")
+def value_ckpt(sp_file, tmp_path_factory):
+    """A small value-form leaf checkpoint trained on ``sp_file`` (the mixed leaf's and self-labelling's network)."""
+    d = tmp_path_factory.mktemp("value")
+    out = d / "val.pt"
+    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
+                       "--selfplay", str(sp_file[0]), "--hidden", "8,8", "--epochs", "2", "--threads", "1",
+                       "--holdout", "0.34", "--quiet", "--logdir", str(d / "tb"), "--out", str(out)]) == 0
+    return out
+
+
+def test_mixed_leaf_averages_the_net_and_the_rollout(sp_file, value_ckpt, tmp_path):
     """set_mix(w): V = w * h(r) * net + (1 - w) * rollout_values (w = 1 the value form, w = 0 the rollout leaf
     itself; the search's own rollout leaf draws its tie-breaks from the search's generator, so trees part there);
     amortised:PATH@mix=W builds it; a bad weight and a residual checkpoint are refused by name."""
@@ -310,10 +321,7 @@ def test_mixed_leaf_averages_the_net_and_the_rollout(sp_file, tmp_path):
     from train.data import selfplay_beliefs
 
     path, _ = sp_file
-    out = tmp_path / "val.pt"
-    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
-                       "--selfplay", str(path), "--hidden", "8,8", "--epochs", "2", "--threads", "1",
-                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb"), "--out", str(out)]) == 0
+    out = value_ckpt
     rows = [json.loads(x) for x in path.read_text().splitlines() if json.loads(x)["seed"] == 70]
     p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=70)
     cfg = _cfg(p)
@@ -344,24 +352,23 @@ def test_mixed_leaf_averages_the_net_and_the_rollout(sp_file, tmp_path):
         load_leaf_checkpoint(res, p, config=cfg).set_mix(0.5)
 
 
-def test_selfplay_with_a_learned_leaf_labels_its_own_search(sp_file, tmp_path):
+def test_selfplay_with_a_learned_leaf_labels_its_own_search(value_ckpt, tmp_path, capsys):
     """train.selfplay --checkpoint: the agent's search uses the learned (or mixed) leaf; every row names it,
     and the root's label is that search's root value."""
     import dataclasses
 
     from torchact.agent import first_belief
 
-    path, _ = sp_file
-    out = tmp_path / "val.pt"
-    assert train_main(["--problem", "rocksample", "--heuristic", "--preferences", "task", "--target", "leaf",
-                       "--selfplay", str(path), "--hidden", "8,8", "--epochs", "1", "--threads", "1",
-                       "--holdout", "0.34", "--quiet", "--logdir", str(tmp_path / "tb"), "--out", str(out)]) == 0
+    out = value_ckpt
     sp2 = tmp_path / "sp2.jsonl"
     assert selfplay_main(["--out", str(sp2), "--episodes", "1", "--sizes", "5x3", "--sims", "60", "--seed", "90",
                           "--max-steps", "2", "--twin-every", "0", "--per-decision", "2", "--min-visits", "2",
                           "--quiet", "--checkpoint", str(out), "--mix", "0.5"]) == 0
     rows = [json.loads(x) for x in sp2.read_text().splitlines()]
     assert rows and all(r["leaf"] == {"checkpoint": str(out), "mix": 0.5} for r in rows)
+    with pytest.raises(SystemExit):   # a mix weighs a learned leaf: refused without one
+        selfplay_main(["--out", str(tmp_path / "sp3.jsonl"), "--episodes", "1", "--sizes", "5x3", "--mix", "0.5"])
+    assert "--mix weighs a learned leaf: give its --checkpoint" in capsys.readouterr().err
     p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=90)
     cfg = dataclasses.replace(_cfg(p, 60), reuse=False)
     leaf = load_leaf_checkpoint(out, p, config=cfg).set_mix(0.5)

@@ -381,10 +381,18 @@ def label_scale(row: dict) -> float:
     return float(row.get("c", 1.0))
 
 
+def task_problem(n: int, k: int, layout_seed: int, c: Optional[float] = None):
+    """The self-play agent's RockSample(n, k): the task preferences with the heuristic, on the random layout
+    ``layout_seed`` (``c`` None: the problem's default scale)."""
+    import problems as problem_registry
+
+    return problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random",
+                                 layout_seed=layout_seed, c=c)
+
+
 def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
     """The rollout leaf's value (the task rows' default leaf, :func:`torchact.leaf.rollout_values`) of each
     self-play row, on its episode's layout: the base of the residual target."""
-    import problems as problem_registry
     from torchact.evaluators import ExactEFE
     from torchact.leaf import rollout_values
 
@@ -393,8 +401,7 @@ def rollout_base(rows: list, config, seed: int = 0) -> torch.Tensor:
     for j, r in enumerate(rows):
         by_seed.setdefault((r["seed"], r["n"], r["k"]), []).append(j)
     for (s, n, k), js in by_seed.items():
-        problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task", layout="random",
-                                        layout_seed=s, c=label_scale(rows[js[0]]))
+        problem = task_problem(n, k, s, label_scale(rows[js[0]]))
         b = selfplay_beliefs(problem, [rows[j] for j in js])
         depth = torch.tensor([config.max_depth - rows[j]["r"] for j in js], dtype=torch.long)
         v, _ = rollout_values(problem.model, ExactEFE(), problem.prior, b, depth, dmax=config.max_depth,

@@ -42,12 +42,13 @@ from typing import Optional, Sequence
 
 import torch
 
-import problems as problem_registry
 from problems.rocksample import parse_sizes
 from torchact.agent import run_episode
 from torchact.config import SearchOptions, float_in
 from torchact.planners import make_planner
 from torchact.search import search
+
+from .data import task_problem
 
 __all__ = ["main", "belief_rows", "parse_sizes", "deep_sibling_sets"]
 
@@ -133,9 +134,7 @@ def report(argv: Sequence[str]) -> int:
                  "label_noise": label_noise(rows)}
     if args.checkpoint:
         first = rows[0]
-        problem = problem_registry.make("rocksample", n=first["n"], k=first["k"], heuristic=True, preferences="task",
-                                        layout="random", layout_seed=first["seed"],
-                                        c=args.c if args.c is not None else label_scale(first))
+        problem = task_problem(first["n"], first["k"], first["seed"], label_scale(first) if args.c is None else args.c)
         cfg = _config(problem, first["sims"], args.epsilon)
         leaf = load_leaf_checkpoint(args.checkpoint, problem, config=cfg)
         held = set(leaf.meta["training"]["heldout_group_ids"])
@@ -222,12 +221,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         p.error("--deep-sets must be >= 0 and --deep-max >= 2")
     if args.twin_every < 0 or not 0 <= args.explore <= 1:
         p.error("--twin-every must be >= 0 and --explore in [0, 1]")
+    if args.mix != 1.0 and not args.checkpoint:
+        p.error("--mix weighs a learned leaf: give its --checkpoint")
     torch.set_num_threads(args.threads)
     leaf = None
     if args.checkpoint:
         from torchact.amortised import load_leaf_checkpoint
-        first = problem_registry.make("rocksample", n=sizes[0][0], k=sizes[0][1], heuristic=True, preferences="task",
-                                      layout="random", layout_seed=args.seed, c=args.c)
+        first = task_problem(sizes[0][0], sizes[0][1], args.seed, args.c)
         try:
             leaf = load_leaf_checkpoint(args.checkpoint, first,
                                         config=_config(first, args.sims, args.epsilon)).set_mix(args.mix)
@@ -246,8 +246,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if seed in done:
                 continue
             n, k = sizes[i % len(sizes)]
-            problem = problem_registry.make("rocksample", n=n, k=k, heuristic=True, preferences="task",
-                                            layout="random", layout_seed=seed, c=args.c)
+            problem = task_problem(n, k, seed, args.c)
             rocks = [list(map(int, r)) for r in problem.params["layout_cells"]["rocks"]]
             cfg = _config(problem, args.sims, args.epsilon)
             dmax = cfg.max_depth
