@@ -1269,10 +1269,7 @@ class RockSampleBound(ExactEFE):
     def leaf_value(self, model: GenerativeModel, belief: Belief, depth: torch.Tensor) -> torch.Tensor:
         n = self.layout.n
         if self.g0 is None:  # an ordinary step's G1: any action at the exit
-            from torchact.efe import propagate
-            exit_b = model.belief_from_dense([d.unsqueeze(0) for d in _exit_marginals(model, n * n)])
-            u = torch.tensor([SAMPLE])
-            self.g0 = float(self(model, exit_b, u, propagate(model, exit_b, u), torch.ones(1, dtype=torch.long)))
+            self.g0 = exit_step_g1(model, n, self)
         pos, pg = self.reader.marginals(belief)
         m = (self.dmax - depth).clamp_min(0).to(torch.float64).unsqueeze(1)          # steps left [B, 1]
         inside = pos < n * n
@@ -1289,6 +1286,17 @@ class RockSampleBound(ExactEFE):
 
     def __repr__(self) -> str:
         return f"RockSampleBound(c={self.c}, delta={self.delta}, dmax={self.dmax})"
+
+
+def exit_step_g1(model: GenerativeModel, n: int, evaluator: Optional[ExactEFE] = None) -> float:
+    """``G1`` of one step on the exit (eq. 8-9; every action there is the same): what the search charges each
+    step after the exit to the horizon (``absorbing="continue"``), the rate of :class:`RockSampleBound`'s leaf
+    and of the realised values-to-go of ``train.selfplay --mc``."""
+    from torchact.efe import propagate
+    ev = ExactEFE() if evaluator is None else evaluator
+    exit_b = model.belief_from_dense([d.unsqueeze(0) for d in _exit_marginals(model, n * n)])
+    u = torch.tensor([SAMPLE])
+    return float(ev(model, exit_b, u, propagate(model, exit_b, u), torch.ones(1, dtype=torch.long)))
 
 
 def _exit_marginals(model: GenerativeModel, cells: int) -> list:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -379,3 +380,68 @@ def test_selfplay_with_a_learned_leaf_labels_its_own_search(value_ckpt, tmp_path
     assert rows[0]["kind"] == "root"
     assert rows[0]["V"] == pytest.approx(float(first.stats["root_G"]), abs=1e-9)
     assert float(first.stats["root_G"]) != pytest.approx(float(plain.stats["root_G"]), abs=1e-6)
+
+
+def test_realised_values_closed_form():
+    """train.selfplay --mc: sum_{j<r} delta^j g[t+j], the exit's G1 after the end, NaN past a cut."""
+    from train.selfplay import realised_values
+
+    z = realised_values([1.0, 2.0, 3.0], True, 0.5, 0.9, 4)
+    assert z.shape == (3, 4)
+    assert z[0] == pytest.approx([1.0, 2.8, 5.23, 5.23 + 0.5 * 0.729])
+    assert z[2] == pytest.approx([3.0, 3.45, 3.855, 4.2195])
+    cut = realised_values([1.0, 2.0, 3.0], False, 0.5, 0.9, 4)
+    assert cut[0, :3] == pytest.approx(z[0, :3]) and np.isnan(cut[0, 3])
+    assert cut[2, 0] == 3.0 and np.isnan(cut[2, 1:]).all()
+
+
+def test_selfplay_mc_rows_are_the_played_values_to_go(tmp_path):
+    """--mc rows: r = 1 is the G1 of the action taken (the first decision's equals a fresh search's edge),
+    each row obeys z(t, r) = z(t, 1) + delta z(t + 1, r - 1), and past the exit every step costs the exit's G1."""
+    import dataclasses
+
+    from problems.rocksample import exit_step_g1
+    from torchact.agent import first_belief
+    from train.data import selfplay_leaves
+
+    path = tmp_path / "mc.jsonl"
+    assert selfplay_main(["--out", str(path), "--episodes", "1", "--sizes", "5x3", "--sims", "60", "--seed", "93",
+                          "--max-steps", "40", "--twin-every", "0", "--per-decision", "1", "--min-visits", "2",
+                          "--explore", "0", "--mc", "--quiet"]) == 0
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    mc = {(r["t"], r["r"]): r["V"] for r in rows if r["kind"] == "mc"}
+    roots = [r for r in rows if r["kind"] == "root"]
+    T, dmax = len(roots), roots[0]["dmax"]
+    assert T > 1 and len(mc) == T * dmax   # the episode reached the exit within the cap: every window written
+    assert all(r["ex"] == roots[0]["ex"] for r in rows if r["kind"] == "mc" and r["t"] == 0)
+    p = problems.make("rocksample", n=5, k=3, heuristic=True, preferences="task", layout="random", layout_seed=93)
+    cfg = dataclasses.replace(_cfg(p, 60), reuse=False)
+    delta = cfg.delta
+    for t in range(T - 1):
+        for r in range(2, dmax + 1):
+            assert mc[t, r] == pytest.approx(mc[t, 1] + delta * mc[t + 1, r - 1], abs=1e-9)
+    g_exit = exit_step_g1(p.model, 5)
+    assert mc[T - 1, dmax] == pytest.approx(mc[T - 1, 1] + g_exit * sum(delta ** j for j in range(1, dmax)), abs=1e-9)
+    _, b0 = first_belief(p.env, p.model, 93)
+    first = search(p.model, b0, config=cfg, generator=torch.Generator().manual_seed(93), prior=p.prior)
+    tr = first.tree
+    assert mc[0, 1] == pytest.approx(float(tr.G1[int(tr.edge[0, first.action])]), abs=1e-12)
+    data = selfplay_leaves(path, max_depth=dmax, delta=delta, kinds=("mc",))
+    assert len(data) == T * dmax
+
+
+def test_root_bias_closed_form():
+    """report's root_bias: V_root - z(r = d_max) per decision, the episode the unit of its s.e."""
+    from train.selfplay import root_bias
+
+    rows = []
+    for seed, gaps in ((1, [1.0, 3.0]), (2, [-1.0, 1.0])):
+        for t, g in enumerate(gaps):
+            rows.append({"n": 5, "k": 3, "seed": seed, "t": t, "kind": "root", "V": 10.0 + g, "dmax": 4, "r": 4})
+            rows.append({"n": 5, "k": 3, "seed": seed, "t": t, "kind": "mc", "V": 10.0, "dmax": 4, "r": 4})
+            rows.append({"n": 5, "k": 3, "seed": seed, "t": t, "kind": "mc", "V": 99.0, "dmax": 4, "r": 3})
+    b = root_bias(rows)["5x3"]
+    assert b["decisions"] == 4 and b["episodes"] == 2
+    assert b["mean_nats"] == pytest.approx(1.0)
+    assert b["se_episodes_nats"] == pytest.approx(abs(2.0 - 0.0) / math.sqrt(2) / math.sqrt(2))
+    assert b["first_decision_mean_nats"] == pytest.approx(0.0)

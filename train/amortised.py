@@ -302,8 +302,8 @@ def build_parser(problem: str = "tmaze") -> argparse.ArgumentParser:
     sp.add_argument("--selfplay", default=None, metavar="JSONL",
                     help="train on self-play labels (size-free RockSample features) instead of generating data")
     sp.add_argument("--kinds", default="root,node,child",
-                    help="which self-play rows: root, node, child (train.selfplay --siblings), comma-separated "
-                         "(default all)")
+                    help="which self-play rows: root, node, child (train.selfplay --siblings), mc (train.selfplay "
+                         "--mc: realised values-to-go), comma-separated (default root,node,child)")
     sp.add_argument("--pair-weight", type=float, default=0.0,
                     help="weight of the loss on sibling differences (errors centred within the root's children "
                          "of one search; issue 27; default 0)")
@@ -516,8 +516,8 @@ def _main_selfplay(parser, args, problem, hidden: tuple, show: bool) -> int:
     if args.problem != "rocksample":
         parser.error("--selfplay is for --problem rocksample (train.selfplay's labels)")
     kinds = tuple(x for x in args.kinds.split(",") if x)
-    if not kinds or set(kinds) - {"root", "node", "child"}:
-        parser.error(f"--kinds {args.kinds!r}: give some of root, node, child (comma-separated)")
+    if not kinds or set(kinds) - {"root", "node", "child", "mc"}:
+        parser.error(f"--kinds {args.kinds!r}: give some of root, node, child, mc (comma-separated)")
     if args.pair_weight < 0:
         parser.error(f"--pair-weight must be >= 0, got {args.pair_weight}")
     config = search_config(problem, args, search="sophisticated")

@@ -23,6 +23,13 @@ random root actions (among the expanded ones) for coverage. After every decision
 every non-root row carries ``parent`` (its parent node's id in that decision's tree): rows of one decision with
 one parent are one sibling set (:func:`train.data.selfplay_leaves`);
 
+with ``--mc``, after the episode, its realised values-to-go (``kind = "mc"``, AlphaZero's outcome ``z`` in the
+search's units): for the root belief ``b_t`` of every decision and every ``r = 1 .. d_max``,
+``sum_{j < r} delta^j G1(b_{t+j}, a_{t+j})`` over the actions actually taken (their edges' ``G1``, eq. 8-9),
+each step after the exit charged the exit's ``G1`` as the search does (``absorbing="continue"``); windows that
+run past an episode cut at ``--max-steps`` are not written (:func:`realised_values`). They measure the played
+policy's value, not the search's estimate of it, so set against the root rows they show the search's own bias;
+
 and on every ``--twin-every``-th decision a second, independent search (another generator) from the same root
 belief, whose root ``V`` is the row's ``twin``: ``V - twin`` over those rows measures the label noise.
 
@@ -40,9 +47,10 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 
-from problems.rocksample import parse_sizes
+from problems.rocksample import exit_step_g1, parse_sizes
 from torchact.agent import run_episode
 from torchact.config import SearchOptions, float_in
 from torchact.planners import make_planner
@@ -50,7 +58,7 @@ from torchact.search import search
 
 from .data import task_problem
 
-__all__ = ["main", "belief_rows", "parse_sizes", "deep_sibling_sets"]
+__all__ = ["main", "belief_rows", "parse_sizes", "deep_sibling_sets", "realised_values", "root_bias"]
 
 
 def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
@@ -63,6 +71,22 @@ def belief_rows(belief, sizes: Sequence[int], n: int, k: int) -> dict:
     ey = pos[:, : n * n] @ (cells // n).to(torch.float64)
     good = torch.stack([dense[1 + i][:, 1].to(torch.float64) for i in range(k)], 1)
     return {"ex": ex, "ey": ey, "pexit": pos[:, n * n], "good": good}
+
+
+def realised_values(g: Sequence[float], done: bool, g_exit: float, delta: float, dmax: int) -> np.ndarray:
+    """The realised values-to-go of one episode (``--mc``): ``out[t, r - 1] = sum_{j < r} delta^j g[t + j]``
+    for ``r = 1 .. dmax``, ``g[t]`` the ``G1`` of the action taken at decision ``t``; past the last decision
+    the exit's ``g_exit`` per step if the episode ended there (``done``), else NaN (a cut episode's windows
+    that run past the cut have no value). float64 ``[T, dmax]``."""
+    g = np.asarray(g, dtype=np.float64)
+    T = len(g)
+    tail = np.full(dmax, g_exit if done else np.nan)
+    ext = np.concatenate([g, tail])
+    w = delta ** np.arange(dmax)
+    out = np.empty((T, dmax))
+    for t in range(T):
+        out[t] = np.cumsum(ext[t:t + dmax] * w)
+    return out
 
 
 def deep_sibling_sets(ok: torch.Tensor, parent: torch.Tensor, depth: torch.Tensor, sets: int, deep_max: int,
@@ -110,6 +134,33 @@ def label_noise(rows: Sequence[dict]) -> dict:
     return out
 
 
+def root_bias(rows: Sequence[dict]) -> dict:
+    """The search's root value against what the played policy then realised from that belief (``--mc`` rows at
+    ``r = d_max``): per size, the mean and sd of ``V_root - z`` and its standard error over the episodes (the
+    decisions of one episode share their future, so the episode is the unit). Negative: the search expects
+    less free energy than its own play realises (optimism: the min over sampled futures, the leaf's values)."""
+    out = {}
+    for (n, k) in sorted({(r["n"], r["k"]) for r in rows}):
+        z = {(r["seed"], r["t"]): r["V"] for r in rows
+             if (r["n"], r["k"]) == (n, k) and r["kind"] == "mc" and r["r"] == r["dmax"]}
+        pairs = [(r["seed"], r["V"] - z[r["seed"], r["t"]]) for r in rows
+                 if (r["n"], r["k"]) == (n, k) and r["kind"] == "root" and (r["seed"], r["t"]) in z]
+        if len(pairs) < 2:
+            continue
+        d = torch.tensor([x for _, x in pairs], dtype=torch.float64)
+        per_ep: dict = {}
+        for seed, x in pairs:
+            per_ep.setdefault(seed, []).append(x)
+        ep = torch.tensor([sum(v) / len(v) for v in per_ep.values()], dtype=torch.float64)
+        out[f"{n}x{k}"] = {"decisions": len(pairs), "episodes": len(per_ep), "mean_nats": float(d.mean()),
+                           "sd_nats": float(d.std()),
+                           "se_episodes_nats": float(ep.std() / len(ep) ** 0.5) if len(ep) > 1 else float("nan"),
+                           "first_decision_mean_nats": float(torch.tensor(
+                               [r["V"] - z[r["seed"], 0] for r in rows if (r["n"], r["k"]) == (n, k)
+                                and r["kind"] == "root" and r["t"] == 0 and (r["seed"], 0) in z]).mean())}
+    return out
+
+
 def report(argv: Sequence[str]) -> int:
     """``python -m train.selfplay report --data JSONL [--checkpoint CKPT] [--out JSON]``: the label noise and,
     with a checkpoint, its error on the episodes it held out, per kind of row and per size, beside the
@@ -131,7 +182,7 @@ def report(argv: Sequence[str]) -> int:
     with open(args.data) as f:
         rows = [json.loads(line) for line in f if line.strip()]
     rec: dict = {"data": args.data, "rows": len(rows), "episodes": len({r["seed"] for r in rows}),
-                 "label_noise": label_noise(rows)}
+                 "label_noise": label_noise(rows), "root_bias": root_bias(rows)}
     if args.checkpoint:
         first = rows[0]
         problem = task_problem(first["n"], first["k"], first["seed"], label_scale(first) if args.c is None else args.c)
@@ -209,6 +260,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help="the agent's leaf: a leaf checkpoint (the learned search labels itself: AlphaZero's loop; "
                         "default the rollout leaf)")
     p.add_argument("--mix", type=float, default=1.0, help="with --checkpoint: the mixed leaf's weight on the net")
+    p.add_argument("--mc", action="store_true",
+                   help="also write the realised values-to-go of every decision's root belief (kind mc), r = 1 .. d_max")
     args = p.parse_args(argv)
     try:
         sizes = parse_sizes(args.sizes)
@@ -255,6 +308,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             gen = torch.Generator().manual_seed(seed * 7919 + 1)
             rows: list[dict] = []
             step = [0]
+            taken: list[float] = []   # --mc: the G1 of each decision's action (after --explore)
 
             class Agent:  # the search's own action, or with probability explore a random expanded one
                 def plan(self, belief, *, generator, **kw):
@@ -296,9 +350,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     if args.explore > 0 and float(torch.rand((), generator=gen)) < args.explore:
                         allowed = (res.policy > 0).nonzero().flatten()
                         res.action = int(allowed[torch.randint(allowed.numel(), (), generator=gen)])
+                    if args.mc:
+                        taken.append(float(t.G1[int(t.edge[0, res.action])]))
                     return res
 
             rec = run_episode(problem.env, problem.model, Agent(), seed=seed, max_steps=args.max_steps)
+            if args.mc:
+                z = realised_values(taken, rec.done, exit_step_g1(problem.model, n), cfg.delta, dmax)
+                for root in [r for r in rows if r["kind"] == "root"]:
+                    for r_left in range(1, dmax + 1):
+                        v = z[root["t"], r_left - 1]
+                        if np.isfinite(v):
+                            rows.append({**root, "kind": "mc", "r": r_left, "V": float(v), "twin": None})
             for r in rows:
                 r.update(rocks=rocks, dmax=dmax, sims=args.sims, c=problem.params["c"],
                          leaf=None if leaf is None else {"checkpoint": args.checkpoint, "mix": args.mix},
