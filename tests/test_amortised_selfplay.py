@@ -428,6 +428,7 @@ def test_selfplay_mc_rows_are_the_played_values_to_go(tmp_path):
     assert mc[0, 1] == pytest.approx(float(tr.G1[int(tr.edge[0, first.action])]), abs=1e-12)
     data = selfplay_leaves(path, max_depth=dmax, delta=delta, kinds=("mc",))
     assert len(data) == T * dmax
+    assert bool((data.sib == -1).all())   # one belief's values at several r are no sibling set
 
 
 def test_root_bias_closed_form():

@@ -445,7 +445,7 @@ def selfplay_leaves(path, *, max_depth: int, delta: float, kinds: tuple = ("root
     h = torch.from_numpy(horizon_weights(delta, max_depth))
     sets: dict = {}
     for r in rows:  # the children of one node: one sibling set per (episode, decision, parent)
-        if r["kind"] == "root":
+        if r["kind"] in ("root", "mc"):  # a realised value-to-go (mc) is one belief at one r: no sibling set
             r["_sib"] = -1
         elif "parent" in r:  # rows since issue 27's ninth session: sets at every depth
             r["_sib"] = sets.setdefault((r["seed"], r["t"], r["parent"]), len(sets))

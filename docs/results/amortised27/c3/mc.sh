@@ -12,7 +12,7 @@ case "$1" in
   labels78)   python -m train.selfplay --out $R/sp_mc_a.jsonl --episodes 100 --sizes 7x8 --seed 12000 $SP ;;
   labels1111) python -m train.selfplay --out $R/sp_mc_b.jsonl --episodes 60 --sizes 11x11 --seed 13000 $SP ;;
   train_m2)   # M2: AlphaZero's z alone (the realised values-to-go and the roots of the new RS(7,8) episodes)
-    python -m train.amortised $C --selfplay $R/sp_mc_a.jsonl --kinds root,mc --out $R/m2.pt --overwrite ;;
+    python -m train.amortised $C --selfplay $R/sp_mc_a.jsonl --kinds root,mc --pair-weight 0 --out $R/m2.pt --overwrite ;;
   train_m1)   # M1: session 10's labels (the rollout and the learned search's root, node, child rows) + all new rows
     cat ${SP10:-/tmp/s10/sp_ab_it1.jsonl} $R/sp_mc_a.jsonl $R/sp_mc_b.jsonl > $R/sp_m1.jsonl
     python -m train.amortised $C --selfplay $R/sp_m1.jsonl --kinds root,node,child,mc --out $R/m1.pt --overwrite ;;

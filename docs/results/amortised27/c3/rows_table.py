@@ -1,6 +1,7 @@
 """The rows' table (issue 27, session 10): per file and budget, both arms' ADR, the paired difference, simulations and
 wall seconds per decision (episode totals / steps), the leaf's share of the learned arm's time, the load.
-python docs/results/amortised27/c3/rows_table.py docs/results/amortised27/c3/time_*.jsonl"""
+python docs/results/amortised27/c3/rows_table.py docs/results/amortised27/c3/time_*.jsonl; an argument A.jsonl+B.jsonl
+is one row set in several files (session 11's RS(15,15) 0.25 s row in two halves); episodes pair by their seed."""
 import collections
 import json
 import sys
@@ -12,10 +13,10 @@ def mse(x):
 
 
 for f in sys.argv[1:]:
-    rows = [json.loads(line) for line in open(f) if line.strip()]
+    rows = [json.loads(line) for part in f.split("+") for line in open(part) if line.strip()]
     by = collections.defaultdict(dict)
     for r in rows:
-        by[(r["budget"], r["episode"])][r["arm"]] = r
+        by[(r["budget"], r["seed"])][r["arm"]] = r
     for b in sorted({k[0] for k in by}):
         eps = [v for k, v in by.items() if k[0] == b]
         pairs = [v for v in eps if len(v) == 2]
