@@ -244,3 +244,22 @@ def test_gated_outcomes_one_rock_per_cell():
     assert float(amb[0]) == 0.0
     o, _ = gated_outcome(m2.A[0], m2.belief_from_dense(d), torch.tensor([0]))
     assert torch.equal(o[0], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+
+
+def test_gated_loglik_one_factor_is_the_all_factors_entry(pair):
+    """perceive's mean-field loop reads one factor per call (``only``): the same bits as that factor's entry of
+    the all-factors call, for the gate and every member (the agent's perception on RS(15,15) was 2/3 of an
+    episode's time at 0.05 s per decision before)."""
+    from torchact.efe import _gated_loglik
+
+    lay, kind, g, _ = pair
+    rng = np.random.default_rng(5)
+    for b0 in beliefs(g, lay, rng)[:6]:
+        q = [d[0] for d in b0.dense(g.sizes)]
+        for m, cond in enumerate(g.A):
+            if cond.gated is None:
+                continue
+            for u in (0, 5):
+                full = _gated_loglik(cond, u, 0, q)
+                for f in cond.parents:
+                    assert torch.equal(_gated_loglik(cond, u, 0, q, only=f)[f], full[f])

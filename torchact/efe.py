@@ -348,9 +348,10 @@ def _gated_outcome_np(cond: Cond, x: Belief, u: torch.Tensor, ambiguity: bool = 
     return o, _sum(gv * _sum(H * xs, -1), 1)
 
 
-def _gated_loglik(cond: Cond, u: int, o: int, q: list) -> dict:
+def _gated_loglik(cond: Cond, u: int, o: int, q: list, only: Optional[int] = None) -> dict:
     """Perception with a gated modality (eq. 5): ``E[ln A(o | u, .)]`` over the other parents' current
-    marginals ``q`` (dense), for each parent factor: ``{factor: [S_f]}``; and ``P(o)`` under ``q``."""
+    marginals ``q`` (dense), for each parent factor: ``{factor: [S_f]}`` (``only``: that factor's entry alone,
+    the same numbers; the mean-field loop reads one factor per call)."""
     g = cond.gated
     gate, members = cond.parents[0], cond.parents[1:]
     uu = u if g.action_dependent else 0
@@ -363,6 +364,8 @@ def _gated_loglik(cond: Cond, u: int, o: int, q: list) -> dict:
     qg = q[gate]
     out = {gate: e_gate}
     for j, f in enumerate(members):
+        if only is not None and f != only:
+            continue
         mine = (sel == j).unsqueeze(-1)                                          # [G, 1]
         out[f] = (qg.unsqueeze(-1) * torch.where(mine, ll, e_gate.unsqueeze(-1))).sum(0)
     return out
@@ -507,7 +510,7 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
                 if f not in parents:
                     continue
                 if ll is None:
-                    ln = ln + _gated_loglik(model.A[m], *lik, q)[f]
+                    ln = ln + _gated_loglik(model.A[m], *lik, q, only=f)[f]
                     continue
                 t = ll
                 # expectation of ln A under the other parents' current marginals
