@@ -10,7 +10,7 @@ W(R, p) is the best return from cell p with the good rocks R not yet sampled (su
 (moving to rock i takes d Manhattan steps, the sample is the next step; a bad rock is never visited). No
 policy of the partially observed problem can score more in expectation (information is free here), so
 ceiling - score bounds what any leaf, learned or not, could still add. Usage:
-    python docs/results/amortised27/c3/ceiling.py [--jsonl ROWS.jsonl ...]
+    PYTHONPATH=. python docs/results/amortised27/c3/ceiling.py [--rows FILE:N:K ...]
 prints the ceiling per size over layouts 0-99 (and the standard layouts), and each rows file's arms against it.
 """
 import argparse
