@@ -351,7 +351,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         allowed = (res.policy > 0).nonzero().flatten()
                         res.action = int(allowed[torch.randint(allowed.numel(), (), generator=gen)])
                     if args.mc:
-                        taken.append(float(t.G1[int(t.edge[0, res.action])]))
+                        e = int(t.edge[0, res.action])
+                        if e < 0:   # never: the action is the search's or an expanded one
+                            raise RuntimeError(f"--mc: the root edge of action {res.action} was not expanded")
+                        taken.append(float(t.G1[e]))
                     return res
 
             rec = run_episode(problem.env, problem.model, Agent(), seed=seed, max_steps=args.max_steps)
