@@ -503,6 +503,7 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
     lnprior = [safe_log(p, LN_FLOOR, LN_IMPOSSIBLE) for p in prior]
     n_iter = 1 if len(model.sizes) == 1 else iterations
     for _ in range(n_iter):
+        before = [x.clone() for x in q] if n_iter > 1 else None
         for f in range(len(q)):
             ln = lnprior[f].clone()
             for m, ll, lik in loglik:
@@ -519,6 +520,11 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
                         t = torch.tensordot(t, q[parents[ax]], dims=([ax], [0]))
                 ln = ln + t
             q[f] = torch.softmax(ln, 0)
+        # a sweep that changed no bit is the fixed point: every later sweep is the same computation on the same
+        # marginals, so stopping gives the same posterior as running all ``iterations`` (RockSample: the cell is
+        # observed, so the rocks are settled after one sweep and the second confirms it)
+        if before is not None and all(torch.equal(a, b) for a, b in zip(before, q)):
+            break
     # an observation impossible under the prediction is an error, not a silent renormalisation
     for m, ll, lik in loglik:
         parents = model.A[m].parents
