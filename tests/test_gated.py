@@ -263,3 +263,24 @@ def test_gated_loglik_one_factor_is_the_all_factors_entry(pair):
                 full = _gated_loglik(cond, u, 0, q)
                 for f in cond.parents:
                     assert torch.equal(_gated_loglik(cond, u, 0, q, only=f)[f], full[f])
+
+
+def test_perceive_fixed_point_stop_is_all_sweeps(pair, monkeypatch):
+    """perceive stops its mean-field sweeps when one changes no bit: the same posterior as all 16 sweeps
+    (forced here by a torch.equal that never holds)."""
+    lay, kind, g, _ = pair
+    rng = np.random.default_rng(7)
+    cases = []
+    for b0 in beliefs(g, lay, rng)[:8:2]:
+        pos = int(b0.idx[0][0, 0])
+        u = 5
+        obs = [pos, GOOD, None] if kind is build_factorised else [pos] + [GOOD] + [NONE] * (lay.k - 1) + [None]
+        try:
+            cases.append((b0, u, obs, perceive(g, b0, u, obs)))
+        except ModelError:   # impossible under the prediction
+            continue
+    assert cases
+    monkeypatch.setattr(torch, "equal", lambda a, b: False)
+    for b0, u, obs, q in cases:
+        full = perceive(g, b0, u, obs)
+        assert all(x.shape == y.shape and bool((x == y).all()) for x, y in zip(q.val, full.val))
