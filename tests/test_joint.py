@@ -148,3 +148,23 @@ def test_run_layer_builds_the_joint_model():
     with pytest.raises(ValueError, match="heuristic prior"):
         build(config_from_argv(["rocksample", "--n", "3", "--k", "2", "--layout", "random", "--model", "factorised", "--heuristic",
                                 "--belief", "joint"]))
+
+
+def test_perceive_fixed_point_stop_on_coupled_factors(monkeypatch):
+    """Where the mean-field sweeps matter (coupled factors: one sweep is not the fixed point), perceive's stop at
+    a sweep that changed no bit gives the posterior of all 16 sweeps bit for bit."""
+    model = two_factor_model()[0]
+    b0 = model.initial_belief()
+    steps = [(None, [0, 1]), (1, [1, 2]), (0, [0, 0])]
+    b = b0
+    got = []
+    for u, obs in steps:
+        b = perceive(model, b, u, obs)
+        got.append(b)
+    one = perceive(model, b0, None, [0, 1], iterations=1)
+    assert not all(bool((x == y).all()) for x, y in zip(one.val, got[0].val))   # one sweep is not enough here
+    monkeypatch.setattr(torch, "equal", lambda a, c: False)                     # no stop: all 16 sweeps
+    b = b0
+    for (u, obs), q in zip(steps, got):
+        b = perceive(model, b, u, obs)
+        assert all(bool((x == y).all()) for x, y in zip(b.val, q.val))
