@@ -281,7 +281,8 @@ def leaf_main(argv: Sequence[str]) -> int:
                     rec = run_episode(problem.env, problem.model, planner, seed=args.seed + i, max_steps=max_steps).to_dict()
                     row = {"budget": b, "budget_kind": kind, "arm": arm, "episode": i, "seed": args.seed + i,
                            "layout_seed": args.first_layout + i if args.random_layouts else None,
-                           **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds")},
+                           **{k: rec[k] for k in ("discounted_return", "return", "steps", "simulations", "seconds",
+                                                  "max_decision_seconds")},
                            "leaf_rule": "learned" if arm == "amortised" else cfg.leaf, "loadavg": os.getloadavg()[0],
                            **({"mix": args.mix} if arm == "amortised" else {})}
                     if arm == "amortised":

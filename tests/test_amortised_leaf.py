@@ -206,7 +206,10 @@ def test_leaf_benchmark_budget_flags_reach_the_search(tm_ckpt, tmp_path):
     assert {r["arm"] for r in rows} == {"exact", "amortised"}
     assert all(r["budget"] == 4 and r["simulations"] == 4 * r["steps"] for r in rows)
     assert bench_main(common + ["--seconds", "0.05"]) == 0
-    assert {json.loads(x)["budget_kind"] for x in out.read_text().splitlines()} == {"simulations", "seconds"}
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert {r["budget_kind"] for r in rows} == {"simulations", "seconds"}
+    # each episode's slowest decision is on record (a time row's worst case, not only its mean)
+    assert all(0 < r["max_decision_seconds"] <= r["seconds"] for r in rows)
 
 
 # --------------------------------------------------------------------------------------------------

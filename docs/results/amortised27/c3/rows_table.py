@@ -31,6 +31,8 @@ for f in sys.argv[1:]:
                         "sims_per_decision": round(sum(r["simulations"] for r in rs) / steps),
                         "s_per_decision": round(sum(r["seconds"] for r in rs) / steps, 4),
                         "slowest_episode_mean_s": round(max(r["seconds"] / max(1, r["steps"]) for r in rs), 4),
+                        **({"slowest_decision_s": round(max(r["max_decision_seconds"] for r in rs), 4)}
+                           if all("max_decision_seconds" in r for r in rs) else {}),  # rows since session 11
                         "load": round(sum(r["loadavg"] for r in rs) / len(rs), 2)}
             if arm == "amortised":
                 out[arm]["leaf_share"] = round(sum(r["leaf_seconds"] for r in rs) / sum(r["seconds"] for r in rs), 3)
