@@ -503,7 +503,7 @@ def perceive(model: GenerativeModel, belief: Belief, u: Optional[int], obs: Sequ
     lnprior = [safe_log(p, LN_FLOOR, LN_IMPOSSIBLE) for p in prior]
     n_iter = 1 if len(model.sizes) == 1 else iterations
     for _ in range(n_iter):
-        before = [x.clone() for x in q] if n_iter > 1 else None
+        before = list(q) if n_iter > 1 else None   # the sweep replaces q[f], never writes into it
         for f in range(len(q)):
             ln = lnprior[f].clone()
             for m, ll, lik in loglik:

@@ -139,25 +139,26 @@ def root_bias(rows: Sequence[dict]) -> dict:
     ``r = d_max``): per size, the mean and sd of ``V_root - z`` and its standard error over the episodes (the
     decisions of one episode share their future, so the episode is the unit). Negative: the search expects
     less free energy than its own play realises (optimism: the min over sampled futures, the leaf's values)."""
+    by_size: dict = {}
+    for r in rows:
+        by_size.setdefault((r["n"], r["k"]), []).append(r)
     out = {}
-    for (n, k) in sorted({(r["n"], r["k"]) for r in rows}):
-        z = {(r["seed"], r["t"]): r["V"] for r in rows
-             if (r["n"], r["k"]) == (n, k) and r["kind"] == "mc" and r["r"] == r["dmax"]}
-        pairs = [(r["seed"], r["V"] - z[r["seed"], r["t"]]) for r in rows
-                 if (r["n"], r["k"]) == (n, k) and r["kind"] == "root" and (r["seed"], r["t"]) in z]
+    for (n, k), rs in sorted(by_size.items()):
+        z = {(r["seed"], r["t"]): r["V"] for r in rs if r["kind"] == "mc" and r["r"] == r["dmax"]}
+        pairs = [(r["seed"], r["t"], r["V"] - z[r["seed"], r["t"]]) for r in rs
+                 if r["kind"] == "root" and (r["seed"], r["t"]) in z]
         if len(pairs) < 2:
             continue
-        d = torch.tensor([x for _, x in pairs], dtype=torch.float64)
+        d = torch.tensor([x for _, _, x in pairs], dtype=torch.float64)
         per_ep: dict = {}
-        for seed, x in pairs:
+        for seed, _, x in pairs:
             per_ep.setdefault(seed, []).append(x)
         ep = torch.tensor([sum(v) / len(v) for v in per_ep.values()], dtype=torch.float64)
+        first = torch.tensor([x for _, t, x in pairs if t == 0], dtype=torch.float64)
         out[f"{n}x{k}"] = {"decisions": len(pairs), "episodes": len(per_ep), "mean_nats": float(d.mean()),
                            "sd_nats": float(d.std()),
                            "se_episodes_nats": float(ep.std() / len(ep) ** 0.5) if len(ep) > 1 else float("nan"),
-                           "first_decision_mean_nats": float(torch.tensor(
-                               [r["V"] - z[r["seed"], 0] for r in rows if (r["n"], r["k"]) == (n, k)
-                                and r["kind"] == "root" and r["t"] == 0 and (r["seed"], 0) in z]).mean())}
+                           "first_decision_mean_nats": float(first.mean())}
     return out
 
 
@@ -365,10 +366,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         v = z[root["t"], r_left - 1]
                         if np.isfinite(v):
                             rows.append({**root, "kind": "mc", "r": r_left, "V": float(v), "twin": None})
+            episode_return = rec.to_dict()["discounted_return"]   # once, not per row
             for r in rows:
                 r.update(rocks=rocks, dmax=dmax, sims=args.sims, c=problem.params["c"],
                          leaf=None if leaf is None else {"checkpoint": args.checkpoint, "mix": args.mix},
-                         episode_return=rec.to_dict()["discounted_return"])
+                         episode_return=episode_return)
                 fh.write(json.dumps(r) + "\n")
             fh.flush()
             if not args.quiet:
