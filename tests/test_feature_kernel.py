@@ -227,3 +227,30 @@ def test_learned_leaf_edges_on_the_node_kernel(tmp_path):
         assert g1_fused == 0                       # every edge in the kernel
     assert fused.action == plain.action
     assert torch.allclose(fused.q, plain.q, rtol=0, atol=1e-9, equal_nan=True)
+
+
+@pytest.mark.parametrize("n,k,seed", [(7, 8, 0), (5, 3, 4), (11, 11, 2)])
+def test_vector_layers_are_the_scalar_loops_bit_for_bit(n, k, seed):
+    """The network's layers in eight-float vectors (LeafKernel.vector, widths 16-128) sum every output in the
+    scalar loops' order: the same float64 values, bit for bit, for each vector width, an odd number of rocks
+    (the two-rock blocks' remainder), a SiLU net (its global part and rho vectorised, its phi not) and a width
+    with no vector form; and both equal the torch forward to float32 rounding."""
+    if fk.load() is None:
+        pytest.skip(fk.REASON)
+    p, cfg, b, r = _tree_leaves(n, k, seed)
+    feats = RockStepFeatures.for_problem(p, cfg.max_depth)
+    depth = torch.tensor(cfg.max_depth) - r
+    h = torch.linspace(1.0, 2.0, cfg.max_depth + 1, dtype=torch.float64)
+    for activation, hidden in [("ReLU", (16, 16)), ("ReLU", (32, 32)), ("ReLU", (64, 64)), ("ReLU", (128, 128)),
+                               ("SiLU", (32, 32)), ("ReLU", (24, 24))]:
+        torch.manual_seed(len(hidden) + hidden[0])
+        net = leaf_net_for(feats, hidden, activation=activation).eval()
+        kern = fk.LeafKernel.of(feats, net, STEP_SCALE, PROXIMITY)
+        fast = kern(b, depth, h)
+        kern.vector = False
+        kern._refresh()
+        slow = kern(b, depth, h)
+        assert torch.equal(fast, slow), (activation, hidden)
+        with torch.inference_mode():
+            ref = net(*feats(b, r), padded=False).to(torch.float64) * h[depth.clamp(0, cfg.max_depth)]
+        assert torch.allclose(fast, ref, rtol=1e-5, atol=1e-5), (activation, hidden)

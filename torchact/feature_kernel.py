@@ -91,22 +91,112 @@ static inline void dense(const float *x, int64_t nin, const float *Wt, const flo
     else if (act == 2) { for (int64_t j = 0; j < nout; j++) y[j] = y[j] / (1.0f + expf(-y[j])); }
 }
 
+/* The network's layers for widths 16, 32, 64 or 128 (8 NV floats): the accumulators in NV eight-float vectors
+   (GCC / clang vector extensions; the loops over them unrolled, which -O2 does not do by itself, so that they stay
+   in registers), every output summed in the order dense() sums it, so the same float32 numbers bit for bit. */
+typedef float v8f __attribute__((vector_size(32)));
+typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));
+typedef int32_t v8i __attribute__((vector_size(32)));
+#define UNROLL _Pragma("GCC unroll 16")
+/* max(x, 0) as the scalar x > 0 ? x : 0 (NaN and -0 give +0) */
+#define RELU8(x) ((v8f)((v8i)(x) & ((x) > zero)))
+#define LOAD8(p) (*(const v8u *)(p))
+static int64_t vec_width(int64_t h) {
+    return (h == 16 || h == 32 || h == 64 || h == 128) ? h / 8 : 0;
+}
+/* dense() with nout = 8 NV and act 0 (none) or 1 (ReLU) */
+#define DENSE_V(NV)                                                                                             \
+CLONES static void dense_##NV(const float *x, int64_t nin, const float *Wt, const float *b, float *y, int act,  \
+                              int sparse) {                                                                     \
+    v8f acc[NV], zero = {0, 0, 0, 0, 0, 0, 0, 0};                                                               \
+    UNROLL for (int v = 0; v < NV; v++) acc[v] = LOAD8(b + 8 * v);                                              \
+    for (int64_t i = 0; i < nin; i++) {                                                                         \
+        const float xi = x[i];                                                                                  \
+        if (sparse && xi == 0.0f) continue;                                                                     \
+        const float *w = Wt + i * 8 * NV;                                                                       \
+        UNROLL for (int v = 0; v < NV; v++) acc[v] += xi * LOAD8(w + 8 * v);                                    \
+    }                                                                                                           \
+    UNROLL for (int v = 0; v < NV; v++) *(v8u *)(y + 8 * v) = act == 1 ? RELU8(acc[v]) : acc[v];                \
+}
+/* phi on one row's k rocks, ReLU, two layers of width 8 NV, R rocks at a time (their chains of additions
+   interleaved; R = 2 where the accumulators fit the registers): total[8 NV] += each rock's output, in rock order */
+#define PHI_ROCKS(NV, R)                                                                                        \
+CLONES static void phi_rocks_##NV(int64_t k, int64_t P, const double *rock, const float *gvec,                 \
+                                  const float *W0, const float *W1, const float *B1, float *total) {           \
+    v8f g[NV], t[NV], zero = {0, 0, 0, 0, 0, 0, 0, 0};                                                          \
+    float a[R][8 * NV];                                                                                         \
+    UNROLL for (int v = 0; v < NV; v++) { g[v] = LOAD8(gvec + 8 * v); t[v] = LOAD8(total + 8 * v); }            \
+    for (int64_t i0 = 0; i0 < k; i0 += R) {                                                                     \
+        const int64_t nr = k - i0 < R ? k - i0 : R;                                                             \
+        v8f acc[R][NV];                                                                                         \
+        UNROLL for (int s = 0; s < R; s++) UNROLL for (int v = 0; v < NV; v++) acc[s][v] = g[v];                \
+        for (int64_t q = 0; q < P; q++) {                                                                       \
+            const float *w = W0 + q * 8 * NV;                                                                   \
+            UNROLL for (int s = 0; s < R; s++) {                                                                \
+                const float rq = (float)rock[((s < nr ? i0 + s : i0)) * P + q];                                 \
+                UNROLL for (int v = 0; v < NV; v++) acc[s][v] += rq * LOAD8(w + 8 * v);                         \
+            }                                                                                                   \
+        }                                                                                                       \
+        UNROLL for (int s = 0; s < R; s++) UNROLL for (int v = 0; v < NV; v++) {                                \
+            *(v8u *)(a[s] + 8 * v) = RELU8(acc[s][v]); acc[s][v] = LOAD8(B1 + 8 * v); }                         \
+        for (int64_t j = 0; j < 8 * NV; j++) {                                                                  \
+            const float *w = W1 + j * 8 * NV;                                                                   \
+            UNROLL for (int s = 0; s < R; s++) {                                                                \
+                const float aj = a[s][j];                                                                       \
+                UNROLL for (int v = 0; v < NV; v++) acc[s][v] += aj * LOAD8(w + 8 * v);                         \
+            }                                                                                                   \
+        }                                                                                                       \
+        for (int s = 0; s < nr; s++) UNROLL for (int v = 0; v < NV; v++) t[v] += RELU8(acc[s][v]);             \
+    }                                                                                                           \
+    UNROLL for (int v = 0; v < NV; v++) *(v8u *)(total + 8 * v) = t[v];                                         \
+}
+DENSE_V(2)
+DENSE_V(4)
+DENSE_V(8)
+DENSE_V(16)
+PHI_ROCKS(2, 2)
+PHI_ROCKS(4, 2)
+PHI_ROCKS(8, 1)
+PHI_ROCKS(16, 1)
+/* dense() through dense_NV where the width has one (act 0 or 1), else dense() */
+static void dense_any(const float *x, int64_t nin, const float *Wt, const float *b, int64_t nout, float *y, int act,
+                      int sparse) {
+    switch (act <= 1 ? vec_width(nout) : 0) {
+    case 2: dense_2(x, nin, Wt, b, y, act, sparse); break;
+    case 4: dense_4(x, nin, Wt, b, y, act, sparse); break;
+    case 8: dense_8(x, nin, Wt, b, y, act, sparse); break;
+    case 16: dense_16(x, nin, Wt, b, y, act, sparse); break;
+    default: dense(x, nin, Wt, b, nout, y, act, sparse);
+    }
+}
 /* LeafNet(kind "sets") on M rows of features glob [M, G], rock [M, k, P] (float64, read as float32): phi's
    first layer split into its rock rows (Wt[0:P]) and its global rows (Wt[P:P+G], once per row), phi's further
    layers per rock, the pool (mean, or mean and sum / scale), rho; out [M] = raw * y_std + y_mean (float64).
    dims: phi's widths (nphi), then rho's (nrho, the last 1); W[l], B[l]: layer l's transposed weight and bias
-   (phi's, then rho's). */
+   (phi's, then rho's). vector: the layers whose widths have a vector form (dense_NV, phi_rocks_NV) through it, the
+   same numbers; 0: the scalar loops throughout. */
 CLONES void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *glob, const double *rock,
              int64_t nphi, int64_t nrho, const int64_t *dims, const float *const *W, const float *const *B,
-             int64_t act, int64_t sum_pool, double scale, double y_std, double y_mean, double *out) {
+             int64_t act, int64_t sum_pool, int64_t vector, double scale, double y_std, double y_mean, double *out) {
     int64_t wmax = G + 2;
     for (int64_t l = 0; l < nphi + nrho; l++) wmax = dims[l] > wmax ? dims[l] : wmax;
     const int64_t H = dims[nphi - 1], pooled = sum_pool ? 2 * H : H, h0 = dims[0];
     float gvec[wmax], a[wmax], c[wmax], total[wmax], x[pooled + G], r[P];
     for (int64_t m = 0; m < M; m++) {
         for (int64_t j = 0; j < G; j++) x[pooled + j] = (float)glob[m * G + j];
-        dense(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);   /* the global rows' part, with the bias */
+        if (vector) dense_any(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);  /* the global rows' part, */
+        else dense(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);            /* with the bias */
         for (int64_t j = 0; j < H; j++) total[j] = 0.0f;
+        const int64_t nv = (vector && nphi == 2 && act == 1 && h0 == H) ? vec_width(h0) : 0;
+        if (nv) {                                      /* ReLU, two phi layers of one width: in registers */
+            const double *rk = rock + m * k * P;
+            switch (nv) {
+            case 2: phi_rocks_2(k, P, rk, gvec, W[0], W[1], B[1], total); break;
+            case 4: phi_rocks_4(k, P, rk, gvec, W[0], W[1], B[1], total); break;
+            case 8: phi_rocks_8(k, P, rk, gvec, W[0], W[1], B[1], total); break;
+            default: phi_rocks_16(k, P, rk, gvec, W[0], W[1], B[1], total); break;
+            }
+        } else
         for (int64_t i = 0; i < k; i++) {
             for (int64_t q = 0; q < P; q++) r[q] = (float)rock[(m * k + i) * P + q];
             for (int64_t j = 0; j < h0; j++) a[j] = gvec[j];
@@ -131,7 +221,8 @@ CLONES void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *gl
         float *bufs[2] = {a, c};
         for (int64_t l = 0; l < nrho; l++) {
             float *nxt = bufs[l % 2];
-            dense(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt, l + 1 < nrho ? (int)act : 0, l == 0);
+            (vector ? dense_any : dense)(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt,
+                                         l + 1 < nrho ? (int)act : 0, l == 0);
             cur = nxt; width = dims[nphi + l];
         }
         out[m] = (double)cur[0] * y_std + y_mean;
@@ -145,13 +236,15 @@ void leaf_values(int64_t M, int64_t k, int64_t n, int64_t dmax, int64_t Kp,
                  const double *rx, const double *ry, const int64_t *depth, int64_t *remaining,
                  double scale, double prox, double *glob, double *rock,
                  int64_t nphi, int64_t nrho, const int64_t *dims, const float *const *W, const float *const *B,
-                 int64_t act, int64_t sum_pool, double y_std, double y_mean, const double *h, double *out) {
+                 int64_t act, int64_t sum_pool, int64_t vector, double y_std, double y_mean, const double *h,
+                 double *out) {
     for (int64_t m = 0; m < M; m++) {
         int64_t d = depth[m] < 0 ? 0 : (depth[m] > dmax ? dmax : depth[m]);
         remaining[m] = dmax - d;
     }
     rock_step_features(M, k, n, dmax, Kp, pos_val, pos_idx, good, rx, ry, remaining, scale, prox, glob, rock);
-    set_net(M, k, 8, 5 + dmax + 2, glob, rock, nphi, nrho, dims, W, B, act, sum_pool, scale, y_std, y_mean, out);
+    set_net(M, k, 8, 5 + dmax + 2, glob, rock, nphi, nrho, dims, W, B, act, sum_pool, vector, scale, y_std, y_mean,
+            out);
     for (int64_t m = 0; m < M; m++) out[m] *= h[dmax - remaining[m]];
 }
 """
@@ -169,10 +262,10 @@ def _setup(lib: ctypes.CDLL) -> None:
     f.argtypes = [_i64] * 5 + [_ptr] * 6 + [_dbl, _dbl] + [_ptr] * 2
     f = lib.set_net
     f.restype = None
-    f.argtypes = [_i64] * 4 + [_ptr] * 2 + [_i64] * 2 + [_ptr] * 3 + [_i64] * 2 + [_dbl] * 3 + [_ptr]
+    f.argtypes = [_i64] * 4 + [_ptr] * 2 + [_i64] * 2 + [_ptr] * 3 + [_i64] * 3 + [_dbl] * 3 + [_ptr]
     f = lib.leaf_values
     f.restype = None
-    f.argtypes = [_i64] * 5 + [_ptr] * 7 + [_dbl] * 2 + [_ptr] * 2 + [_i64] * 2 + [_ptr] * 3 + [_i64] * 2 + \
+    f.argtypes = [_i64] * 5 + [_ptr] * 7 + [_dbl] * 2 + [_ptr] * 2 + [_i64] * 2 + [_ptr] * 3 + [_i64] * 3 + \
         [_dbl] * 2 + [_ptr] * 2
 
 
@@ -267,6 +360,10 @@ class LeafKernel:
         self.ry = np.ascontiguousarray(featuriser.ry.numpy(), np.float64)
         self.xy = (self.rx.ctypes.data, self.ry.ctypes.data)
         self.cap = 0
+        # the network's layers in registers where their widths allow (16, 32, 64, 128; ReLU phi): the same bits
+        # as the scalar loops (tests/test_feature_kernel.py), 2.7x faster on RS(15,15)'s leaves (docs/performance.md
+        # §16). False (or TORCHACT_NET_VECTOR=0): the scalar loops (set before the first call, or call _refresh)
+        self.vector = os.environ.get("TORCHACT_NET_VECTOR", "1") != "0"
 
     @classmethod
     def of(cls, featuriser, net, scale: float, prox: float) -> Optional["LeafKernel"]:
@@ -290,7 +387,7 @@ class LeafKernel:
         self.Wp = (ctypes.c_void_p * len(layers))(*[w.data_ptr() for w in self.W])
         self.Bp = (ctypes.c_void_p * len(layers))(*[b.data_ptr() for b in self.B])
         self.rest = (self.nphi, self.nrho, self.dims.ctypes.data, self.Wp, self.Bp, _ACT[net.activation],
-                     1 if net.pool == "mean+sum" else 0, float(net.y_std), float(net.y_mean))
+                     1 if net.pool == "mean+sum" else 0, int(self.vector), float(net.y_std), float(net.y_mean))
         self.key = tuple(p._version for p in self.params)
 
     def __call__(self, belief, depth: torch.Tensor, h: torch.Tensor) -> Optional[torch.Tensor]:
