@@ -247,8 +247,7 @@ def test_vector_layers_are_the_scalar_loops_bit_for_bit(n, k, seed):
         net = leaf_net_for(feats, hidden, activation=activation).eval()
         kern = fk.LeafKernel.of(feats, net, STEP_SCALE, PROXIMITY)
         fast = kern(b, depth, h)
-        kern.vector = False
-        kern._refresh()
+        kern.vector = False                                           # read at the next call
         slow = kern(b, depth, h)
         assert torch.equal(fast, slow), (activation, hidden)
         with torch.inference_mode():

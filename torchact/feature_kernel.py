@@ -362,7 +362,7 @@ class LeafKernel:
         self.cap = 0
         # the network's layers in registers where their widths allow (16, 32, 64, 128; ReLU phi): the same bits
         # as the scalar loops (tests/test_feature_kernel.py), 2.7x faster on RS(15,15)'s leaves (docs/performance.md
-        # §16). False (or TORCHACT_NET_VECTOR=0): the scalar loops (set before the first call, or call _refresh)
+        # §16). False (or TORCHACT_NET_VECTOR=0): the scalar loops (read at each call, as the weights' versions are)
         self.vector = os.environ.get("TORCHACT_NET_VECTOR", "1") != "0"
 
     @classmethod
@@ -373,6 +373,10 @@ class LeafKernel:
             return None
         lib = load()
         return None if lib is None else cls(featuriser, net, lib, scale, prox)
+
+    def _key(self) -> tuple:
+        """What the compiled call's arguments depend on: the parameters' in-place versions and the vector switch."""
+        return tuple(p._version for p in self.params) + (bool(self.vector),)
 
     def _refresh(self) -> None:
         net = self.net
@@ -388,7 +392,7 @@ class LeafKernel:
         self.Bp = (ctypes.c_void_p * len(layers))(*[b.data_ptr() for b in self.B])
         self.rest = (self.nphi, self.nrho, self.dims.ctypes.data, self.Wp, self.Bp, _ACT[net.activation],
                      1 if net.pool == "mean+sum" else 0, int(self.vector), float(net.y_std), float(net.y_mean))
-        self.key = tuple(p._version for p in self.params)
+        self.key = self._key()
 
     def __call__(self, belief, depth: torch.Tensor, h: torch.Tensor) -> Optional[torch.Tensor]:
         """``V [M]`` float64 of the beliefs at ``depth`` (``h``: the horizon weights by depth, float64), or
@@ -397,7 +401,7 @@ class LeafKernel:
         good = belief.val[1:1 + k]
         if any(i is not None for i in belief.idx[1:1 + k]) or any(g.shape[1] != 2 for g in good):
             return None
-        if self.key != tuple(p._version for p in self.params):
+        if self.key != self._key():
             self._refresh()
         M = depth.numel()
         if M > self.cap:  # scratch for the features, grown as needed

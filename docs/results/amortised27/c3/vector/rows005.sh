@@ -40,5 +40,14 @@ job_f() {
   python -m benchmarks.amortised $H --first-layout 150 --seed 150 --seconds 0.1 --jsonl $D/rep_rs1111_01b.jsonl \
       --out $D/rep_rs1111_01b.json
 }
-case "$1" in a) job_a ;; b) job_b ;; c) job_c ;; d) job_d ;; e) job_e ;; f) job_f ;;
-  *) echo "usage: rows005.sh a|b|c|d|e|f"; exit 2 ;; esac
+# then RS(15,15)'s 0.25 s row on layouts 100-199, in two halves
+F="leaf --problem rocksample --heuristic --preferences task --random-layouts --episodes 50 --threads 1 \
+   --checkpoint $CK --mix 0.5 --quiet --n 15 --k 15 --seconds 0.25"
+job_g() {
+  python -m benchmarks.amortised $F --first-layout 100 --seed 100 --jsonl $D/rep_rs1515_025a.jsonl --out $D/rep_rs1515_025a.json
+}
+job_h() {
+  python -m benchmarks.amortised $F --first-layout 150 --seed 150 --jsonl $D/rep_rs1515_025b.jsonl --out $D/rep_rs1515_025b.json
+}
+case "$1" in a) job_a ;; b) job_b ;; c) job_c ;; d) job_d ;; e) job_e ;; f) job_f ;; g) job_g ;; h) job_h ;;
+  *) echo "usage: rows005.sh a|b|c|d|e|f|g|h"; exit 2 ;; esac
