@@ -133,7 +133,7 @@ CLONES static void phi_rocks_##NV(int64_t k, int64_t P, const double *rock, cons
         for (int64_t q = 0; q < P; q++) {                                                                       \
             const float *w = W0 + q * 8 * NV;                                                                   \
             UNROLL for (int s = 0; s < R; s++) {                                                                \
-                const float rq = (float)rock[((s < nr ? i0 + s : i0)) * P + q];                                 \
+                const float rq = (float)rock[(s < nr ? i0 + s : i0) * P + q];                                   \
                 UNROLL for (int v = 0; v < NV; v++) acc[s][v] += rq * LOAD8(w + 8 * v);                         \
             }                                                                                                   \
         }                                                                                                       \
@@ -182,12 +182,13 @@ CLONES void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *gl
     for (int64_t l = 0; l < nphi + nrho; l++) wmax = dims[l] > wmax ? dims[l] : wmax;
     const int64_t H = dims[nphi - 1], pooled = sum_pool ? 2 * H : H, h0 = dims[0];
     float gvec[wmax], a[wmax], c[wmax], total[wmax], x[pooled + G], r[P];
+    void (*const lin)(const float *, int64_t, const float *, const float *, int64_t, float *, int, int) =
+        vector ? dense_any : dense;                    /* every layer but phi's per-rock ones */
+    const int64_t nv = (vector && nphi == 2 && act == 1 && h0 == H) ? vec_width(h0) : 0;
     for (int64_t m = 0; m < M; m++) {
         for (int64_t j = 0; j < G; j++) x[pooled + j] = (float)glob[m * G + j];
-        if (vector) dense_any(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);  /* the global rows' part, */
-        else dense(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);            /* with the bias */
+        lin(x + pooled, G, W[0] + P * h0, B[0], h0, gvec, 0, 1);   /* the global rows' part, with the bias */
         for (int64_t j = 0; j < H; j++) total[j] = 0.0f;
-        const int64_t nv = (vector && nphi == 2 && act == 1 && h0 == H) ? vec_width(h0) : 0;
         if (nv) {                                      /* ReLU, two phi layers of one width: in registers */
             const double *rk = rock + m * k * P;
             switch (nv) {
@@ -221,8 +222,7 @@ CLONES void set_net(int64_t M, int64_t k, int64_t P, int64_t G, const double *gl
         float *bufs[2] = {a, c};
         for (int64_t l = 0; l < nrho; l++) {
             float *nxt = bufs[l % 2];
-            (vector ? dense_any : dense)(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt,
-                                         l + 1 < nrho ? (int)act : 0, l == 0);
+            lin(cur, width, W[nphi + l], B[nphi + l], dims[nphi + l], nxt, l + 1 < nrho ? (int)act : 0, l == 0);
             cur = nxt; width = dims[nphi + l];
         }
         out[m] = (double)cur[0] * y_std + y_mean;
@@ -361,7 +361,7 @@ class LeafKernel:
         self.xy = (self.rx.ctypes.data, self.ry.ctypes.data)
         self.cap = 0
         # the network's layers in registers where their widths allow (16, 32, 64, 128; ReLU phi): the same bits
-        # as the scalar loops (tests/test_feature_kernel.py), 2.7x faster on RS(15,15)'s leaves (docs/performance.md
+        # as the scalar loops (tests/test_feature_kernel.py), 2.0-3.1x faster per call (docs/performance.md
         # §16). False (or TORCHACT_NET_VECTOR=0): the scalar loops (read at each call, as the weights' versions are)
         self.vector = os.environ.get("TORCHACT_NET_VECTOR", "1") != "0"
 
