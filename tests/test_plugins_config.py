@@ -179,7 +179,7 @@ def test_sweep_values_are_typed_and_the_summary_shows_an_info_metric(tmp_path):
     from torchact.sweep import main as sweep
 
     d = tmp_path / "s"
-    assert sweep(["key-door", "--problem-module", KEY_DOOR, "--planner", "pomcp", "--episodes", "2",
+    assert sweep(["key-door", "--problem-module", KEY_DOOR, "--episodes", "2",
                   "--max-steps", "12", "--grid", "sims=20,300", "utility=3", "greedy=true", "--metric", "out",
                   "--out-dir", str(d), "--quiet", "--no-plot"]) == 0
     summary = json.loads((d / "summary.json").read_text())

@@ -217,6 +217,38 @@ def test_flag_errors(tmp_path, capsys):
         assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--planner", "pomcp", "--no-reuse"], "--planner pomcp does not read --reuse; it reads --sims, --seconds, --kappa, "
+                                           "--delta, --epsilon"),
+    (["--planner", "pomcp-particles", "--leaf", "rollout", "--batch", "4"], "does not read --batch, --leaf;"),
+    (["--planner", "uct", "--seconds", "1"], "--planner uct does not read --seconds; it reads --sims, --kappa"),
+    (["--planner", "fe", "--kappa", "2"], "--planner fe does not read --kappa;"),
+    (["--search", "paper", "--widen", "1", "--reuse"], "--search paper does not read --widen, --reuse (add --search "
+                                                       "sophisticated)"),
+    (["--search", "sophisticated", "--backup", "sum"], "--search sophisticated does not read --backup (it is the "
+                                                       "paper search's"),
+])
+def test_a_flag_the_planner_would_ignore_is_refused(argv, message, capsys):
+    # before, each of these ran as if the flag had not been given
+    with pytest.raises(SystemExit):
+        main([*FAST, *argv])
+    assert message in capsys.readouterr().err
+
+
+def test_the_flags_a_planner_reads_still_build_it():
+    from torchact.planners import planner_reads
+    from torchact.workers import build
+
+    parse = config_from_argv
+
+    built = build(parse([*FAST, "--planner", "pomcp", "--kappa", "0.5", "--delta", "0.9", "--epsilon", "0.3",
+                         "--seconds", "0.5"]))
+    assert (built.planner.config.kappa, built.planner.config.discount, built.planner.config.seconds) == (0.5, 0.9, 0.5)
+    assert build(parse([*FAST, "--search", "sophisticated", "--widen", "1", "--anytime", "best-first"])).config.widen == 1
+    assert build(parse([*FAST, "--planner", "fe", "--batch", "4"])).planner.config.kappa == 0.0
+    assert planner_reads("act") is None and "kappa" not in planner_reads("fe")
+
+
 def test_demo_without_arguments_still_works(capsys):
     assert main([]) == 0
     out = capsys.readouterr().out

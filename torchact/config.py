@@ -655,6 +655,38 @@ SOPHISTICATED_ONLY_KEYS = ("outcome_threshold", "value", "leaf", "widen", "anyti
                            "rollout_depth")
 
 
+#: settings that only the paper search reads (Algorithm 1's path integration)
+PAPER_ONLY_KEYS = ("backup",)
+#: the planners that are AcT's own search (``torchact.search.ActPlanner``): ``--search`` picks which
+ACT_PLANNERS = ("act", "fe")
+
+
+def check_planner_reads(planner: str, options: SearchOptions, search: Any) -> None:
+    """Raise :class:`ConfigError` for a search flag given (``options``, the run's) that planner ``planner``
+    would ignore with the resolved config ``search``: a setting outside what the planner declared it reads
+    (:func:`torchact.planners.planner_reads`; POMCP and UCT read the budget, ``--kappa``, ``--delta`` and
+    ``--epsilon``; FE fixes ``kappa`` at 0), or one of the other AcT search's settings (a sophisticated-only
+    flag with ``--search paper``, ``--backup`` with the sophisticated search). A flag that changes nothing
+    must not look as if it had."""
+    from .planners import planner_reads
+
+    given = options.given()
+    flag_of = {f.name: f.metadata["flag"].flag for f in dataclasses.fields(SearchOptions)}
+    reads = planner_reads(planner)
+    if reads is not None:
+        unread = sorted(k for k in given if k not in reads)
+        if unread:
+            raise ConfigError(f"--planner {planner} does not read {', '.join(flag_of[k] for k in unread)}; it reads "
+                              f"{', '.join(flag_of[k] for k in sorted(reads, key=list(flag_of).index))}")
+    if planner in ACT_PLANNERS:
+        other = SOPHISTICATED_ONLY_KEYS if search.search == "paper" else PAPER_ONLY_KEYS
+        unread = [k for k in flag_of if k in given and k in other]
+        if unread:
+            hint = "add --search sophisticated" if search.search == "paper" else "it is the paper search's (--search paper)"
+            raise ConfigError(f"--search {search.search} does not read {', '.join(flag_of[k] for k in unread)} "
+                              f"({hint})")
+
+
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """The :data:`RESUME_KEYS` on which two resolved configs differ, as ``key: old -> new`` lines.
 

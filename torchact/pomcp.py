@@ -794,14 +794,19 @@ class POMCPPlanner:
         return f"POMCPPlanner({self.config}, reward={self.reward.source!r}, rollout={'preferred' if self.rollout else 'uniform'})"
 
 
-@register_planner("pomcp")
+#: what the runner's flags set in POMCP (:meth:`POMCPConfig.from_search_config`); the runner refuses the others
+#: (:func:`torchact.config.check_planner_reads`): its tree reuse, for one, is POMCPConfig's (``reuse``, on by default)
+RUNNER_READS = ("simulations", "seconds", "kappa", "delta", "epsilon")
+
+
+@register_planner("pomcp", reads=RUNNER_READS)
 def _pomcp(problem, config: SearchConfig, evaluator=None):
     """POMCP on the agent's generative model: ``--sims``/``--seconds`` budget, ``c = kappa`` x the return range,
     discount ``delta``; rollouts follow the problem's heuristic prior where it has one (``--heuristic``)."""
     return POMCPPlanner(problem, POMCPConfig.from_search_config(config))
 
 
-@register_planner("pomcp-particles")
+@register_planner("pomcp-particles", reads=RUNNER_READS)
 def _pomcp_particles(problem, config: SearchConfig, evaluator=None):
     """POMCP with its own belief, as Silver & Veness: root states from a particle filter that the agent loop
     updates with each real action and observation (rejection sampling, importance resampling when it starves)."""

@@ -314,13 +314,18 @@ class UCTPlanner:
         return f"UCTPlanner({self.config})"
 
 
-@register_planner("uct", progress=True)
+#: what the runner's flags set in UCT (:meth:`UCTConfig.from_search_config`; plain UCT reads ``delta`` only
+#: through the depth limit ``d_max``); the runner refuses the others (:func:`torchact.config.check_planner_reads`)
+RUNNER_READS = ("simulations", "kappa", "delta", "epsilon")
+
+
+@register_planner("uct", progress=True, reads=RUNNER_READS)
 def _uct(problem, config: SearchConfig, evaluator=None):
     """UCT on undiscounted returns (the deceptive tree's objective), ``c = kappa``."""
     return UCTPlanner.for_problem(problem, UCTConfig.from_search_config(config, discounted=False))
 
 
-@register_planner("uct-discounted", progress=True)
+@register_planner("uct-discounted", progress=True, reads=RUNNER_READS)
 def _uct_discounted(problem, config: SearchConfig, evaluator=None):
     """UCT on returns discounted by ``delta``."""
     return UCTPlanner.for_problem(problem, UCTConfig.from_search_config(config, discounted=True))

@@ -24,7 +24,7 @@ import torch
 import problems as problem_registry
 
 from .agent import run_episode
-from .config import RunConfig, check_search_budget
+from .config import RunConfig, check_planner_reads, check_search_budget
 from .evaluators import make_evaluator
 from .joint import choose_belief, joint_model
 from .plan import flat_q_warning, format_pv, principal_variation
@@ -67,6 +67,7 @@ def build(config: RunConfig) -> Built:
                              f"belief; use --belief mean-field, or drop the heuristic")
         problem = dataclasses.replace(problem, model=joint_model(problem.model))
     search = config.search.resolve(problem.defaults)
+    check_planner_reads(config.planner, config.search, search)  # a flag the planner would ignore: refused
     check_search_budget(problem.model, search)  # depth from delta/eps, batch, nodes: before any allocation
     evaluator = make_evaluator(config.evaluator, problem)
     check = getattr(evaluator, "check_search", None)  # e.g. a checkpoint trained at another delta
