@@ -28,5 +28,12 @@ third() {  # $1: first layout (= first environment seed), $2: a / b
         --jsonl $D/rep3_rs78_${b/./}$2.jsonl --out $D/rep3_rs78_${b/./}$2.json
   done
 }
+# last, the standard RS(7,8) layout (where SARSOP's 21.47 is published, 1.5 above both leaves at 0.25 s,
+# c3/rows_std.sh): the rollout arm alone at 15,000 simulations per decision, environment seeds 0-99 in two halves,
+# to be paired with c3/time_rs78std_025{a,b}.jsonl's rollout arm; a budget in simulations, so load-free
+S="leaf --problem rocksample --heuristic --preferences task --threads 1 --checkpoint $CK --quiet \
+   --n 7 --k 8 --sims 15000 --exact-only 15000 --episodes 50"
 case "$1" in a) job_a ;; b) job_b ;; c) third 300 a ;; d) third 350 b ;;
-  *) echo "usage: rows.sh a|b|c|d"; exit 2 ;; esac
+  e) python -m benchmarks.amortised $S --seed 0 --jsonl $D/sims15k_rs78std_a.jsonl --out $D/sims15k_rs78std_a.json ;;
+  f) python -m benchmarks.amortised $S --seed 50 --jsonl $D/sims15k_rs78std_b.jsonl --out $D/sims15k_rs78std_b.json ;;
+  *) echo "usage: rows.sh a|b|c|d|e|f"; exit 2 ;; esac
