@@ -218,8 +218,8 @@ def test_flag_errors(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--planner", "pomcp", "--no-reuse"], "--planner pomcp does not read --reuse; it reads --sims, --seconds, --kappa, "
-                                           "--delta, --epsilon"),
+    (["--planner", "pomcp", "--no-reuse"],
+     "--planner pomcp does not read --reuse; it reads --sims, --seconds, --kappa, --delta, --epsilon"),
     (["--planner", "pomcp-particles", "--leaf", "rollout", "--batch", "4"], "does not read --batch, --leaf;"),
     (["--planner", "uct", "--seconds", "1"], "--planner uct does not read --seconds; it reads --sims, --kappa"),
     (["--planner", "fe", "--kappa", "2"], "--planner fe does not read --kappa;"),
@@ -239,13 +239,14 @@ def test_the_flags_a_planner_reads_still_build_it():
     from torchact.planners import planner_reads
     from torchact.workers import build
 
-    parse = config_from_argv
+    def built(*flags):
+        return build(config_from_argv([*FAST, *flags]))
 
-    built = build(parse([*FAST, "--planner", "pomcp", "--kappa", "0.5", "--delta", "0.9", "--epsilon", "0.3",
-                         "--seconds", "0.5"]))
-    assert (built.planner.config.kappa, built.planner.config.discount, built.planner.config.seconds) == (0.5, 0.9, 0.5)
-    assert build(parse([*FAST, "--search", "sophisticated", "--widen", "1", "--anytime", "best-first"])).config.widen == 1
-    assert build(parse([*FAST, "--planner", "fe", "--batch", "4"])).planner.config.kappa == 0.0
+    pomcp = built("--planner", "pomcp", "--kappa", "0.5", "--delta", "0.9", "--epsilon", "0.3",
+                  "--seconds", "0.5").planner
+    assert (pomcp.config.kappa, pomcp.config.discount, pomcp.config.seconds) == (0.5, 0.9, 0.5)
+    assert built("--search", "sophisticated", "--widen", "1", "--anytime", "best-first").config.widen == 1
+    assert built("--planner", "fe", "--batch", "4").planner.config.kappa == 0.0
     assert planner_reads("act") is None and "kappa" not in planner_reads("fe")
 
 

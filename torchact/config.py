@@ -673,18 +673,21 @@ def check_planner_reads(planner: str, options: SearchOptions, search: Any) -> No
     given = options.given()
     flag_of = {f.name: f.metadata["flag"].flag for f in dataclasses.fields(SearchOptions)}
     reads = planner_reads(planner)
+
+    def flags(keys) -> str:  # in the flags' declaration order
+        return ", ".join(flag_of[k] for k in flag_of if k in keys)
+
     if reads is not None:
-        unread = sorted(k for k in given if k not in reads)
+        unread = [k for k in given if k not in reads]
         if unread:
-            raise ConfigError(f"--planner {planner} does not read {', '.join(flag_of[k] for k in unread)}; it reads "
-                              f"{', '.join(flag_of[k] for k in sorted(reads, key=list(flag_of).index))}")
+            raise ConfigError(f"--planner {planner} does not read {flags(unread)}; it reads {flags(reads)}")
     if planner in ACT_PLANNERS:
         other = SOPHISTICATED_ONLY_KEYS if search.search == "paper" else PAPER_ONLY_KEYS
-        unread = [k for k in flag_of if k in given and k in other]
+        unread = [k for k in given if k in other]
         if unread:
-            hint = "add --search sophisticated" if search.search == "paper" else "it is the paper search's (--search paper)"
-            raise ConfigError(f"--search {search.search} does not read {', '.join(flag_of[k] for k in unread)} "
-                              f"({hint})")
+            hint = ("add --search sophisticated" if search.search == "paper" else
+                    "it is the paper search's (--search paper)")
+            raise ConfigError(f"--search {search.search} does not read {flags(unread)} ({hint})")
 
 
 def resume_mismatch(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
